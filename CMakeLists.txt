@@ -1,0 +1,41 @@
+cmake_minimum_required(VERSION 3.25)
+project(graphfit LANGUAGES CXX)
+
+option(GRAPHFIT_DEBUG "Build the operators with -O0 -g" OFF)
+option(GRAPHFIT_NATIVE "Optimise for the CPU that builds the package (-march=native)" ON)
+
+set(CMAKE_CXX_STANDARD 20)
+set(CMAKE_CXX_STANDARD_REQUIRED ON)
+set(CMAKE_POSITION_INDEPENDENT_CODE ON)
+
+find_package(Python 3.10 REQUIRED COMPONENTS Interpreter Development.Module)
+execute_process(
+  COMMAND "${Python_EXECUTABLE}" -c "import torch.utils; print(torch.utils.cmake_prefix_path)"
+  OUTPUT_VARIABLE GRAPHFIT_TORCH_PREFIX OUTPUT_STRIP_TRAILING_WHITESPACE COMMAND_ERROR_IS_FATAL ANY)
+find_package(Torch REQUIRED CONFIG PATHS "${GRAPHFIT_TORCH_PREFIX}" NO_DEFAULT_PATH)
+find_package(Eigen3 3.4 REQUIRED NO_MODULE)
+find_package(nanoflann 1.4 REQUIRED CONFIG)
+find_package(OpenMP REQUIRED COMPONENTS CXX)
+
+Python_add_library(_C MODULE WITH_SOABI
+  csrc/registration.cpp
+  csrc/extract_patches.cpp
+  csrc/kdtree.cpp
+  csrc/edge_features.cpp
+  csrc/jet_fit.cpp
+  csrc/jet_fit_backward.cpp)
+target_include_directories(_C PRIVATE csrc)
+# Only libtorch (not libtorch_python) is needed: the ops register through TORCH_LIBRARY.
+target_link_libraries(_C PRIVATE torch Eigen3::Eigen nanoflann::nanoflann OpenMP::OpenMP_CXX)
+target_compile_definitions(_C PRIVATE EIGEN_DONT_PARALLELIZE)
+
+if(GRAPHFIT_DEBUG)
+  target_compile_options(_C PRIVATE -O0 -g)
+else()
+  target_compile_options(_C PRIVATE -O3)
+  if(GRAPHFIT_NATIVE)
+    target_compile_options(_C PRIVATE -march=native)
+  endif()
+endif()
+
+install(TARGETS _C LIBRARY DESTINATION graphfit)

@@ -1,0 +1,177 @@
+// CPU kernels of graphfit::edge_features and its backward. See edge_features.h for the contract.
+#include "edge_features.h"
+
+#include <ATen/Parallel.h>
+#include <torch/library.h>
+
+#include <algorithm>
+#include <numeric>
+#include <vector>
+
+#include "checks.h"
+
+namespace graphfit {
+namespace {
+
+constexpr const char* kOp = "edge_features";
+constexpr const char* kBackwardOp = "_edge_features_backward";
+// Rows (points) per task of the neighbour search, and (patch, channel) planes per task of the
+// gathers; both are a few microseconds of work.
+constexpr int64_t kRowsPerTask = 64;
+constexpr int64_t kPlanesPerTask = 8;
+
+template <typename scalar_t>
+void find_neighbors(const at::Tensor& features, int64_t k, at::Tensor& idx) {
+  const int64_t batch = features.size(0);
+  const int64_t points = features.size(2);
+  // (B, P, P) inner products and (B, P) squared norms: the matrix product runs on the BLAS at full
+  // speed, outside the parallel region below.
+  const at::Tensor gram = at::bmm(features.transpose(1, 2), features).contiguous();
+  const at::Tensor squared_norms = features.square().sum(1).contiguous();
+  const scalar_t* gram_data = gram.data_ptr<scalar_t>();
+  const scalar_t* norm_data = squared_norms.data_ptr<scalar_t>();
+  int64_t* idx_data = idx.data_ptr<int64_t>();
+
+  at::parallel_for(0, batch * points, kRowsPerTask, [&](int64_t begin, int64_t end) {
+    std::vector<scalar_t> key(points);
+    std::vector<int64_t> candidates(points);
+    for (int64_t row = begin; row < end; ++row) {
+      const int64_t b = row / points;
+      const int64_t i = row % points;
+      const scalar_t* g = gram_data + row * points;
+      const scalar_t* norms = norm_data + b * points;
+      for (int64_t j = 0; j < points; ++j) key[j] = norms[j] - 2 * g[j];
+      // All points but i, ranked by (key, index); i itself goes first.
+      std::iota(candidates.begin(), candidates.begin() + i, 0);
+      std::iota(candidates.begin() + i, candidates.end() - 1, i + 1);
+      const auto closer = [&](int64_t a, int64_t c) {
+        return key[a] != key[c] ? key[a] < key[c] : a < c;
+      };
+      std::partial_sort(candidates.begin(), candidates.begin() + (k - 1), candidates.end() - 1,
+                        closer);
+      int64_t* out = idx_data + row * k;
+      out[0] = i;
+      std::copy(candidates.begin(), candidates.begin() + (k - 1), out + 1);
+    }
+  });
+}
+
+template <typename scalar_t>
+void gather_edges(const at::Tensor& features, const at::Tensor& idx, at::Tensor& edges) {
+  const int64_t batch = features.size(0);
+  const int64_t channels = features.size(1);
+  const int64_t points = features.size(2);
+  const int64_t k = idx.size(2);
+  const scalar_t* f = features.data_ptr<scalar_t>();
+  const int64_t* idx_data = idx.data_ptr<int64_t>();
+  scalar_t* out = edges.data_ptr<scalar_t>();
+  // One (b, c) plane per step: the P features of a channel stay in L1 while both output planes
+  // are written sequentially.
+  at::parallel_for(0, batch * channels, kPlanesPerTask, [&](int64_t begin, int64_t end) {
+    for (int64_t plane = begin; plane < end; ++plane) {
+      const int64_t b = plane / channels;
+      const int64_t c = plane % channels;
+      const scalar_t* row = f + plane * points;
+      const int64_t* neighbors = idx_data + b * points * k;
+      scalar_t* difference = out + (b * 2 * channels + c) * points * k;
+      scalar_t* center = out + (b * 2 * channels + channels + c) * points * k;
+      for (int64_t i = 0; i < points; ++i) {
+        const scalar_t value = row[i];
+        for (int64_t n = 0; n < k; ++n) {
+          difference[i * k + n] = row[neighbors[i * k + n]] - value;
+          center[i * k + n] = value;
+        }
+      }
+    }
+  });
+}
+
+template <typename scalar_t>
+void scatter_edge_gradients(const at::Tensor& grad_edges, const at::Tensor& idx,
+                            at::Tensor& grad_features) {
+  const int64_t batch = grad_features.size(0);
+  const int64_t channels = grad_features.size(1);
+  const int64_t points = grad_features.size(2);
+  const int64_t k = idx.size(2);
+  const scalar_t* g = grad_edges.data_ptr<scalar_t>();
+  const int64_t* idx_data = idx.data_ptr<int64_t>();
+  scalar_t* out = grad_features.data_ptr<scalar_t>();
+  at::parallel_for(0, batch * channels, kPlanesPerTask, [&](int64_t begin, int64_t end) {
+    for (int64_t plane = begin; plane < end; ++plane) {
+      const int64_t b = plane / channels;
+      const int64_t c = plane % channels;
+      const int64_t* neighbors = idx_data + b * points * k;
+      const scalar_t* difference = g + (b * 2 * channels + c) * points * k;
+      const scalar_t* center = g + (b * 2 * channels + channels + c) * points * k;
+      scalar_t* row = out + plane * points;
+      std::fill(row, row + points, scalar_t(0));
+      for (int64_t i = 0; i < points; ++i) {
+        scalar_t own = 0;
+        for (int64_t n = 0; n < k; ++n) {
+          row[neighbors[i * k + n]] += difference[i * k + n];
+          own += center[i * k + n] - difference[i * k + n];
+        }
+        row[i] += own;
+      }
+    }
+  });
+}
+
+}  // namespace
+
+std::tuple<at::Tensor, at::Tensor> edge_features_cpu(const at::Tensor& features, int64_t k) {
+  TORCH_INTERNAL_ASSERT(features.device().is_cpu());
+  detail::check_shape(features, kOp, "features",
+                      {detail::kAnySize, detail::kAnySize, detail::kAnySize}, "(B, C, P)");
+  detail::check_floating(features, kOp, "features");
+  const int64_t batch = features.size(0);
+  const int64_t channels = features.size(1);
+  const int64_t points = features.size(2);
+  TORCH_CHECK(k >= 1 && k <= points, "graphfit::", kOp, ": expected k in [1, ", points,
+              "] (the number of points P), got k=", k);
+  detail::check_finite(features, kOp, "features");
+  const at::Tensor f = features.contiguous();
+  at::Tensor idx = at::empty({batch, points, k}, f.options().dtype(at::kLong));
+  at::Tensor edges = at::empty({batch, 2 * channels, points, k}, f.options());
+  if (idx.numel() == 0) return {edges, idx};
+  AT_DISPATCH_FLOATING_TYPES(f.scalar_type(), "edge_features_cpu", [&] {
+    find_neighbors<scalar_t>(f, k, idx);
+    gather_edges<scalar_t>(f, idx, edges);
+  });
+  return {edges, idx};
+}
+
+at::Tensor edge_features_backward_cpu(const at::Tensor& grad_edges, const at::Tensor& idx) {
+  TORCH_INTERNAL_ASSERT(grad_edges.device().is_cpu());
+  detail::check_shape(idx, kBackwardOp, "idx", {detail::kAnySize, detail::kAnySize, detail::kAnySize},
+                      "(B, P, k)");
+  detail::check_dtype(idx, at::kLong, kBackwardOp, "idx");
+  const int64_t batch = idx.size(0);
+  const int64_t points = idx.size(1);
+  const int64_t k = idx.size(2);
+  TORCH_CHECK(grad_edges.dim() == 4 && grad_edges.size(1) % 2 == 0, "graphfit::", kBackwardOp,
+              ": expected grad_edges of shape (B, 2C, P, k), got ", grad_edges.sizes());
+  detail::check_shape(grad_edges, kBackwardOp, "grad_edges",
+                      {batch, grad_edges.size(1), points, k}, "(B, 2C, P, k) matching idx");
+  detail::check_floating(grad_edges, kBackwardOp, "grad_edges");
+  if (idx.numel() > 0) {
+    const int64_t lowest = idx.min().item<int64_t>();
+    const int64_t highest = idx.max().item<int64_t>();
+    TORCH_CHECK(lowest >= 0 && highest < points, "graphfit::", kBackwardOp,
+                ": expected idx in [0, ", points, "), got ", lowest < 0 ? lowest : highest);
+  }
+  at::Tensor grad_features =
+      at::empty({batch, grad_edges.size(1) / 2, points}, grad_edges.options());
+  if (grad_features.numel() == 0) return grad_features.zero_();
+  AT_DISPATCH_FLOATING_TYPES(grad_edges.scalar_type(), "edge_features_backward_cpu", [&] {
+    scatter_edge_gradients<scalar_t>(grad_edges.contiguous(), idx.contiguous(), grad_features);
+  });
+  return grad_features;
+}
+
+TORCH_LIBRARY_IMPL(graphfit, CPU, m) {
+  m.impl("edge_features", &edge_features_cpu);
+  m.impl("_edge_features_backward", &edge_features_backward_cpu);
+}
+
+}  // namespace graphfit

@@ -1,0 +1,218 @@
+// CPU kernel of graphfit::_jet_fit_backward, the hand-written gradient of graphfit::jet_fit.
+//
+// Derivation. Per patch, with (u, v) = (x, y) / h, m_i the monomials of (u_i, v_i) and S = sum w_i,
+// the forward pass solves A gamma = b with A = sum_i w_i m_i m_i^T / S and b = sum_i w_i z_i m_i / S,
+// then beta_ab = gamma_ab / h^(a+b). Two invariances keep the gradient short and exact:
+//  * the least-squares solution in (x, y) does not depend on h (a change of basis), so h is held
+//    constant;
+//  * it does not depend on a common scale of the weights, so the division by S only rescales the
+//    adjoint below.
+// Given g_gamma = dL/dgamma, let lambda = A^{-1} g_gamma / S (A is symmetric), and for each point
+// s_i = lambda . m_i (the "adjoint polynomial" at the point) and r_i = z_i - gamma . m_i (residual).
+// Differentiating A gamma = b:  dL = lambda^T (db - dA gamma) S, which gives
+//     dL/dw_i = s_i r_i,          dL/dz_i = w_i s_i,
+//     dL/dm_i = w_i (r_i lambda - s_i gamma)  =>  dL/du_i = w_i (r_i dLambda/du - s_i df/du)(u_i, v_i)
+// and the same for v, where Lambda is the polynomial with coefficients lambda; dL/dx_i = dL/du_i / h.
+//
+// g_gamma collects three sources:
+//  * beta:   g_gamma_ab += g_beta_ab / h^(a+b);
+//  * normal: n = t / |t| with t = (-gamma_10 / h, -gamma_01 / h, 1), so g_t = (g_n - n (n . g_n)) / |t|
+//            and g_gamma_10 += -g_t.x / h, g_gamma_01 += -g_t.y / h;
+//  * neighbour normals: the same with t_i = (-f_u(u_i, v_i) / h, -f_v(u_i, v_i) / h, 1). With
+//            q_i = -g_t_i.x / h and p_i = -g_t_i.y / h, g_gamma_ab += a sum_i q_i u_i^(a-1) v_i^b +
+//            b sum_i p_i u_i^a v_i^(b-1), and the slopes depend on the point itself:
+//            dL/du_i += q_i f_uu + p_i f_uv, dL/dv_i += q_i f_uv + p_i f_vv.
+// Coefficients above the fitted order are constants (zero) and receive no gradient.
+#include <ATen/Parallel.h>
+#include <torch/library.h>
+
+#include "checks.h"
+#include "jet_fit.h"
+#include "jet_solver.h"
+
+namespace graphfit {
+namespace {
+
+constexpr const char* kOp = "_jet_fit_backward";
+constexpr int64_t kPatchesPerTask = 16;
+
+// g_t of n = t / |t| for the unnormalised t = (-slope_x, -slope_y, 1); returns its x and y parts.
+inline Eigen::Vector2d normal_backward(double slope_x, double slope_y, const Eigen::Vector3d& grad) {
+  const Eigen::Vector3d t(-slope_x, -slope_y, 1.0);
+  const double length = t.norm();
+  const Eigen::Vector3d n = t / length;
+  const Eigen::Vector3d grad_t = (grad - n * n.dot(grad)) / length;
+  return {grad_t.x(), grad_t.y()};
+}
+
+// Zeroes the entries of `grid` above the total degree `order`.
+inline void truncate_grid(detail::CoefficientGrid& grid, int order) {
+  for (int a = 0; a < detail::kGridSize; ++a) {
+    for (int b = 0; b < detail::kGridSize; ++b) {
+      if (a + b > order) grid(a, b) = 0.0;
+    }
+  }
+}
+
+template <typename scalar_t>
+void backward_patches(const at::Tensor& grad_beta, const at::Tensor& grad_normal,
+                      const at::Tensor& grad_neighbor_normals, const at::Tensor& points,
+                      const at::Tensor& weights, const at::Tensor& fitted_order, int order,
+                      at::Tensor& grad_points, at::Tensor& grad_weights) {
+  const int64_t batch = points.size(0);
+  const int64_t point_count = points.size(1);
+  const int coefficients = detail::coefficient_count(order);
+  const scalar_t* points_data = points.data_ptr<scalar_t>();
+  const scalar_t* weights_data = weights.data_ptr<scalar_t>();
+  const scalar_t* grad_beta_data = grad_beta.data_ptr<scalar_t>();
+  const scalar_t* grad_normal_data = grad_normal.data_ptr<scalar_t>();
+  const scalar_t* grad_neighbor_data = grad_neighbor_normals.data_ptr<scalar_t>();
+  const int64_t* order_data = fitted_order.data_ptr<int64_t>();
+  scalar_t* grad_points_data = grad_points.data_ptr<scalar_t>();
+  scalar_t* grad_weights_data = grad_weights.data_ptr<scalar_t>();
+
+  at::parallel_for(0, batch, kPatchesPerTask, [&](int64_t begin, int64_t end) {
+    detail::PatchWorkspace ws;
+    detail::PointValues grad_u, grad_v, slope_grad_u, slope_grad_v;
+    for (int64_t b = begin; b < end; ++b) {
+      const int fitted = static_cast<int>(order_data[b]);
+      const detail::PatchJet jet =
+          detail::solve_patch(points_data + 3 * point_count * b, weights_data + point_count * b,
+                              point_count, order, fitted, ws);
+      scalar_t* grad_points_row = grad_points_data + 3 * point_count * b;
+      scalar_t* grad_weights_row = grad_weights_data + point_count * b;
+      if (!(jet.weight_sum > 0.0)) {
+        std::fill(grad_points_row, grad_points_row + 3 * point_count, scalar_t(0));
+        std::fill(grad_weights_row, grad_weights_row + point_count, scalar_t(0));
+        continue;
+      }
+      const double h = jet.scale_h;
+      const int eval_order = std::max(fitted, 1);
+      const detail::CoefficientGrid f_u = detail::derivative_grid(jet.gamma, true);
+      const detail::CoefficientGrid f_v = detail::derivative_grid(jet.gamma, false);
+      const auto& U = ws.u_powers;
+      const auto& V = ws.v_powers;
+
+      // g_gamma from beta and from the normal at the origin.
+      detail::CoefficientGrid grad_gamma = detail::CoefficientGrid::Zero();
+      for (int degree = 0, k = 0; degree <= order; ++degree) {
+        for (int y_power = 0; y_power <= degree; ++y_power, ++k) {
+          grad_gamma(degree - y_power, y_power) =
+              grad_beta_data[coefficients * b + k] / std::pow(h, degree);
+        }
+      }
+      const Eigen::Vector3d grad_n(grad_normal_data[3 * b], grad_normal_data[3 * b + 1],
+                                   grad_normal_data[3 * b + 2]);
+      const Eigen::Vector2d grad_t = normal_backward(jet.gamma(1, 0) / h, jet.gamma(0, 1) / h, grad_n);
+      grad_gamma(1, 0) -= grad_t.x() / h;
+      grad_gamma(0, 1) -= grad_t.y() / h;
+
+      // Neighbour normals: their slopes depend on gamma and on the point itself.
+      const detail::PointValues slope_u = detail::evaluate_grid(f_u, eval_order, U, V);
+      const detail::PointValues slope_v = detail::evaluate_grid(f_v, eval_order, U, V);
+      slope_grad_u.resize(point_count);
+      slope_grad_v.resize(point_count);
+      const scalar_t* grad_neighbor_row = grad_neighbor_data + 3 * point_count * b;
+      for (int64_t i = 0; i < point_count; ++i) {
+        const Eigen::Vector3d g(grad_neighbor_row[3 * i], grad_neighbor_row[3 * i + 1],
+                                grad_neighbor_row[3 * i + 2]);
+        const Eigen::Vector2d gt = normal_backward(slope_u(i) / h, slope_v(i) / h, g);
+        slope_grad_u(i) = -gt.x() / h;
+        slope_grad_v(i) = -gt.y() / h;
+      }
+      const int n = eval_order + 1;
+      const detail::PowerMatrix moment_u =
+          (U.leftCols(n).array().colwise() * slope_grad_u.array()).matrix().transpose() *
+          V.leftCols(n);
+      const detail::PowerMatrix moment_v =
+          (U.leftCols(n).array().colwise() * slope_grad_v.array()).matrix().transpose() *
+          V.leftCols(n);
+      for (int a = 0; a < n; ++a) {
+        for (int c = 0; c < n; ++c) {
+          if (a > 0) grad_gamma(a, c) += a * moment_u(a - 1, c);
+          if (c > 0) grad_gamma(a, c) += c * moment_v(a, c - 1);
+        }
+      }
+      truncate_grid(grad_gamma, fitted);
+      const detail::CoefficientGrid f_uu = detail::derivative_grid(f_u, true);
+      const detail::CoefficientGrid f_uv = detail::derivative_grid(f_u, false);
+      const detail::CoefficientGrid f_vv = detail::derivative_grid(f_v, false);
+      const detail::PointValues curv_uu = detail::evaluate_grid(f_uu, eval_order, U, V);
+      const detail::PointValues curv_uv = detail::evaluate_grid(f_uv, eval_order, U, V);
+      const detail::PointValues curv_vv = detail::evaluate_grid(f_vv, eval_order, U, V);
+      grad_u = slope_grad_u.cwiseProduct(curv_uu) + slope_grad_v.cwiseProduct(curv_uv);
+      grad_v = slope_grad_u.cwiseProduct(curv_uv) + slope_grad_v.cwiseProduct(curv_vv);
+
+      // The adjoint of the normal equations.
+      const detail::SystemVector lambda_vector =
+          jet.factor.solve(detail::grid_to_vector(grad_gamma, fitted)) / jet.weight_sum;
+      const detail::CoefficientGrid lambda = detail::vector_to_grid(lambda_vector, fitted);
+      const detail::PointValues adjoint = detail::evaluate_grid(lambda, eval_order, U, V);
+      const detail::PointValues adjoint_u =
+          detail::evaluate_grid(detail::derivative_grid(lambda, true), eval_order, U, V);
+      const detail::PointValues adjoint_v =
+          detail::evaluate_grid(detail::derivative_grid(lambda, false), eval_order, U, V);
+      const detail::PointValues residual =
+          ws.z - detail::evaluate_grid(jet.gamma, eval_order, U, V);
+      for (int64_t i = 0; i < point_count; ++i) {
+        const double w = ws.w(i);
+        grad_u(i) += w * (residual(i) * adjoint_u(i) - adjoint(i) * slope_u(i));
+        grad_v(i) += w * (residual(i) * adjoint_v(i) - adjoint(i) * slope_v(i));
+        grad_points_row[3 * i] = static_cast<scalar_t>(grad_u(i) / h);
+        grad_points_row[3 * i + 1] = static_cast<scalar_t>(grad_v(i) / h);
+        grad_points_row[3 * i + 2] = static_cast<scalar_t>(w * adjoint(i));
+        grad_weights_row[i] = static_cast<scalar_t>(adjoint(i) * residual(i));
+      }
+    }
+  });
+}
+
+}  // namespace
+
+std::tuple<at::Tensor, at::Tensor> jet_fit_backward_cpu(
+    const at::Tensor& grad_beta, const at::Tensor& grad_normal,
+    const at::Tensor& grad_neighbor_normals, const at::Tensor& points, const at::Tensor& weights,
+    const at::Tensor& fitted_order, int64_t order) {
+  TORCH_INTERNAL_ASSERT(points.device().is_cpu());
+  TORCH_CHECK(order >= detail::kMinJetOrder && order <= detail::kMaxJetOrder, "graphfit::", kOp,
+              ": expected order in [", detail::kMinJetOrder, ", ", detail::kMaxJetOrder, "], got ",
+              order);
+  detail::check_shape(points, kOp, "points", {detail::kAnySize, detail::kAnySize, 3}, "(B, P, 3)");
+  detail::check_floating(points, kOp, "points");
+  const int64_t batch = points.size(0);
+  const int64_t point_count = points.size(1);
+  detail::check_shape(weights, kOp, "weights", {batch, point_count}, "(B, P)");
+  detail::check_shape(grad_beta, kOp, "grad_beta", {batch, detail::coefficient_count(order)},
+                      "(B, (order + 1)(order + 2) / 2)");
+  detail::check_shape(grad_normal, kOp, "grad_normal", {batch, 3}, "(B, 3)");
+  detail::check_shape(grad_neighbor_normals, kOp, "grad_neighbor_normals", {batch, point_count, 3},
+                      "(B, P, 3)");
+  detail::check_shape(fitted_order, kOp, "fitted_order", {batch}, "(B,)");
+  detail::check_dtype(fitted_order, at::kLong, kOp, "fitted_order");
+  for (const auto& [tensor, name] : {std::pair{&weights, "weights"}, {&grad_beta, "grad_beta"},
+                                      {&grad_normal, "grad_normal"},
+                                      {&grad_neighbor_normals, "grad_neighbor_normals"}}) {
+    detail::check_same_dtype(*tensor, points, kOp, name, "points");
+  }
+  if (batch > 0) {
+    const int64_t lowest = fitted_order.min().item<int64_t>();
+    const int64_t highest = fitted_order.max().item<int64_t>();
+    TORCH_CHECK(lowest >= 0 && highest <= order, "graphfit::", kOp,
+                ": expected fitted_order in [0, ", order, "], got values in [", lowest, ", ",
+                highest, "]");
+  }
+
+  at::Tensor grad_points = at::empty({batch, point_count, 3}, points.options());
+  at::Tensor grad_weights = at::empty({batch, point_count}, points.options());
+  AT_DISPATCH_FLOATING_TYPES(points.scalar_type(), "jet_fit_backward_cpu", [&] {
+    backward_patches<scalar_t>(grad_beta.contiguous(), grad_normal.contiguous(),
+                               grad_neighbor_normals.contiguous(), points.contiguous(),
+                               weights.contiguous(), fitted_order.contiguous(),
+                               static_cast<int>(order), grad_points, grad_weights);
+  });
+  return {grad_points, grad_weights};
+}
+
+TORCH_LIBRARY_IMPL(graphfit, CPU, m) { m.impl("_jet_fit_backward", &jet_fit_backward_cpu); }
+
+}  // namespace graphfit

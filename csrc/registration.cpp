@@ -1,0 +1,35 @@
+// The one schema block of the graphfit operator library. Kernels live in one file per op and
+// register their CPU implementations with TORCH_LIBRARY_IMPL.
+#include <Python.h>
+#include <torch/library.h>
+
+#include "kdtree.h"
+
+// `import graphfit._C` only has to load this shared library, which runs the registrations below;
+// the module itself is empty, so the library does not link libtorch_python or pybind11.
+extern "C" PyObject* PyInit__C() {
+  static PyModuleDef module = {PyModuleDef_HEAD_INIT, "_C", nullptr, -1, nullptr};
+  return PyModule_Create(&module);
+}
+
+TORCH_LIBRARY(graphfit, m) {
+  // Patches: see kdtree.h. Outputs are data, not differentiable.
+  m.def("extract_patches(Tensor points, Tensor center_idx, int k) -> "
+        "(Tensor idx, Tensor patches, Tensor rotation, Tensor scale)");
+  // Feature-space kNN and EdgeConv inputs: see edge_features.h. The float output comes first
+  // (opcheck's autograd test sums the outputs in order and cannot start from an integer one).
+  m.def("edge_features(Tensor features, int k) -> (Tensor edges, Tensor idx)");
+  m.def("_edge_features_backward(Tensor grad_edges, Tensor idx) -> Tensor grad_features");
+  // Weighted least-squares jets: see jet_fit.h.
+  m.def("jet_fit(Tensor points, Tensor weights, int order) -> "
+        "(Tensor beta, Tensor normal, Tensor neighbor_normals, Tensor fitted_order)");
+  m.def("_jet_fit_backward(Tensor grad_beta, Tensor grad_normal, Tensor grad_neighbor_normals, "
+        "Tensor points, Tensor weights, Tensor fitted_order, int order) -> "
+        "(Tensor grad_points, Tensor grad_weights)");
+
+  m.class_<graphfit::KDTree>("KDTree")
+      .def(torch::init<at::Tensor>())
+      .def("extract_patches", &graphfit::KDTree::extract_patches)
+      .def("points", &graphfit::KDTree::points)
+      .def("size", &graphfit::KDTree::size);
+}

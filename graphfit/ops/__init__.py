@@ -1,0 +1,20 @@
+"""The graphfit operators: patch extraction, feature-space edge features and jet fitting.
+
+Each is a C++ torch operator (namespace ``graphfit``) with a pure-PyTorch twin in
+:mod:`graphfit.ops.reference`.
+"""
+
+from graphfit.ops._edges import EdgeFeatures, edge_features
+from graphfit.ops._jet import JetFit, jet_coefficient_count, jet_fit
+from graphfit.ops._patches import KDTree, Patches, extract_patches
+
+__all__ = [
+    "EdgeFeatures",
+    "JetFit",
+    "KDTree",
+    "Patches",
+    "edge_features",
+    "extract_patches",
+    "jet_coefficient_count",
+    "jet_fit",
+]

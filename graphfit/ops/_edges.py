@@ -1,0 +1,72 @@
+"""Feature-space kNN graphs and EdgeConv inputs: ``graphfit::edge_features``."""
+
+from typing import NamedTuple
+
+import torch
+from torch import Tensor
+
+__all__ = ["EdgeFeatures", "edge_features"]
+
+
+class EdgeFeatures(NamedTuple):
+    """Attributes:
+    idx: (B, P, k) int64 feature-space neighbours, the point itself first.
+    edges: (B, 2C, P, k) the EdgeConv input ``[f_j - f_i, f_i]``.
+    """
+
+    idx: Tensor
+    edges: Tensor
+
+
+def edge_features(features: Tensor, k: int) -> EdgeFeatures:
+    """Finds the k nearest neighbours of every point in feature space and builds EdgeConv inputs.
+
+    Args:
+        features: (B, C, P) float32 or float64, the features of the P points of B patches.
+        k: neighbours per point, 1 <= k <= P, the point itself included.
+
+    Returns:
+        :class:`EdgeFeatures`. ``idx[b, i, 0] == i``; the others follow by increasing Euclidean
+        distance in feature space, ties by increasing index (so duplicates of ``f_i`` come right
+        after ``i``). ``edges[b, :C, i, n] = f[b, :, idx[b, i, n]] - f[b, :, i]`` and
+        ``edges[b, C:, i, n] = f[b, :, i]``. Because neighbours are sorted, the graph of a smaller
+        k2 < k is ``edges[..., :k2]``. ``edges`` is differentiable with respect to ``features``
+        (C++ backward); ``idx`` is not.
+
+    Example:
+        >>> out = edge_features(torch.randn(2, 8, 32), k=4)
+        >>> out.edges.shape
+        torch.Size([2, 16, 32, 4])
+    """
+    edges, idx = torch.ops.graphfit.edge_features(features, int(k))
+    return EdgeFeatures(idx, edges)
+
+
+@torch.library.register_fake("graphfit::edge_features")
+def _(features: Tensor, k: int):
+    batch, channels, points = features.shape
+    return (
+        features.new_empty((batch, 2 * channels, points, k)),
+        features.new_empty((batch, points, k), dtype=torch.long),
+    )
+
+
+@torch.library.register_fake("graphfit::_edge_features_backward")
+def _(grad_edges: Tensor, idx: Tensor):
+    batch, points, _ = idx.shape
+    return grad_edges.new_empty((batch, grad_edges.shape[1] // 2, points))
+
+
+def _setup_context(ctx, inputs, output):
+    ctx.save_for_backward(output[1])
+    ctx.mark_non_differentiable(output[1])
+
+
+def _backward(ctx, grad_edges, grad_idx):
+    (idx,) = ctx.saved_tensors
+    return torch.ops.graphfit._edge_features_backward(grad_edges, idx), None
+
+
+torch.library.register_autograd(
+    "graphfit::edge_features", _backward, setup_context=_setup_context
+)

@@ -1,0 +1,92 @@
+"""kNN patch extraction: ``graphfit::extract_patches`` and the reusable :class:`KDTree`."""
+
+from typing import NamedTuple
+
+import torch
+from torch import Tensor
+
+__all__ = ["KDTree", "Patches", "extract_patches"]
+
+
+class Patches(NamedTuple):
+    """k-nearest-neighbour patches in their local frames.
+
+    Attributes:
+        idx: (Q, k) int64 neighbour indices, sorted by increasing distance (ties by index), the
+            centre first.
+        patches: (Q, k, 3) ``rotation^T (points[idx] - center) / scale``: centre at the origin,
+            inside the unit ball, z the direction of least variance.
+        rotation: (Q, 3, 3) orthonormal, det +1, columns = principal axes by decreasing variance.
+        scale: (Q,) largest distance from the centre to its k neighbours (1 if all coincide).
+    """
+
+    idx: Tensor
+    patches: Tensor
+    rotation: Tensor
+    scale: Tensor
+
+
+_PATCH_DOC = """
+    Args:
+        center_idx: (Q,) int64 indices of the patch centres, each in [0, N).
+        k: neighbours per patch, 1 <= k <= N; the centre is one of them.
+
+    Returns:
+        :class:`Patches`. The frame is undone by
+        ``points[idx[q]] = points[center_idx[q]] + scale[q] * patches[q] @ rotation[q].T``; a
+        normal ``n`` of the patch frame is ``rotation[q] @ n`` in the cloud's frame. Sign
+        convention of the axes: the largest-magnitude component of the first and third columns is
+        positive, and the second column is third x first. If the k neighbours all coincide with
+        the centre, scale is 1, rotation the identity and the patch zero. Outputs are not
+        differentiable.
+"""
+
+
+class KDTree:
+    """A kd-tree (nanoflann) over one cloud, built once and queried for patches many times.
+
+    Args:
+        points: (N, 3) float32 or float64 CPU tensor, finite. Not copied when contiguous.
+
+    Example:
+        >>> tree = KDTree(torch.rand(1000, 3))
+        >>> tree.extract_patches(torch.arange(10), k=16).patches.shape
+        torch.Size([10, 16, 3])
+    """
+
+    def __init__(self, points: Tensor) -> None:
+        self._tree = torch.classes.graphfit.KDTree(points)
+
+    def __len__(self) -> int:
+        return self._tree.size()
+
+    @property
+    def points(self) -> Tensor:
+        """(N, 3) the indexed points."""
+        return self._tree.points()
+
+    def extract_patches(self, center_idx: Tensor, k: int) -> Patches:
+        return Patches(*self._tree.extract_patches(center_idx, int(k)))
+
+    extract_patches.__doc__ = "Extracts the kNN patch of every centre.\n" + _PATCH_DOC
+
+
+def extract_patches(points: Tensor, center_idx: Tensor, k: int) -> Patches:
+    return Patches(*torch.ops.graphfit.extract_patches(points, center_idx, int(k)))
+
+
+extract_patches.__doc__ = (
+    "Extracts the kNN patches of ``points`` (N, 3) around ``center_idx``, building a kd-tree for "
+    "this call (use :class:`KDTree` to query one cloud many times).\n" + _PATCH_DOC
+)
+
+
+@torch.library.register_fake("graphfit::extract_patches")
+def _(points: Tensor, center_idx: Tensor, k: int):
+    queries = center_idx.shape[0]
+    return (
+        center_idx.new_empty((queries, k)),
+        points.new_empty((queries, k, 3)),
+        points.new_empty((queries, 3, 3)),
+        points.new_empty((queries,)),
+    )

@@ -1,0 +1,78 @@
+"""Synthetic surfaces with exact normals, shared by the tests, the benchmarks and the demo.
+
+Every generator takes an explicit ``torch.Generator`` so that results are reproducible.
+"""
+
+import math
+
+import torch
+from torch import Tensor
+
+from graphfit.ops._jet import jet_coefficient_count
+from graphfit.ops.reference import jet_monomials
+
+__all__ = [
+    "evaluate_height_field",
+    "height_field_normals",
+    "height_field_patches",
+    "sphere_cloud",
+]
+
+
+def evaluate_height_field(coefficients: Tensor, x: Tensor, y: Tensor) -> Tensor:
+    """Values of the jets with ``coefficients`` (B, n_coef) at (x, y) of shape (B, P)."""
+    order = _order_of(coefficients.shape[-1])
+    return sum(
+        coefficients[:, k, None] * x**a * y**b for k, (a, b) in enumerate(jet_monomials(order))
+    )
+
+
+def height_field_normals(coefficients: Tensor, x: Tensor, y: Tensor) -> Tensor:
+    """Exact unit normals normalize(-f_x, -f_y, 1) (B, P, 3) of the jets at (x, y)."""
+    order = _order_of(coefficients.shape[-1])
+    slope_x = torch.zeros_like(x)
+    slope_y = torch.zeros_like(y)
+    for k, (a, b) in enumerate(jet_monomials(order)):
+        if a:
+            slope_x = slope_x + a * coefficients[:, k, None] * x ** (a - 1) * y**b
+        if b:
+            slope_y = slope_y + b * coefficients[:, k, None] * x**a * y ** (b - 1)
+    normals = torch.stack([-slope_x, -slope_y, torch.ones_like(x)], -1)
+    return torch.nn.functional.normalize(normals, dim=-1)
+
+
+def height_field_patches(
+    coefficients: Tensor,
+    points: int,
+    generator: torch.Generator,
+    noise: float = 0.0,
+) -> Tensor:
+    """Patches (B, P, 3) sampled on the height fields z = f(x, y) of ``coefficients`` (B, n_coef):
+    (x, y) uniform in the unit disk, the first point at the origin (x = y = 0), z perturbed by
+    Gaussian noise of standard deviation ``noise``."""
+    batch = coefficients.shape[0]
+    dtype = coefficients.dtype
+    radius = torch.rand(batch, points, generator=generator, dtype=dtype).sqrt()
+    angle = 2 * math.pi * torch.rand(batch, points, generator=generator, dtype=dtype)
+    radius[:, 0] = 0
+    x, y = radius * angle.cos(), radius * angle.sin()
+    z = evaluate_height_field(coefficients, x, y)
+    z = z + noise * torch.randn(batch, points, generator=generator, dtype=dtype)
+    return torch.stack([x, y, z], -1)
+
+
+def sphere_cloud(
+    count: int, generator: torch.Generator, radius: float = 1.0, dtype=torch.float64
+) -> tuple[Tensor, Tensor]:
+    """``count`` points uniform on a sphere about the origin, and their outward unit normals."""
+    normals = torch.nn.functional.normalize(
+        torch.randn(count, 3, generator=generator, dtype=dtype), dim=-1
+    )
+    return radius * normals, normals
+
+
+def _order_of(coefficient_count: int) -> int:
+    for order in range(8):
+        if jet_coefficient_count(order) == coefficient_count:
+            return order
+    raise ValueError(f"expected a jet coefficient count (1, 3, 6, 10, ...), got {coefficient_count}")
