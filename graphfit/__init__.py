@@ -7,7 +7,9 @@ import torch  # noqa: F401  (libtorch must be loaded before the operator library
 
 from graphfit import _C  # noqa: F401  (registers the graphfit:: operators)
 from graphfit import ops
+from graphfit import losses, nn
+from graphfit.nn import GraphFit, GraphFitConfig
 
 __version__ = "0.1.0"
 
-__all__ = ["ops", "__version__"]
+__all__ = ["GraphFit", "GraphFitConfig", "losses", "nn", "ops", "__version__"]

@@ -1,0 +1,98 @@
+"""graphfit patch extraction against scipy's cKDTree plus numpy/torch post-processing.
+
+    python benchmarks/bench_extract_patches.py [--quick]
+
+Both paths produce the same thing: the k nearest neighbours of each centre, centred on it, divided
+by the largest distance, rotated into the PCA frame. The scipy path is cKDTree.query(workers=-1)
+followed by a numpy gather and torch.linalg.eigh on the 3x3 covariances. Tree construction is
+timed separately from the queries, since a cloud is indexed once and queried in many batches.
+"""
+
+import math
+
+import numpy as np
+import torch
+import torch.utils.benchmark as benchmark
+from scipy.spatial import cKDTree
+
+from common import Row, parse_args, print_environment, print_ratios, thread_counts, time_it
+from graphfit.ops import KDTree, extract_patches
+
+FULL_SIZE = (1_000_000, 100_000, 256)  # cloud points, centres, k (the issue's benchmark)
+QUICK_SIZE = (100_000, 10_000, 64)
+
+
+def scan_like_cloud(count: int, generator: torch.Generator) -> torch.Tensor:
+    """Points on a wavy closed surface (a bumpy sphere) with a little noise, like a scan."""
+    direction = torch.nn.functional.normalize(torch.randn(count, 3, generator=generator), dim=-1)
+    bumps = 1 + 0.1 * torch.sin(5 * direction[:, 0]) * torch.cos(4 * direction[:, 1])
+    noise = 1e-3 * torch.randn(count, 1, generator=generator)
+    return (direction * (bumps[:, None] + noise)).float()
+
+
+def scipy_patches(tree: cKDTree, cloud: np.ndarray, centers: np.ndarray, k: int):
+    """cKDTree query + numpy gather/normalisation + batched eigh: the same outputs as the op."""
+    _, idx = tree.query(cloud[centers], k, workers=-1)
+    offsets = cloud[idx] - cloud[centers][:, None, :]  # (Q, k, 3)
+    scale = np.linalg.norm(offsets, axis=-1).max(-1)
+    centered = offsets - offsets.mean(1, keepdims=True)
+    covariance = torch.from_numpy(np.einsum("qki,qkj->qij", centered, centered))
+    _, vectors = torch.linalg.eigh(covariance)
+    frame = vectors.flip(-1).numpy()  # columns by decreasing variance
+    patches = np.einsum("qki,qij->qkj", offsets, frame) / scale[:, None, None]
+    return idx, patches, frame, scale
+
+
+def check_against_scipy(points, centers, k):
+    """Refuses to time a wrong kernel: same neighbour sets and the same patches up to axis signs."""
+    sample = centers[:500]
+    ours = extract_patches(points, sample, k)
+    cloud = points.numpy()
+    idx, patches, _, scale = scipy_patches(cKDTree(cloud), cloud, sample.numpy(), k)
+    assert all(set(a) == set(b) for a, b in zip(ours.idx.numpy(), idx)), "neighbour sets differ"
+    np.testing.assert_allclose(ours.scale.numpy(), scale, rtol=1e-5)
+    np.testing.assert_allclose(np.abs(ours.patches.numpy()).sum(1), np.abs(patches).sum(1),
+                               rtol=1e-3, atol=1e-3 * k)
+    print("check: neighbour sets equal to cKDTree's; scales and patch spreads agree")
+
+
+def main():
+    args = parse_args(__doc__)
+    cloud_size, query_count, k = QUICK_SIZE if args.quick else FULL_SIZE
+    print_environment(torch.float32)
+    generator = torch.Generator().manual_seed(0)
+    points = scan_like_cloud(cloud_size, generator)
+    centers = torch.randperm(cloud_size, generator=generator)[:query_count]
+    check_against_scipy(points, centers, k)
+    cloud = points.numpy()
+    scipy_tree = cKDTree(cloud)
+    our_tree = KDTree(points)
+    label = f"patches: N={cloud_size:,}, Q={query_count:,}, k={k}"
+    measurements, rows = [], []
+    build = {
+        "graphfit C++": lambda: KDTree(points),
+        "scipy cKDTree + numpy": lambda: cKDTree(cloud),
+    }
+    query = {
+        "graphfit C++": lambda: our_tree.extract_patches(centers, k),
+        "scipy cKDTree + numpy": lambda: scipy_patches(scipy_tree, cloud, centers.numpy(), k),
+    }
+    for stage, functions, items in (("build tree", build, cloud_size),
+                                    ("query patches", query, query_count)):
+        for threads in thread_counts():
+            seconds = {}
+            for name, fn in functions.items():
+                measurement = time_it(fn, label, f"{stage}, {threads} threads", name, threads,
+                                      args.quick)
+                measurements.append(measurement)
+                seconds[name] = measurement.median
+            rows.append(Row(f"{stage}, {threads} thr", items, seconds))
+    benchmark.Compare(measurements).print()
+    print("(scipy's query uses workers=-1, all cores, whatever the torch thread count)")
+    print_ratios(label, rows, "graphfit C++", "items")
+    print(f"rates: 'build tree' items are points indexed; 'query patches' items are patches; "
+          f"ln(N) = {math.log(cloud_size):.1f}")
+
+
+if __name__ == "__main__":
+    main()

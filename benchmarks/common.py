@@ -1,0 +1,72 @@
+"""Shared helpers of the benchmarks: the environment header, timing, and the ratio table."""
+
+import argparse
+import os
+import platform
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import torch
+import torch.utils.benchmark as benchmark
+
+__all__ = ["Row", "parse_args", "print_environment", "print_ratios", "thread_counts", "time_it"]
+
+# Minimum measuring time per timed statement (torch.utils.benchmark.Timer.blocked_autorange).
+MIN_RUN_TIME_S = 1.0
+QUICK_MIN_RUN_TIME_S = 0.2
+
+
+def parse_args(description: str) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=description)
+    parser.add_argument("--quick", action="store_true", help="small sizes, for a smoke test")
+    return parser.parse_args()
+
+
+def thread_counts() -> list[int]:
+    """1 and all cores (the machine's count, not torch's current setting)."""
+    cores = os.cpu_count() or 1
+    return sorted({1, cores})
+
+
+def print_environment(dtype: torch.dtype) -> None:
+    cpu = platform.processor() or "unknown"
+    try:
+        with open("/proc/cpuinfo") as cpuinfo:
+            cpu = next(line.split(":", 1)[1].strip() for line in cpuinfo if "model name" in line)
+    except (OSError, StopIteration):
+        pass
+    print(f"torch {torch.__version__} | cores {os.cpu_count()} | torch threads "
+          f"{torch.get_num_threads()} | CPU {cpu} | dtype {dtype}")
+
+
+def time_it(fn: Callable[[], object], label: str, sub_label: str, description: str,
+            threads: int, quick: bool) -> benchmark.Measurement:
+    """Median wall time of ``fn()`` at ``threads`` threads (torch.utils.benchmark)."""
+    timer = benchmark.Timer(stmt="fn()", globals={"fn": fn}, label=label, sub_label=sub_label,
+                            description=description, num_threads=threads)
+    return timer.blocked_autorange(min_run_time=QUICK_MIN_RUN_TIME_S if quick else MIN_RUN_TIME_S)
+
+
+@dataclass(frozen=True)
+class Row:
+    """One problem size and thread count: the median seconds of each implementation."""
+
+    name: str
+    items: int  # work items per call (patches, queries, ...), for the rate column
+    seconds: dict[str, float]
+
+
+def print_ratios(title: str, rows: Sequence[Row], ours: str, unit: str) -> None:
+    """Prints, per row, each implementation's rate and how many times faster ``ours`` is."""
+    print(f"\n{title}")
+    others = [name for name in rows[0].seconds if name != ours]
+    header = f"{'case':<36} {ours + ' ' + unit + '/s':>22}" + "".join(
+        f" {name + ' ' + unit + '/s':>24} {'x vs ' + name:>16}" for name in others
+    )
+    print(header)
+    for row in rows:
+        line = f"{row.name:<36} {row.items / row.seconds[ours]:>22,.0f}"
+        for name in others:
+            line += (f" {row.items / row.seconds[name]:>24,.0f}"
+                     f" {row.seconds[name] / row.seconds[ours]:>16.2f}")
+        print(line)

@@ -1,0 +1,302 @@
+"""The GraphFit model configuration: a frozen, validated, serialisable dataclass with presets.
+
+Every size of the network is a field of :class:`GraphFitConfig`, so a checkpoint's
+``config.to_dict()`` is enough to rebuild the model that produced its ``state_dict``. The loss
+weights are a separate :class:`LossConfig` (also exported by :mod:`graphfit.losses`): they are
+training hyperparameters that do not change the function the model computes, so changing them
+must not change the configuration that identifies a checkpoint's architecture, and an inference
+checkpoint does not need them.
+"""
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any, Self
+
+from graphfit.ops import jet_coefficient_count
+
+__all__ = ["GraphFitConfig", "LossConfig", "SerializableConfig"]
+
+# Jet orders that graphfit.ops.jet_fit supports.
+_MIN_JET_ORDER = 1
+_MAX_JET_ORDER = 4
+
+
+class SerializableConfig:
+    """Mixin for frozen config dataclasses: conversion to and from plain dicts.
+
+    The dict holds only str, int, float, bool and lists, so it can be written to JSON/TOML or
+    saved in a checkpoint that ``torch.load(..., weights_only=True)`` reads back.
+    """
+
+    def to_dict(self) -> dict[str, Any]:
+        """Returns the fields as a plain dict, tuples written as lists."""
+        return {
+            field.name: _to_plain(getattr(self, field.name)) for field in dataclasses.fields(self)
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> Self:
+        """Builds a config from a dict such as the one :meth:`to_dict` returns.
+
+        Args:
+            data: field name -> value. Missing fields take their defaults; lists become tuples.
+
+        Raises:
+            ValueError: if ``data`` has a key that is not a field (the message lists the valid
+                ones); the constructor's TypeError or ValueError for an invalid value.
+        """
+        names = [field.name for field in dataclasses.fields(cls)]
+        unknown = sorted(set(data) - set(names))
+        if unknown:
+            raise ValueError(
+                f"{cls.__name__}.from_dict: unknown keys {unknown}; valid keys are {names}"
+            )
+        return cls(**{key: tuple(v) if isinstance(v, list) else v for key, v in data.items()})
+
+
+def _to_plain(value: Any) -> Any:
+    return list(value) if isinstance(value, tuple) else value
+
+
+def _check_bool(owner: str, name: str, value: Any) -> None:
+    """Raises TypeError unless ``value`` is a real bool (not 0/1, not a string)."""
+    if not isinstance(value, bool):
+        raise TypeError(f"{owner}: expected {name} to be a bool, got {value!r}")
+
+
+def _check_int(owner: str, name: str, value: Any, minimum: int) -> None:
+    """Raises TypeError unless ``value`` is an int (bool excluded), ValueError if < minimum."""
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise TypeError(f"{owner}: expected {name} to be an int, got {value!r}")
+    if value < minimum:
+        raise ValueError(f"{owner}: expected {name} >= {minimum}, got {name}={value}")
+
+
+def _check_float(owner: str, name: str, value: Any, *, positive: bool) -> None:
+    """Raises TypeError unless ``value`` is a real number, ValueError unless it is finite and
+    > 0 (``positive``) or >= 0."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise TypeError(f"{owner}: expected {name} to be a number, got {value!r}")
+    bound_ok = value > 0 if positive else value >= 0
+    if not (math.isfinite(value) and bound_ok):
+        relation = "> 0" if positive else ">= 0"
+        raise ValueError(f"{owner}: expected a finite {name} {relation}, got {name}={value}")
+
+
+def _check_widths(owner: str, name: str, value: Any, *, allow_empty: bool) -> tuple[int, ...]:
+    """Returns ``value`` as a tuple of positive ints, or raises naming the field and value."""
+    if not isinstance(value, tuple | list):
+        raise TypeError(f"{owner}: expected {name} to be a tuple of ints, got {value!r}")
+    widths = tuple(value)
+    if not widths and not allow_empty:
+        raise ValueError(f"{owner}: expected a non-empty {name}, got {name}={widths}")
+    if any(isinstance(w, bool) or not isinstance(w, int) or w < 1 for w in widths):
+        raise ValueError(f"{owner}: expected {name} of positive ints, got {name}={widths}")
+    return widths
+
+
+@dataclass(frozen=True)
+class GraphFitConfig(SerializableConfig):
+    """Every size and switch of the GraphFit network (Li et al., ECCV 2022).
+
+    The defaults are the released configuration (:meth:`paper`). Layer by layer, with
+    ``C1 = point_widths[-1]`` and ``C2 = block2_width``::
+
+        A1 input transform   points 3 -> stn_conv_widths -> max -> stn_fc_widths -> quaternion
+        point convs          3 -> point_widths                       (BN + ReLU)
+        graph block 1        C1 channels, EdgeConv at k1 and k2, adaptive gate
+        A2 feature transform C1 -> stn_conv_widths -> max -> stn_fc_widths -> C1 x C1 matrix
+        conv                 C1 -> C2; graph block 2 at C2; conv C2 -> last_point_width
+        global feature       (C1 + C2 + last_point_width) -> global_width (BN), max over points
+        head                 (global_width + C1 + C2 + last_point_width) -> head_widths
+                             -> weight (1) and offset (3) per point
+        jet fit              order jet_order on the A1-rotated points plus offsets
+
+    Attributes:
+        points_per_patch: P, points in every patch the model accepts (the query first).
+        patch_neighbors: K >= P, the nearest neighbours a patch is drawn from: the P points are
+            those of distance ranks (j * K) // P, j = 0..P-1 (the query first), a deterministic
+            subsample spread evenly over the K neighbours. None (the paper) means K = P. A larger
+            K widens the patch's support at the same network cost, which helps under noise.
+        jet_order: order n of the fitted jet, in [1, 4]. Default 3.
+        k1: neighbours (the point itself included) of the large-scale EdgeConv branch.
+        k2: neighbours of the small-scale branch, k2 <= k1: the first k2 of the k1 graph.
+        point_widths: output widths of the point convs applied to the (rotated) points.
+        block2_width: width of the conv before the second graph block, and of that block.
+        last_point_width: width of the conv after the second graph block.
+        global_width: width of the per-patch global feature (max over points).
+        head_widths: widths of the per-point head convs before the weight and offset outputs.
+        stn_conv_widths: point conv widths of both spatial transformers (A1 and A2).
+        stn_fc_widths: fully connected widths of both spatial transformers.
+        gate_reduction: the adaptive gate's bottleneck is C // gate_reduction channels.
+        use_input_transform: predict A1 (a rotation, from a quaternion) and fit in its frame.
+        use_feature_transform: predict A2 (C1 x C1) and apply it to the block-1 features.
+        use_offsets: predict per-point offsets (AdaFit); off, the offsets are zero.
+        weight_floor: smallest point weight: weights = weight_floor + sigmoid(logit).
+        use_reference_ops: run the pure-PyTorch twins in graphfit.ops.reference instead of the
+            C++ operators (same parameters, same results up to rounding).
+
+    Raises:
+        TypeError, ValueError: at construction, naming the field and the value, for a wrong
+            type, a non-positive width, a jet order outside [1, 4], k2 > k1,
+            k1 > points_per_patch, fewer points than jet coefficients, a block width smaller than
+            gate_reduction, or a weight_floor that is not finite and > 0.
+    """
+
+    points_per_patch: int = 500
+    patch_neighbors: int | None = None
+    jet_order: int = 3
+    k1: int = 40
+    k2: int = 20
+    point_widths: tuple[int, ...] = (64, 64)
+    block2_width: int = 128
+    last_point_width: int = 256
+    global_width: int = 1024
+    head_widths: tuple[int, ...] = (512, 256, 128)
+    stn_conv_widths: tuple[int, ...] = (64, 128, 1024)
+    stn_fc_widths: tuple[int, ...] = (512, 256)
+    gate_reduction: int = 8
+    use_input_transform: bool = True
+    use_feature_transform: bool = True
+    use_offsets: bool = True
+    weight_floor: float = 0.01
+    use_reference_ops: bool = False
+
+    def __post_init__(self) -> None:
+        owner = type(self).__name__
+        for name in ("point_widths", "head_widths", "stn_conv_widths", "stn_fc_widths"):
+            widths = _check_widths(
+                owner, name, getattr(self, name), allow_empty=name == "stn_fc_widths"
+            )
+            object.__setattr__(self, name, widths)  # frozen: normalise lists to tuples
+        for name in ("block2_width", "last_point_width", "global_width", "gate_reduction"):
+            _check_int(owner, name, getattr(self, name), 1)
+        for name in (
+            "use_input_transform",
+            "use_feature_transform",
+            "use_offsets",
+            "use_reference_ops",
+        ):
+            _check_bool(owner, name, getattr(self, name))
+        _check_float(owner, "weight_floor", self.weight_floor, positive=True)
+
+        _check_int(owner, "jet_order", self.jet_order, _MIN_JET_ORDER)
+        if self.jet_order > _MAX_JET_ORDER:
+            raise ValueError(
+                f"{owner}: expected jet_order in [{_MIN_JET_ORDER}, {_MAX_JET_ORDER}], "
+                f"got jet_order={self.jet_order}"
+            )
+        _check_int(owner, "points_per_patch", self.points_per_patch, 1)
+        coefficients = jet_coefficient_count(self.jet_order)
+        if self.points_per_patch < coefficients:
+            raise ValueError(
+                f"{owner}: expected points_per_patch >= {coefficients} (the coefficients of an "
+                f"order-{self.jet_order} jet), got points_per_patch={self.points_per_patch}"
+            )
+        _check_int(owner, "k2", self.k2, 1)
+        _check_int(owner, "k1", self.k1, 1)
+        if self.k2 > self.k1:
+            raise ValueError(f"{owner}: expected k2 <= k1 = {self.k1}, got k2={self.k2}")
+        if self.patch_neighbors is not None:
+            _check_int(owner, "patch_neighbors", self.patch_neighbors, self.points_per_patch)
+        if self.k1 > self.points_per_patch:
+            raise ValueError(
+                f"{owner}: expected k1 <= points_per_patch = {self.points_per_patch}, "
+                f"got k1={self.k1}"
+            )
+        for name, width in (
+            ("point_widths[-1]", self.point_widths[-1]),
+            ("block2_width", self.block2_width),
+        ):
+            if width < self.gate_reduction:
+                raise ValueError(
+                    f"{owner}: expected graph block widths >= gate_reduction = "
+                    f"{self.gate_reduction}, got {name}={width}"
+                )
+
+    @property
+    def neighbors_per_patch(self) -> int:
+        """K, the nearest neighbours each patch is drawn from (see ``patch_neighbors``)."""
+        return self.points_per_patch if self.patch_neighbors is None else self.patch_neighbors
+
+    @classmethod
+    def paper(cls) -> Self:
+        """The released GraphFit configuration: 500 points, k1 = 40, k2 = 20, order-3 jet.
+
+        4,259,336 parameters (the reference code's count; A2 alone is 44% of it) and 6.22 GFLOP
+        per patch forward (see the FLOP note in :meth:`small`).
+        """
+        return cls()
+
+    @classmethod
+    def small(cls) -> Self:
+        """Half the released widths and neighbourhoods at 128 points, for training on CPU cores.
+
+        k1 = 20, k2 = 10 (the graph blocks dominate the cost and scale with k: k1 = 40, k2 = 20
+        would make it 0.40 GFLOP). 939,528 parameters and 0.255 GFLOP per patch forward. The
+        128 points are drawn from the 256 nearest neighbours (``patch_neighbors``), so that the
+        patch spans the support of the paper's 256-point model at half its cost.
+
+        FLOPs (all presets) are those of torch.utils.flop_counter.FlopCounterMode on one patch in
+        eval mode, 2 per multiply-add of the convolutions and matrix products; they leave out
+        the graphfit operators (the feature kNN adds 2 P^2 (C1 + C2), 0.1 GFLOP for
+        :meth:`paper`; the jet fit much less) and elementwise work (BatchNorm, activations).
+        """
+        return cls(
+            points_per_patch=128,
+            patch_neighbors=256,
+            k1=20,
+            k2=10,
+            point_widths=(32, 32),
+            block2_width=64,
+            last_point_width=128,
+            global_width=512,
+            head_widths=(256, 128, 64),
+            stn_conv_widths=(32, 64, 512),
+            stn_fc_widths=(256, 128),
+        )
+
+    @classmethod
+    def tiny(cls) -> Self:
+        """32 points and narrow layers, for tests: 22,120 parameters, 2.9 MFLOP per patch."""
+        return cls(
+            points_per_patch=32,
+            k1=12,
+            k2=6,
+            point_widths=(16, 16),
+            block2_width=16,
+            last_point_width=32,
+            global_width=64,
+            head_widths=(32, 16),
+            stn_conv_widths=(16, 32),
+            stn_fc_widths=(16,),
+        )
+
+
+@dataclass(frozen=True)
+class LossConfig(SerializableConfig):
+    """Weights of the GraphFit training loss (paper, appendix; see :func:`graphfit_loss`).
+
+    ``total = sin(n_gt, n) + consistency(lambda_log_weight, lambda_consistency)
+    + lambda_input_transform * |I - A1 A1^T| + lambda_feature_transform * |I - A2 A2^T|``.
+
+    Attributes:
+        lambda_log_weight: lambda1, weight of the -mean log(w) term (keeps weights from
+            collapsing to the floor). Default 0.05.
+        lambda_consistency: lambda2, weight of mean w_j |n_gt,j x n_j|. Default 0.25.
+        lambda_input_transform: lambda3, weight of the orthogonality of A1. Default 0.1.
+        lambda_feature_transform: lambda4, weight of the orthogonality of A2. Default 0.01.
+
+    Raises:
+        TypeError, ValueError: for a weight that is not a finite number >= 0, naming it.
+    """
+
+    lambda_log_weight: float = 0.05
+    lambda_consistency: float = 0.25
+    lambda_input_transform: float = 0.1
+    lambda_feature_transform: float = 0.01
+
+    def __post_init__(self) -> None:
+        for field in dataclasses.fields(self):
+            _check_float(type(self).__name__, field.name, getattr(self, field.name), positive=False)

@@ -1,0 +1,261 @@
+"""Building blocks of GraphFit: shared point MLPs, the spatial transformer, the multi-scale graph
+layer and the adaptive gate.
+
+Features are channels-first throughout: (B, C, P) per point and (B, C, P, k) per edge, the layout
+``graphfit.ops.edge_features`` returns. Shared MLPs are 1x1 ``Conv1d``/``Conv2d``: on CPU they are
+as fast as or faster than ``Linear`` on a permuted channels-last copy (conv 1x1 + BN + LeakyReLU
+on (8, 64, 128, 40) edges, forward + backward, one thread: Conv2d 167 ms, Linear 184 ms,
+channels-last Conv2d 221 ms), and they need no permute between the operators and BatchNorm.
+Fully connected layers on (B, C) vectors are ``Linear``.
+"""
+
+from typing import Any, Literal
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from graphfit.ops import edge_features
+from graphfit.ops.reference import edge_features_ref
+
+__all__ = [
+    "AdaptiveFusion",
+    "MultiScaleGraphLayer",
+    "PointConv",
+    "SpatialTransformer",
+    "quaternion_to_rotation",
+    "shared_mlp",
+]
+
+# LeakyReLU slope of the graph blocks (DGCNN's EdgeConv value, kept by GraphFit).
+GRAPH_NEGATIVE_SLOPE = 0.2
+# The identity quaternion (w, x, y, z), added to the input transformer's raw output.
+_IDENTITY_QUATERNION = (1.0, 0.0, 0.0, 0.0)
+
+
+class PointConv(nn.Sequential):
+    """A shared (1x1) convolution, BatchNorm and an optional activation.
+
+    Args:
+        in_channels: input channels C_in.
+        out_channels: output channels C_out.
+        edges: False for per-point features (B, C, P) (Conv1d, BatchNorm1d); True for per-edge
+            features (B, C, P, k) (Conv2d, BatchNorm2d).
+        bias: whether the convolution has a bias. Default True; the graph blocks use False,
+            as BatchNorm's shift makes it redundant there.
+        negative_slope: None for no activation, 0 for ReLU, > 0 for LeakyReLU. Default 0.
+    """
+
+    def __init__(
+        self,
+        in_channels: int,
+        out_channels: int,
+        *,
+        edges: bool = False,
+        bias: bool = True,
+        negative_slope: float | None = 0.0,
+    ) -> None:
+        conv = nn.Conv2d if edges else nn.Conv1d
+        norm = nn.BatchNorm2d if edges else nn.BatchNorm1d
+        layers: list[nn.Module] = [
+            conv(in_channels, out_channels, kernel_size=1, bias=bias),
+            norm(out_channels),
+        ]
+        if negative_slope == 0:
+            layers.append(nn.ReLU())
+        elif negative_slope is not None:
+            layers.append(nn.LeakyReLU(negative_slope))
+        super().__init__(*layers)
+
+
+def shared_mlp(
+    in_channels: int,
+    widths: tuple[int, ...],
+    *,
+    edges: bool = False,
+    bias: bool = True,
+    negative_slope: float = 0.0,
+) -> nn.Sequential:
+    """A PointNet-style shared MLP: one :class:`PointConv` per width, each with its activation.
+
+    Args:
+        in_channels: input channels.
+        widths: output channels of each layer, in order (non-empty).
+        edges, bias, negative_slope: as in :class:`PointConv`.
+
+    Returns:
+        ``nn.Sequential`` mapping (B, in_channels, P[, k]) to (B, widths[-1], P[, k]).
+    """
+    channels = (in_channels, *widths)
+    return nn.Sequential(
+        *(
+            PointConv(c_in, c_out, edges=edges, bias=bias, negative_slope=negative_slope)
+            for c_in, c_out in zip(channels[:-1], channels[1:], strict=True)
+        )
+    )
+
+
+def quaternion_to_rotation(quaternion: Tensor) -> Tensor:
+    """Rotation matrices of quaternions (w, x, y, z), normalised first.
+
+    Args:
+        quaternion: (B, 4), any non-zero norm.
+
+    Returns:
+        (B, 3, 3) orthonormal matrices with determinant +1; R @ v rotates a column vector v.
+    """
+    w, x, y, z = F.normalize(quaternion, dim=-1).unbind(-1)
+    rows = [
+        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+    ]  # fmt: skip
+    return torch.stack(rows, -1).view(-1, 3, 3)
+
+
+class SpatialTransformer(nn.Module):
+    """PointNet's spatial transformer network (STN): a per-patch transform from the whole patch.
+
+    Shared MLP over the points, max over points, fully connected layers (BN + ReLU), then either
+    a quaternion (identity added, turned into a rotation) or a full matrix (identity added).
+
+    Args:
+        in_channels: C, channels of the input features; 3 for ``output="quaternion"``.
+        conv_widths: widths of the shared MLP (non-empty).
+        fc_widths: widths of the fully connected layers (may be empty).
+        output: "quaternion" for the input transform A1 (3 x 3, orthonormal by construction) or
+            "matrix" for the feature transform A2 (C x C, unconstrained).
+
+    Shapes:
+        forward(features (B, C, P)) -> A (B, d, d), d = 3 ("quaternion") or C ("matrix"). A acts
+        on row vectors: a patch or feature set (B, P, d) is transformed as ``patch @ A``.
+
+    Raises:
+        ValueError: at construction, for a quaternion output on C != 3 channels; in training mode,
+            for a batch of one patch when there are fully connected layers (BatchNorm over (B, W)
+            features needs at least two patches; use ``eval()`` for single patches).
+    """
+
+    def __init__(
+        self,
+        in_channels: int,
+        conv_widths: tuple[int, ...],
+        fc_widths: tuple[int, ...],
+        output: Literal["quaternion", "matrix"],
+    ) -> None:
+        super().__init__()
+        if output not in ("quaternion", "matrix"):
+            raise ValueError(
+                f"SpatialTransformer: expected output 'quaternion' or 'matrix', got {output!r}"
+            )
+        if output == "quaternion" and in_channels != 3:
+            raise ValueError(
+                "SpatialTransformer: expected in_channels=3 for a quaternion output, "
+                f"got in_channels={in_channels}"
+            )
+        self.output = output
+        self.size = 3 if output == "quaternion" else in_channels
+        self.features = shared_mlp(in_channels, conv_widths)
+        widths = (conv_widths[-1], *fc_widths)
+        self.fc = nn.Sequential(
+            *(
+                nn.Sequential(nn.Linear(w_in, w_out), nn.BatchNorm1d(w_out), nn.ReLU())
+                for w_in, w_out in zip(widths[:-1], widths[1:], strict=True)
+            )
+        )
+        raw_size = len(_IDENTITY_QUATERNION) if output == "quaternion" else self.size**2
+        self.raw = nn.Linear(widths[-1], raw_size)
+
+    def forward(self, features: Tensor) -> Tensor:
+        batch = features.shape[0]
+        if self.training and batch == 1 and len(self.fc) > 0:
+            raise ValueError(
+                "SpatialTransformer: expected a batch of at least 2 patches in training mode "
+                "(BatchNorm of the fully connected layers needs them), got 1; "
+                "call .eval() to run single patches"
+            )
+        pooled = self.features(features).amax(-1)  # (B, conv_widths[-1])
+        raw = self.raw(self.fc(pooled))
+        if self.output == "quaternion":
+            return quaternion_to_rotation(raw + raw.new_tensor(_IDENTITY_QUATERNION))
+        identity = torch.eye(self.size, dtype=raw.dtype, device=raw.device)
+        return raw.view(batch, self.size, self.size) + identity
+
+
+class MultiScaleGraphLayer(nn.Module):
+    """GraphFit's multi-scale layer: EdgeConv at two neighbourhood sizes k2 <= k1 in feature space.
+
+    One kNN graph at k1 per call (the point itself first, neighbours sorted by feature distance),
+    EdgeConv input ``[f_j - f_i, f_i]`` (2C channels). The k1 branch is two bias-free 1x1 convs
+    2C-C-C (BN, LeakyReLU 0.2) max-pooled over the k1 neighbours; the k2 branch is the same two
+    layers with their own weights on the first k2 neighbours, not pooled. The pooled k1 feature
+    is repeated over the k2 neighbours and concatenated to them (2C), then a conv 2C-C (BN,
+    LeakyReLU) and a max over the k2 neighbours give the output.
+
+    Args:
+        channels: C, channels in and out.
+        k1: neighbours of the large-scale branch, k1 <= P.
+        k2: neighbours of the small-scale branch, k2 <= k1.
+        use_reference_ops: build the graph with ``graphfit.ops.reference.edge_features_ref``
+            instead of the C++ operator (same parameters, same results).
+
+    Shapes:
+        forward(features (B, C, P)) -> (B, C, P).
+    """
+
+    def __init__(self, channels: int, k1: int, k2: int, *, use_reference_ops: bool = False):
+        super().__init__()
+        if not 1 <= k2 <= k1:
+            raise ValueError(f"MultiScaleGraphLayer: expected 1 <= k2 <= k1, got k1={k1}, k2={k2}")
+        self.k1 = k1
+        self.k2 = k2
+        self._edge_features = edge_features_ref if use_reference_ops else edge_features
+        edge_mlp: dict[str, Any] = {
+            "edges": True,
+            "bias": False,
+            "negative_slope": GRAPH_NEGATIVE_SLOPE,
+        }
+        self.large = shared_mlp(2 * channels, (channels, channels), **edge_mlp)
+        self.small = shared_mlp(2 * channels, (channels, channels), **edge_mlp)
+        self.fuse = PointConv(2 * channels, channels, **edge_mlp)
+
+    def forward(self, features: Tensor) -> Tensor:
+        edges = self._edge_features(features, self.k1).edges  # (B, 2C, P, k1)
+        large = self.large(edges).amax(-1, keepdim=True)  # (B, C, P, 1)
+        small = self.small(edges[..., : self.k2])  # (B, C, P, k2)
+        both = torch.cat([small, large.expand_as(small)], dim=1)  # (B, 2C, P, k2)
+        return self.fuse(both).amax(-1)  # (B, C, P)
+
+
+class AdaptiveFusion(nn.Module):
+    """GraphFit's adaptive module: a squeeze-and-excitation gate between two feature sets.
+
+    ``s = mean over points of (x + g)``; ``a = sigmoid(FC(ReLU(FC(s))))`` with bias-free FCs
+    C -> C // reduction -> C; output ``a * x + (1 - a) * g``: one gate per channel per patch.
+
+    Args:
+        channels: C.
+        reduction: bottleneck ratio, 1 <= reduction <= C.
+
+    Shapes:
+        forward(point_features (B, C, P), graph_features (B, C, P)) -> (B, C, P).
+    """
+
+    def __init__(self, channels: int, reduction: int) -> None:
+        super().__init__()
+        if not 1 <= reduction <= channels:
+            raise ValueError(
+                f"AdaptiveFusion: expected 1 <= reduction <= channels = {channels}, "
+                f"got reduction={reduction}"
+            )
+        hidden = channels // reduction
+        self.gate = nn.Sequential(
+            nn.Linear(channels, hidden, bias=False),
+            nn.ReLU(),
+            nn.Linear(hidden, channels, bias=False),
+            nn.Sigmoid(),
+        )
+
+    def forward(self, point_features: Tensor, graph_features: Tensor) -> Tensor:
+        gate = self.gate((point_features + graph_features).mean(-1))[..., None]  # (B, C, 1)
+        return gate * point_features + (1 - gate) * graph_features

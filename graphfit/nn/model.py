@@ -1,0 +1,266 @@
+"""The GraphFit network (Li et al., "GraphFit: Learning Multi-scale Graph-Convolutional
+Representation for Point Cloud Normal Estimation", ECCV 2022) and its checkpoints."""
+
+import os
+from typing import Any, NamedTuple, Self
+
+import torch
+from torch import Tensor, nn
+
+from graphfit.nn.config import GraphFitConfig
+from graphfit.nn.layers import (
+    AdaptiveFusion,
+    MultiScaleGraphLayer,
+    PointConv,
+    SpatialTransformer,
+    shared_mlp,
+)
+from graphfit.ops import jet_fit
+from graphfit.ops.reference import jet_fit_ref
+
+__all__ = ["CHECKPOINT_FORMAT_VERSION", "GraphFit", "GraphFitOutput", "save_checkpoint"]
+
+# Version of the checkpoint dict layout written by save_checkpoint; bumped on any change to it.
+CHECKPOINT_FORMAT_VERSION = 1
+_CHECKPOINT_KEYS = {"format_version", "config", "state_dict", "metadata"}
+# Values that torch.load(..., weights_only=True) can restore, besides dicts and lists.
+_PLAIN_TYPES = (Tensor, str, int, float, bool, type(None))
+
+
+class GraphFitOutput(NamedTuple):
+    """What :class:`GraphFit` predicts for B patches of P points.
+
+    Everything is in the input patch frame except ``beta``, which is in the jet's frame (the patch
+    frame rotated by A1: ``points @ input_transform``).
+
+    Attributes:
+        normal: (B, 3) unit normal at the query point (unoriented: the sign carries no meaning).
+        weights: (B, P) point weights of the jet fit, in (weight_floor, weight_floor + 1).
+        offsets: (B, P, 3) predicted point offsets (zero for the query point, and everywhere when
+            ``use_offsets`` is False): the jet is fitted to ``(points + offsets) @ A1``.
+        neighbor_normals: (B, P, 3) unit normals of the fitted jet at every patch point.
+        beta: (B, (n+1)(n+2)/2) jet coefficients, order 1, x, y, x^2, xy, y^2, ...
+        fitted_order: (B,) int64 order actually fitted (lower for degenerate patches).
+        input_transform: (B, 3, 3) rotation A1, or None without the input transform.
+        feature_transform: (B, C1, C1) feature transform A2, or None without it.
+    """
+
+    normal: Tensor
+    weights: Tensor
+    offsets: Tensor
+    neighbor_normals: Tensor
+    beta: Tensor
+    fitted_order: Tensor
+    input_transform: Tensor | None
+    feature_transform: Tensor | None
+
+
+class GraphFit(nn.Module):
+    """GraphFit: point weights and offsets from multi-scale graph convolutions, then a weighted
+    least-squares n-jet whose normal at the query is the prediction.
+
+    Args:
+        config: every size and switch of the network (:class:`GraphFitConfig`).
+
+    Raises:
+        TypeError: if ``config`` is not a :class:`GraphFitConfig`.
+
+    Shapes:
+        forward(points (B, P, 3)) -> :class:`GraphFitOutput`, with P = config.points_per_patch.
+        The points are a patch as ``graphfit.ops.extract_patches`` makes it: the query point
+        first and at the origin, scaled into the unit ball, the least-variance direction along z.
+        The model follows the device and dtype of its parameters; inputs must match them.
+
+    Notes:
+        The input and feature transformers use BatchNorm over their fully connected features, so
+        training needs batches of at least two patches; ``eval()`` runs any batch size and is
+        deterministic.
+
+    Example:
+        >>> model = GraphFit(GraphFitConfig.tiny()).eval()
+        >>> model(torch.randn(2, 32, 3)).normal.shape
+        torch.Size([2, 3])
+    """
+
+    def __init__(self, config: GraphFitConfig) -> None:
+        super().__init__()
+        if not isinstance(config, GraphFitConfig):
+            raise TypeError(
+                "GraphFit: expected a GraphFitConfig (GraphFitConfig.from_dict builds one from a "
+                f"dict), got {type(config).__name__}"
+            )
+        self.config = config
+        c = config
+        block1_width = c.point_widths[-1]
+        skip_width = block1_width + c.block2_width + c.last_point_width
+        graph = {"k1": c.k1, "k2": c.k2, "use_reference_ops": c.use_reference_ops}
+
+        self.input_transform = (
+            SpatialTransformer(3, c.stn_conv_widths, c.stn_fc_widths, "quaternion")
+            if c.use_input_transform
+            else None
+        )
+        self.point_mlp = shared_mlp(3, c.point_widths)
+        self.graph1 = MultiScaleGraphLayer(block1_width, **graph)
+        self.fusion1 = AdaptiveFusion(block1_width, c.gate_reduction)
+        self.feature_transform = (
+            SpatialTransformer(block1_width, c.stn_conv_widths, c.stn_fc_widths, "matrix")
+            if c.use_feature_transform
+            else None
+        )
+        self.lift = PointConv(block1_width, c.block2_width)
+        self.graph2 = MultiScaleGraphLayer(c.block2_width, **graph)
+        self.fusion2 = AdaptiveFusion(c.block2_width, c.gate_reduction)
+        self.expand = PointConv(c.block2_width, c.last_point_width)
+        # The global feature is max-pooled right after BN, without an activation.
+        self.global_feature = PointConv(skip_width, c.global_width, negative_slope=None)
+        self.head = shared_mlp(c.global_width + skip_width, c.head_widths)
+        self.weight_logit = nn.Conv1d(c.head_widths[-1], 1, kernel_size=1)
+        self.offset = nn.Conv1d(c.head_widths[-1], 3, kernel_size=1) if c.use_offsets else None
+        self._jet_fit = jet_fit_ref if c.use_reference_ops else jet_fit
+
+    def forward(self, points: Tensor) -> GraphFitOutput:
+        """Predicts the normal of each patch; see the class docstring for shapes and frames."""
+        self._check_points(points)
+        c = self.config
+        rotation = None
+        rotated = points  # (B, P, 3), in the jet's frame below
+        if self.input_transform is not None:
+            rotation = self.input_transform(points.transpose(1, 2))  # (B, 3, 3)
+            rotated = points @ rotation
+
+        features = self.point_mlp(rotated.transpose(1, 2))  # (B, C1, P)
+        features = self.fusion1(features, self.graph1(features))
+        transform = None
+        if self.feature_transform is not None:
+            transform = self.feature_transform(features)  # (B, C1, C1)
+            features = transform.transpose(1, 2) @ features  # row vectors: f_i @ A2
+        block1 = features
+        block2 = self.lift(block1)  # (B, C2, P)
+        block2 = self.fusion2(block2, self.graph2(block2))
+        block3 = self.expand(block2)  # (B, last_point_width, P)
+        skip = torch.cat([block1, block2, block3], dim=1)  # (B, C1 + C2 + last, P)
+        global_feature = self.global_feature(skip).amax(-1, keepdim=True)  # (B, global, 1)
+        per_point = torch.cat([global_feature.expand(-1, -1, skip.shape[-1]), skip], dim=1)
+        head = self.head(per_point)  # (B, head_widths[-1], P)
+
+        weights = c.weight_floor + torch.sigmoid(self.weight_logit(head)[:, 0])  # (B, P)
+        if self.offset is None:
+            offsets = torch.zeros_like(rotated)
+        else:
+            raw = self.offset(head).transpose(1, 2)  # (B, P, 3)
+            # The query point defines the origin of the jet: it does not move.
+            offsets = torch.cat([torch.zeros_like(raw[:, :1]), raw[:, 1:]], dim=1)
+        fit = self._jet_fit(rotated + offsets, weights, c.jet_order)
+
+        normal, neighbor_normals = fit.normal, fit.neighbor_normals
+        if rotation is not None:  # back to the patch frame: v_patch = v_jet @ A1^T
+            back = rotation.transpose(1, 2)
+            normal = (normal[:, None, :] @ back)[:, 0]
+            neighbor_normals = neighbor_normals @ back
+            offsets = offsets @ back
+        return GraphFitOutput(
+            normal=normal,
+            weights=weights,
+            offsets=offsets,
+            neighbor_normals=neighbor_normals,
+            beta=fit.beta,
+            fitted_order=fit.fitted_order,
+            input_transform=rotation,
+            feature_transform=transform,
+        )
+
+    def _check_points(self, points: Tensor) -> None:
+        expected = self.config.points_per_patch
+        if points.dim() != 3 or points.shape[1:] != (expected, 3):
+            raise ValueError(
+                f"GraphFit: expected points of shape (B, {expected}, 3) "
+                f"(config.points_per_patch={expected}), got {tuple(points.shape)}"
+            )
+
+    @classmethod
+    def from_checkpoint(
+        cls,
+        checkpoint: str | os.PathLike[str] | dict[str, Any],
+        *,
+        map_location: str | torch.device | None = "cpu",
+    ) -> Self:
+        """Rebuilds a model from a checkpoint written by :func:`save_checkpoint`.
+
+        Args:
+            checkpoint: a path, read with ``torch.load(..., weights_only=True)``, or the dict
+                itself (e.g. already loaded to read its ``metadata``).
+            map_location: where tensors are loaded when ``checkpoint`` is a path. Default "cpu".
+
+        Returns:
+            The model, its config rebuilt from ``checkpoint["config"]``, the state dict loaded
+            strictly, in ``eval()`` mode.
+
+        Raises:
+            ValueError: for a dict that is not a graphfit checkpoint or has another format
+                version; the config's own errors for an invalid config.
+        """
+        if not isinstance(checkpoint, dict):
+            checkpoint = torch.load(checkpoint, map_location=map_location, weights_only=True)
+        if not _CHECKPOINT_KEYS <= set(checkpoint):
+            raise ValueError(
+                f"GraphFit.from_checkpoint: expected the keys {sorted(_CHECKPOINT_KEYS)}, "
+                f"got {sorted(checkpoint)}"
+            )
+        version = checkpoint["format_version"]
+        if version != CHECKPOINT_FORMAT_VERSION:
+            raise ValueError(
+                f"GraphFit.from_checkpoint: expected format_version "
+                f"{CHECKPOINT_FORMAT_VERSION}, got {version!r}"
+            )
+        model = cls(GraphFitConfig.from_dict(checkpoint["config"]))
+        model.load_state_dict(checkpoint["state_dict"])
+        return model.eval()
+
+
+def save_checkpoint(
+    path: str | os.PathLike[str], model: GraphFit, extra: dict[str, Any] | None = None
+) -> dict[str, Any]:
+    """Saves a model as a plain dict that ``torch.load(..., weights_only=True)`` can read.
+
+    Args:
+        path: file to write (``torch.save``); its directory must exist.
+        model: the model to save (any device; tensors are saved where they are).
+        extra: metadata to store, e.g. the epoch, the git hash, the training config as a dict.
+            Only dicts with str keys, lists, tuples, str, int, float, bool, None and tensors.
+
+    Returns:
+        The saved dict: ``{"format_version": 1, "config": model.config.to_dict(),
+        "state_dict": model.state_dict(), "metadata": extra}``.
+
+    Raises:
+        TypeError: if ``extra`` holds anything else, naming where (so that the failure happens
+            now, not when the checkpoint is loaded).
+    """
+    metadata = dict(extra or {})
+    _check_plain(metadata, "extra")
+    checkpoint = {
+        "format_version": CHECKPOINT_FORMAT_VERSION,
+        "config": model.config.to_dict(),
+        "state_dict": model.state_dict(),
+        "metadata": metadata,
+    }
+    torch.save(checkpoint, path)
+    return checkpoint
+
+
+def _check_plain(value: Any, where: str) -> None:
+    """Raises TypeError if ``value`` holds something weights_only loading cannot restore."""
+    if isinstance(value, dict):
+        for key, item in value.items():
+            if not isinstance(key, str):
+                raise TypeError(f"save_checkpoint: expected str keys in {where}, got {key!r}")
+            _check_plain(item, f"{where}[{key!r}]")
+    elif isinstance(value, list | tuple):
+        for index, item in enumerate(value):
+            _check_plain(item, f"{where}[{index}]")
+    elif not isinstance(value, _PLAIN_TYPES):
+        raise TypeError(
+            f"save_checkpoint: expected only dicts, lists, tuples, str, int, float, bool, None "
+            f"and tensors in {where}, got {type(value).__name__}"
+        )
