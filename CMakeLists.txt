@@ -34,7 +34,8 @@ if(GRAPHFIT_DEBUG)
 else()
   target_compile_options(_C PRIVATE -O3)
   if(GRAPHFIT_NATIVE)
-    target_compile_options(_C PRIVATE -march=native)
+    # gcc tunes some AMD EPYC hosts for 128-bit vectors (znver1); their FMA units take 256 bits.
+    target_compile_options(_C PRIVATE -march=native -mprefer-vector-width=256)
   endif()
 endif()
 

@@ -5,6 +5,7 @@
 
 #include <ATen/ATen.h>
 
+#include <cmath>
 #include <initializer_list>
 #include <string>
 
@@ -47,11 +48,14 @@ inline void check_same_dtype(const at::Tensor& tensor, const at::Tensor& referen
               "), got ", tensor.scalar_type());
 }
 
-// Raises if `tensor` holds a NaN or an infinity, naming the first offending entry. The scan runs on
-// the whole tensor, which is cheap next to the operators that call it.
+// Raises if `tensor` holds a NaN or an infinity, naming the first offending entry. The common case
+// costs one reduction pass (min and max propagate NaN and expose infinities); only a failing check
+// searches for the entry.
 inline void check_finite(const at::Tensor& tensor, const char* op, const char* name) {
+  if (tensor.numel() == 0) return;
+  const auto [lowest, highest] = at::aminmax(tensor);
+  if (std::isfinite(lowest.item<double>()) && std::isfinite(highest.item<double>())) return;
   const at::Tensor bad = at::logical_not(at::isfinite(tensor)).reshape(-1);
-  if (!bad.any().item<bool>()) return;
   int64_t remainder = at::nonzero(bad)[0][0].item<int64_t>();
   const double value = tensor.reshape(-1)[remainder].item<double>();
   std::string position;

@@ -8,9 +8,8 @@
 // so that beta[1] = beta_10 and beta[2] = beta_01 are the slopes at the origin.
 //
 // Inside the kernels a polynomial is held as a coefficient grid C with C(a, b) = beta_ab (zero for
-// a + b > n). Given the power matrices U(i, a) = u_i^a and V(i, b) = v_i^b of P points, its values
-// at all points are the row sums of (U C) .* V: one small matrix product instead of a loop over
-// monomials, and derivatives are grids too (d/du: C_u(a - 1, b) = a C(a, b)).
+// a + b > n), so that derivatives are grids too (d/du: C_u(a - 1, b) = a C(a, b)) and one routine
+// evaluates values, slopes and curvatures alike.
 #pragma once
 
 #include <Eigen/Dense>
@@ -30,8 +29,6 @@ constexpr int monomial_index(int x_power, int y_power) {
 }
 
 using CoefficientGrid = Eigen::Matrix<double, kGridSize, kGridSize>;
-using PowerMatrix = Eigen::Matrix<double, Eigen::Dynamic, Eigen::Dynamic>;
-using PointValues = Eigen::VectorXd;
 
 // Grid of d/du (with_respect_to_u) or d/dv of the polynomial held in `grid`.
 inline CoefficientGrid derivative_grid(const CoefficientGrid& grid, bool with_respect_to_u) {
@@ -45,14 +42,13 @@ inline CoefficientGrid derivative_grid(const CoefficientGrid& grid, bool with_re
   return result;
 }
 
-// Values at every point of the polynomial held in `grid`, whose degree is at most `order`.
-// u_powers, v_powers: (P, >= order + 1), column p holds the p-th power of each point's coordinate.
-inline PointValues evaluate_grid(const CoefficientGrid& grid, int order, const PowerMatrix& u_powers,
-                                 const PowerMatrix& v_powers) {
-  const int n = order + 1;
-  return ((u_powers.leftCols(n) * grid.topLeftCorner(n, n)).cwiseProduct(v_powers.leftCols(n)))
-      .rowwise()
-      .sum();
+// Zeroes the entries of `grid` above the total degree `order`.
+inline void truncate_grid(CoefficientGrid& grid, int order) {
+  for (int a = 0; a < kGridSize; ++a) {
+    for (int b = 0; b < kGridSize; ++b) {
+      if (a + b > order) grid(a, b) = 0.0;
+    }
+  }
 }
 
 }  // namespace graphfit::detail

@@ -31,10 +31,13 @@ void fit_patches(const at::Tensor& points, const at::Tensor& weights, int order,
   // the number of threads or on how patches are split between them.
   at::parallel_for(0, batch, kPatchesPerTask, [&](int64_t begin, int64_t end) {
     detail::PatchWorkspace ws;
+    ws.reserve(point_count, order);
+    double* slope_x = ws.scratch(0);
+    double* slope_y = ws.scratch(1);
+    double* inverse_length = ws.scratch(2);
     for (int64_t b = begin; b < end; ++b) {
-      const detail::PatchJet jet =
-          detail::solve_patch(points_data + 3 * point_count * b, weights_data + point_count * b,
-                              point_count, order, -1, ws);
+      const detail::PatchJet jet = detail::solve_patch(
+          points_data + 3 * point_count * b, weights_data + point_count * b, order, -1, ws);
       order_data[b] = jet.fitted_order;
       const double h = jet.scale_h;
       for (int degree = 0, k = 0; degree <= order; ++degree) {
@@ -43,21 +46,19 @@ void fit_patches(const at::Tensor& points, const at::Tensor& weights, int order,
               static_cast<scalar_t>(jet.gamma(degree - y_power, y_power) / std::pow(h, degree));
         }
       }
-      const Eigen::Vector3d query_normal =
-          detail::graph_normal(jet.gamma(1, 0) / h, jet.gamma(0, 1) / h);
-      for (int d = 0; d < 3; ++d) normal_data[3 * b + d] = static_cast<scalar_t>(query_normal(d));
+      const double query_slope[2] = {jet.gamma(1, 0) / h, jet.gamma(0, 1) / h};
+      double query_inverse_length;
+      detail::write_graph_normals(query_slope, query_slope + 1, 1, &query_inverse_length,
+                                  normal_data + 3 * b);
 
       // Slopes df/dx = (df/du) / h at every point, from the derivative grids.
-      const int fitted = std::max(jet.fitted_order, 1);
-      const detail::PointValues slope_u = detail::evaluate_grid(
-          detail::derivative_grid(jet.gamma, true), fitted, ws.u_powers, ws.v_powers);
-      const detail::PointValues slope_v = detail::evaluate_grid(
-          detail::derivative_grid(jet.gamma, false), fitted, ws.u_powers, ws.v_powers);
-      scalar_t* row = neighbor_data + 3 * point_count * b;
-      for (int64_t i = 0; i < point_count; ++i) {
-        const Eigen::Vector3d n = detail::graph_normal(slope_u(i) / h, slope_v(i) / h);
-        for (int d = 0; d < 3; ++d) row[3 * i + d] = static_cast<scalar_t>(n(d));
-      }
+      const int slope_degree = std::max(jet.fitted_order - 1, 0);
+      detail::evaluate_grid(detail::derivative_grid(jet.gamma, true) / h, slope_degree, ws,
+                            slope_x);
+      detail::evaluate_grid(detail::derivative_grid(jet.gamma, false) / h, slope_degree, ws,
+                            slope_y);
+      detail::write_graph_normals(slope_x, slope_y, point_count, inverse_length,
+                                  neighbor_data + 3 * point_count * b);
     }
   });
 }

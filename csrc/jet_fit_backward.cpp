@@ -45,14 +45,11 @@ inline Eigen::Vector2d normal_backward(double slope_x, double slope_y, const Eig
   return {grad_t.x(), grad_t.y()};
 }
 
-// Zeroes the entries of `grid` above the total degree `order`.
-inline void truncate_grid(detail::CoefficientGrid& grid, int order) {
-  for (int a = 0; a < detail::kGridSize; ++a) {
-    for (int b = 0; b < detail::kGridSize; ++b) {
-      if (a + b > order) grid(a, b) = 0.0;
-    }
-  }
-}
+// Names of the per-point buffers of the workspace used by the backward pass.
+enum Buffer : int {
+  kSlopeX, kSlopeY, kGradSlopeU, kGradSlopeV, kCurvatureUU, kCurvatureUV, kCurvatureVV,
+  kAdjoint, kAdjointU, kAdjointV, kResidual, kGradU, kGradV
+};
 
 template <typename scalar_t>
 void backward_patches(const at::Tensor& grad_beta, const at::Tensor& grad_normal,
@@ -73,12 +70,12 @@ void backward_patches(const at::Tensor& grad_beta, const at::Tensor& grad_normal
 
   at::parallel_for(0, batch, kPatchesPerTask, [&](int64_t begin, int64_t end) {
     detail::PatchWorkspace ws;
-    detail::PointValues grad_u, grad_v, slope_grad_u, slope_grad_v;
+    ws.reserve(point_count, order);
+    const auto buffer = [&](Buffer which) { return ws.scratch(which); };
     for (int64_t b = begin; b < end; ++b) {
       const int fitted = static_cast<int>(order_data[b]);
-      const detail::PatchJet jet =
-          detail::solve_patch(points_data + 3 * point_count * b, weights_data + point_count * b,
-                              point_count, order, fitted, ws);
+      const detail::PatchJet jet = detail::solve_patch(
+          points_data + 3 * point_count * b, weights_data + point_count * b, order, fitted, ws);
       scalar_t* grad_points_row = grad_points_data + 3 * point_count * b;
       scalar_t* grad_weights_row = grad_weights_data + point_count * b;
       if (!(jet.weight_sum > 0.0)) {
@@ -87,11 +84,8 @@ void backward_patches(const at::Tensor& grad_beta, const at::Tensor& grad_normal
         continue;
       }
       const double h = jet.scale_h;
-      const int eval_order = std::max(fitted, 1);
       const detail::CoefficientGrid f_u = detail::derivative_grid(jet.gamma, true);
       const detail::CoefficientGrid f_v = detail::derivative_grid(jet.gamma, false);
-      const auto& U = ws.u_powers;
-      const auto& V = ws.v_powers;
 
       // g_gamma from beta and from the normal at the origin.
       detail::CoefficientGrid grad_gamma = detail::CoefficientGrid::Zero();
@@ -108,60 +102,70 @@ void backward_patches(const at::Tensor& grad_beta, const at::Tensor& grad_normal
       grad_gamma(0, 1) -= grad_t.y() / h;
 
       // Neighbour normals: their slopes depend on gamma and on the point itself.
-      const detail::PointValues slope_u = detail::evaluate_grid(f_u, eval_order, U, V);
-      const detail::PointValues slope_v = detail::evaluate_grid(f_v, eval_order, U, V);
-      slope_grad_u.resize(point_count);
-      slope_grad_v.resize(point_count);
+      double* slope_x = buffer(kSlopeX);
+      double* slope_y = buffer(kSlopeY);
+      double* grad_slope_u = buffer(kGradSlopeU);
+      double* grad_slope_v = buffer(kGradSlopeV);
+      detail::evaluate_grid(f_u / h, fitted, ws, slope_x);
+      detail::evaluate_grid(f_v / h, fitted, ws, slope_y);
       const scalar_t* grad_neighbor_row = grad_neighbor_data + 3 * point_count * b;
       for (int64_t i = 0; i < point_count; ++i) {
         const Eigen::Vector3d g(grad_neighbor_row[3 * i], grad_neighbor_row[3 * i + 1],
                                 grad_neighbor_row[3 * i + 2]);
-        const Eigen::Vector2d gt = normal_backward(slope_u(i) / h, slope_v(i) / h, g);
-        slope_grad_u(i) = -gt.x() / h;
-        slope_grad_v(i) = -gt.y() / h;
+        const Eigen::Vector2d gt = normal_backward(slope_x[i], slope_y[i], g);
+        grad_slope_u[i] = -gt.x() / h;
+        grad_slope_v[i] = -gt.y() / h;
       }
-      const int n = eval_order + 1;
-      const detail::PowerMatrix moment_u =
-          (U.leftCols(n).array().colwise() * slope_grad_u.array()).matrix().transpose() *
-          V.leftCols(n);
-      const detail::PowerMatrix moment_v =
-          (U.leftCols(n).array().colwise() * slope_grad_v.array()).matrix().transpose() *
-          V.leftCols(n);
-      for (int a = 0; a < n; ++a) {
-        for (int c = 0; c < n; ++c) {
-          if (a > 0) grad_gamma(a, c) += a * moment_u(a - 1, c);
-          if (c > 0) grad_gamma(a, c) += c * moment_v(a, c - 1);
+      for (int a = 0; a <= fitted; ++a) {
+        for (int c = 0; a + c <= fitted; ++c) {
+          if (a > 0) {
+            grad_gamma(a, c) +=
+                a * detail::dot(point_count, grad_slope_u, ws.u_power(a - 1), ws.v_power(c));
+          }
+          if (c > 0) {
+            grad_gamma(a, c) +=
+                c * detail::dot(point_count, grad_slope_v, ws.u_power(a), ws.v_power(c - 1));
+          }
         }
       }
-      truncate_grid(grad_gamma, fitted);
-      const detail::CoefficientGrid f_uu = detail::derivative_grid(f_u, true);
-      const detail::CoefficientGrid f_uv = detail::derivative_grid(f_u, false);
-      const detail::CoefficientGrid f_vv = detail::derivative_grid(f_v, false);
-      const detail::PointValues curv_uu = detail::evaluate_grid(f_uu, eval_order, U, V);
-      const detail::PointValues curv_uv = detail::evaluate_grid(f_uv, eval_order, U, V);
-      const detail::PointValues curv_vv = detail::evaluate_grid(f_vv, eval_order, U, V);
-      grad_u = slope_grad_u.cwiseProduct(curv_uu) + slope_grad_v.cwiseProduct(curv_uv);
-      grad_v = slope_grad_u.cwiseProduct(curv_uv) + slope_grad_v.cwiseProduct(curv_vv);
+      detail::truncate_grid(grad_gamma, fitted);
+      double* curvature_uu = buffer(kCurvatureUU);
+      double* curvature_uv = buffer(kCurvatureUV);
+      double* curvature_vv = buffer(kCurvatureVV);
+      detail::evaluate_grid(detail::derivative_grid(f_u, true), fitted, ws, curvature_uu);
+      detail::evaluate_grid(detail::derivative_grid(f_u, false), fitted, ws, curvature_uv);
+      detail::evaluate_grid(detail::derivative_grid(f_v, false), fitted, ws, curvature_vv);
 
       // The adjoint of the normal equations.
       const detail::SystemVector lambda_vector =
           jet.factor.solve(detail::grid_to_vector(grad_gamma, fitted)) / jet.weight_sum;
       const detail::CoefficientGrid lambda = detail::vector_to_grid(lambda_vector, fitted);
-      const detail::PointValues adjoint = detail::evaluate_grid(lambda, eval_order, U, V);
-      const detail::PointValues adjoint_u =
-          detail::evaluate_grid(detail::derivative_grid(lambda, true), eval_order, U, V);
-      const detail::PointValues adjoint_v =
-          detail::evaluate_grid(detail::derivative_grid(lambda, false), eval_order, U, V);
-      const detail::PointValues residual =
-          ws.z - detail::evaluate_grid(jet.gamma, eval_order, U, V);
+      double* adjoint = buffer(kAdjoint);
+      double* adjoint_u = buffer(kAdjointU);
+      double* adjoint_v = buffer(kAdjointV);
+      double* residual = buffer(kResidual);
+      detail::evaluate_grid(lambda, fitted, ws, adjoint);
+      detail::evaluate_grid(detail::derivative_grid(lambda, true), fitted, ws, adjoint_u);
+      detail::evaluate_grid(detail::derivative_grid(lambda, false), fitted, ws, adjoint_v);
+      detail::evaluate_grid(jet.gamma, fitted, ws, residual);
+      const double* z = ws.z();
+      const double* w = ws.w();
+      double* grad_u = buffer(kGradU);
+      double* grad_v = buffer(kGradV);
+#pragma omp simd
       for (int64_t i = 0; i < point_count; ++i) {
-        const double w = ws.w(i);
-        grad_u(i) += w * (residual(i) * adjoint_u(i) - adjoint(i) * slope_u(i));
-        grad_v(i) += w * (residual(i) * adjoint_v(i) - adjoint(i) * slope_v(i));
-        grad_points_row[3 * i] = static_cast<scalar_t>(grad_u(i) / h);
-        grad_points_row[3 * i + 1] = static_cast<scalar_t>(grad_v(i) / h);
-        grad_points_row[3 * i + 2] = static_cast<scalar_t>(w * adjoint(i));
-        grad_weights_row[i] = static_cast<scalar_t>(adjoint(i) * residual(i));
+        residual[i] = z[i] - residual[i];
+        // slope_x * h = df/du: the slopes were stored in x units.
+        grad_u[i] = grad_slope_u[i] * curvature_uu[i] + grad_slope_v[i] * curvature_uv[i] +
+                    w[i] * (residual[i] * adjoint_u[i] - adjoint[i] * slope_x[i] * h);
+        grad_v[i] = grad_slope_u[i] * curvature_uv[i] + grad_slope_v[i] * curvature_vv[i] +
+                    w[i] * (residual[i] * adjoint_v[i] - adjoint[i] * slope_y[i] * h);
+      }
+      for (int64_t i = 0; i < point_count; ++i) {
+        grad_points_row[3 * i] = static_cast<scalar_t>(grad_u[i] / h);
+        grad_points_row[3 * i + 1] = static_cast<scalar_t>(grad_v[i] / h);
+        grad_points_row[3 * i + 2] = static_cast<scalar_t>(w[i] * adjoint[i]);
+        grad_weights_row[i] = static_cast<scalar_t>(adjoint[i] * residual[i]);
       }
     }
   });

@@ -1,10 +1,15 @@
 // The per-patch solve shared by jet_fit.cpp (forward) and jet_fit_backward.cpp (backward), so that
 // the backward pass differentiates exactly the system the forward pass solved. Internal header.
+//
+// Layout for speed: a patch's coordinates are stored as rows of powers (row p holds u_i^p for all
+// points i), so every moment is a dot product of two rows and every polynomial evaluation a sum of
+// row products: long unit-stride loops that the compiler vectorises, with no allocation per patch.
 #pragma once
 
 #include <Eigen/Dense>
 
 #include <cmath>
+#include <vector>
 
 #include "jet_basis.h"
 
@@ -14,21 +19,84 @@ namespace graphfit::detail {
 // order is accepted. The equations are divided by sum(w), so the constant entry is 1 and pivots are
 // relative: a patch whose spread along some direction is a fraction t of h yields pivots of order
 // t^(2n) for the degree-n monomials of that direction. 1e-12 lowers the order of patches flatter
-// than about t = 1e-3 (order 2) to 1e-2 (order 3) in one direction, where the fit is ill-posed.
+// than about t = 1e-3 (order 2) to 1e-2 (order 3) in one direction, where the fit is ill-posed;
+// well-spread patches of 16 or more points have pivots above 1e-6 (order 4) and 1e-3 (order 3).
 constexpr double kMinJetPivot = 1e-12;
 
 using SystemMatrix = Eigen::Matrix<double, Eigen::Dynamic, Eigen::Dynamic, 0,
                                    coefficient_count(kMaxJetOrder), coefficient_count(kMaxJetOrder)>;
 using SystemVector =
     Eigen::Matrix<double, Eigen::Dynamic, 1, 0, coefficient_count(kMaxJetOrder), 1>;
+using MomentGrid = Eigen::Matrix<double, 2 * kMaxJetOrder + 1, 2 * kMaxJetOrder + 1>;
 
-// Scratch buffers of one thread, reused across the patches it handles so that the hot loop does not
-// allocate.
-struct PatchWorkspace {
-  PointValues u, v, z, w;
-  PowerMatrix u_powers, v_powers;  // (P, 2 * order + 1): column p holds u^p (v^p)
-  PowerMatrix weighted_u_powers;   // (P, 2 * order + 1): w * u^p
+// Independent partial sums of the dot products below: enough to hide the latency of the
+// vector FMAs, which would otherwise serialise on a single accumulator.
+constexpr int kDotLanes = 16;
+
+// sum_i a_i b_i (c_i): fixed summation order, so results are reproducible.
+template <typename... Rows>
+inline double dot(int64_t count, const double* a, const Rows*... rows) {
+  double partial[kDotLanes] = {};
+  int64_t i = 0;
+  for (; i + kDotLanes <= count; i += kDotLanes) {
+    for (int j = 0; j < kDotLanes; ++j) partial[j] += (a[i + j] * ... * rows[i + j]);
+  }
+  double sum = 0.0;
+  for (; i < count; ++i) sum += (a[i] * ... * rows[i]);
+  for (int j = 0; j < kDotLanes; ++j) sum += partial[j];
+  return sum;
+}
+
+// Scratch buffers of one thread, reused across the patches it handles.
+class PatchWorkspace {
+ public:
+  // Sizes the buffers for patches of `point_count` points and jets up to `max_order`.
+  void reserve(int64_t point_count, int max_order) {
+    count_ = point_count;
+    const size_t rows = 2 * max_order + 1;
+    u_powers_.resize(rows * point_count);
+    v_powers_.resize(rows * point_count);
+    weighted_u_powers_.resize(rows * point_count);
+    z_.resize(point_count);
+    w_.resize(point_count);
+    for (auto& buffer : scratch_) buffer.resize(point_count);
+  }
+  int64_t count() const { return count_; }
+  double* u_power(int p) { return u_powers_.data() + p * count_; }
+  double* v_power(int p) { return v_powers_.data() + p * count_; }
+  const double* u_power(int p) const { return u_powers_.data() + p * count_; }
+  const double* v_power(int p) const { return v_powers_.data() + p * count_; }
+  double* weighted_u_power(int p) { return weighted_u_powers_.data() + p * count_; }
+  double* z() { return z_.data(); }
+  double* w() { return w_.data(); }
+  const double* z() const { return z_.data(); }
+  const double* w() const { return w_.data(); }
+  // Per-point buffers for the callers' intermediate values.
+  double* scratch(int which) { return scratch_[which].data(); }
+  static constexpr int kScratchBuffers = 16;
+
+ private:
+  int64_t count_ = 0;
+  std::vector<double> u_powers_, v_powers_, weighted_u_powers_, z_, w_;
+  std::vector<double> scratch_[kScratchBuffers];
 };
+
+// Writes to `out` the values at every point of the polynomial held in `grid` (degree <= order).
+inline void evaluate_grid(const CoefficientGrid& grid, int order, const PatchWorkspace& ws,
+                          double* out) {
+  const int64_t n = ws.count();
+  std::fill(out, out + n, 0.0);
+  for (int a = 0; a <= order; ++a) {
+    for (int b = 0; a + b <= order; ++b) {
+      const double c = grid(a, b);
+      if (c == 0.0) continue;
+      const double* u = ws.u_power(a);
+      const double* v = ws.v_power(b);
+#pragma omp simd
+      for (int64_t i = 0; i < n; ++i) out[i] += c * u[i] * v[i];
+    }
+  }
+}
 
 // The fitted jet of one patch in scaled coordinates (u, v) = (x, y) / h.
 struct PatchJet {
@@ -41,7 +109,7 @@ struct PatchJet {
 
 // Builds the normal equations of the jet of order `order` from the moment grid
 // moments(p, q) = sum_i w_i u^p v^q / sum_i w_i.
-inline SystemMatrix normal_matrix(const PowerMatrix& moments, int order) {
+inline SystemMatrix normal_matrix(const MomentGrid& moments, int order) {
   const int count = coefficient_count(order);
   SystemMatrix matrix(count, count);
   for (int degree_k = 0, k = 0; degree_k <= order; ++degree_k) {
@@ -77,58 +145,78 @@ inline bool factor_is_acceptable(const Eigen::LLT<SystemMatrix>& factor) {
   return factor.matrixLLT().diagonal().array().square().minCoeff() >= kMinJetPivot;
 }
 
-// Fits one patch. points: P x 3 row-major, weights: P. With fixed_order < 0 the order is chosen by
-// the rule documented in jet_fit.h, starting from max_order; otherwise exactly fixed_order is used
-// (the backward pass replays the forward decision).
+// Fits one patch. points: P x 3 row-major, weights: P; `ws` must be reserved for P and max_order.
+// With fixed_order < 0 the order is chosen by the rule documented in jet_fit.h, starting from
+// max_order; otherwise exactly fixed_order is used (the backward pass replays the forward decision).
 template <typename scalar_t>
-PatchJet solve_patch(const scalar_t* points, const scalar_t* weights, int64_t point_count,
-                     int max_order, int fixed_order, PatchWorkspace& ws) {
-  const Eigen::Index n = point_count;
-  const int power_count = 2 * max_order + 1;
-  ws.u.resize(n);
-  ws.v.resize(n);
-  ws.z.resize(n);
-  ws.w.resize(n);
+PatchJet solve_patch(const scalar_t* points, const scalar_t* weights, int max_order,
+                     int fixed_order, PatchWorkspace& ws) {
+  const int64_t n = ws.count();
+  double* u = ws.u_power(1);
+  double* v = ws.v_power(1);
+  double* z = ws.z();
+  double* w = ws.w();
   double sum_abs = 0.0;
-  for (Eigen::Index i = 0; i < n; ++i) {
-    ws.u(i) = points[3 * i];
-    ws.v(i) = points[3 * i + 1];
-    ws.z(i) = points[3 * i + 2];
-    ws.w(i) = weights[i];
-    sum_abs += std::abs(ws.u(i)) + std::abs(ws.v(i));
+  double weight_sum = 0.0;
+  for (int64_t i = 0; i < n; ++i) {
+    u[i] = points[3 * i];
+    v[i] = points[3 * i + 1];
+    z[i] = points[3 * i + 2];
+    w[i] = weights[i];
+    sum_abs += std::abs(u[i]) + std::abs(v[i]);
+    weight_sum += w[i];
   }
   PatchJet jet;
-  jet.weight_sum = ws.w.sum();
+  jet.weight_sum = weight_sum;
   const double mean_abs = n > 0 ? sum_abs / (2.0 * static_cast<double>(n)) : 0.0;
   jet.scale_h = mean_abs > 0.0 && std::isfinite(1.0 / mean_abs) ? mean_abs : 1.0;
-  ws.u /= jet.scale_h;
-  ws.v /= jet.scale_h;
-
-  ws.u_powers.resize(n, power_count);
-  ws.v_powers.resize(n, power_count);
-  ws.u_powers.col(0).setOnes();
-  ws.v_powers.col(0).setOnes();
-  for (int p = 1; p < power_count; ++p) {
-    ws.u_powers.col(p) = ws.u_powers.col(p - 1).cwiseProduct(ws.u);
-    ws.v_powers.col(p) = ws.v_powers.col(p - 1).cwiseProduct(ws.v);
+  const double inverse_h = 1.0 / jet.scale_h;
+  std::fill(ws.u_power(0), ws.u_power(0) + n, 1.0);
+  std::fill(ws.v_power(0), ws.v_power(0) + n, 1.0);
+  for (int64_t i = 0; i < n; ++i) {
+    u[i] *= inverse_h;
+    v[i] *= inverse_h;
   }
-  if (!(jet.weight_sum > 0.0)) return jet;  // no data: order 0 with beta = 0
+  const int power_rows = 2 * max_order + 1;
+  for (int p = 2; p < power_rows; ++p) {
+    const double* u_previous = ws.u_power(p - 1);
+    const double* v_previous = ws.v_power(p - 1);
+    double* u_next = ws.u_power(p);
+    double* v_next = ws.v_power(p);
+#pragma omp simd
+    for (int64_t i = 0; i < n; ++i) {
+      u_next[i] = u_previous[i] * u[i];
+      v_next[i] = v_previous[i] * v[i];
+    }
+  }
+  if (!(weight_sum > 0.0)) return jet;  // no data: order 0 with beta = 0
 
-  ws.weighted_u_powers = ws.u_powers.array().colwise() * (ws.w.array() / jet.weight_sum);
-  const PowerMatrix moments = ws.weighted_u_powers.transpose() * ws.v_powers;
-  const int rhs_size = max_order + 1;
-  const PowerMatrix height_moments =
-      (ws.weighted_u_powers.leftCols(rhs_size).array().colwise() * ws.z.array()).matrix().transpose() *
-      ws.v_powers.leftCols(rhs_size);
-
+  const double inverse_weight_sum = 1.0 / weight_sum;
+  for (int p = 0; p < power_rows; ++p) {
+    const double* source = ws.u_power(p);
+    double* target = ws.weighted_u_power(p);
+#pragma omp simd
+    for (int64_t i = 0; i < n; ++i) target[i] = w[i] * inverse_weight_sum * source[i];
+  }
   const int highest = fixed_order >= 0 ? fixed_order : max_order;
+  MomentGrid moments = MomentGrid::Zero();
+  for (int p = 0; p <= 2 * highest; ++p) {
+    for (int q = 0; p + q <= 2 * highest; ++q) {
+      moments(p, q) = dot(n, ws.weighted_u_power(p), ws.v_power(q));
+    }
+  }
+  CoefficientGrid height_moments = CoefficientGrid::Zero();
+  for (int a = 0; a <= highest; ++a) {
+    for (int b = 0; a + b <= highest; ++b) {
+      height_moments(a, b) = dot(n, ws.weighted_u_power(a), ws.v_power(b), z);
+    }
+  }
+
   const int lowest = fixed_order >= 0 ? fixed_order : kMinJetOrder;
   for (int order = highest; order >= lowest && order >= kMinJetOrder; --order) {
     jet.factor.compute(normal_matrix(moments, order));
     if (fixed_order < 0 && !factor_is_acceptable(jet.factor)) continue;
-    CoefficientGrid rhs = CoefficientGrid::Zero();
-    rhs.topLeftCorner(order + 1, order + 1) = height_moments.topLeftCorner(order + 1, order + 1);
-    jet.gamma = vector_to_grid(jet.factor.solve(grid_to_vector(rhs, order)), order);
+    jet.gamma = vector_to_grid(jet.factor.solve(grid_to_vector(height_moments, order)), order);
     jet.fitted_order = order;
     return jet;
   }
@@ -139,9 +227,19 @@ PatchJet solve_patch(const scalar_t* points, const scalar_t* weights, int64_t po
   return jet;
 }
 
-// Unit normal normalize(-fx, -fy, 1) of the graph of f with slopes (fx, fy).
-inline Eigen::Vector3d graph_normal(double slope_x, double slope_y) {
-  return Eigen::Vector3d(-slope_x, -slope_y, 1.0).normalized();
+// Writes the unit normals normalize(-slope_x, -slope_y, 1) of `count` points, interleaved (x, y, z).
+template <typename scalar_t>
+void write_graph_normals(const double* slope_x, const double* slope_y, int64_t count,
+                         double* inverse_length, scalar_t* out) {
+#pragma omp simd
+  for (int64_t i = 0; i < count; ++i) {
+    inverse_length[i] = 1.0 / std::sqrt(1.0 + slope_x[i] * slope_x[i] + slope_y[i] * slope_y[i]);
+  }
+  for (int64_t i = 0; i < count; ++i) {
+    out[3 * i] = static_cast<scalar_t>(-slope_x[i] * inverse_length[i]);
+    out[3 * i + 1] = static_cast<scalar_t>(-slope_y[i] * inverse_length[i]);
+    out[3 * i + 2] = static_cast<scalar_t>(inverse_length[i]);
+  }
 }
 
 }  // namespace graphfit::detail
