@@ -1,0 +1,182 @@
+"""Normal estimation for whole point clouds with a trained GraphFit model."""
+
+import contextlib
+import functools
+from collections.abc import Iterator
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from graphfit.data.patches import make_patches, to_world_frame
+from graphfit.nn import GraphFit
+from graphfit.ops import KDTree
+
+__all__ = ["DEFAULT_BATCH_SIZE", "PRETRAINED_CHECKPOINT", "estimate_normals", "load_pretrained"]
+
+# Patches per network pass: large enough to keep the matrix products efficient, small enough
+# that the activations of one batch stay within a few hundred MB.
+DEFAULT_BATCH_SIZE = 512
+# The checkpoint shipped inside the package (see graphfit/pretrained/README.md).
+PRETRAINED_CHECKPOINT = "graphfit_small.pt"
+
+ArrayLike = np.ndarray | Tensor
+
+
+def pretrained_path() -> Path:
+    """Path of the checkpoint shipped in the package."""
+    return Path(str(resources.files("graphfit") / "pretrained" / PRETRAINED_CHECKPOINT))
+
+
+@functools.cache
+def _cached_pretrained() -> GraphFit:
+    path = pretrained_path()
+    if not path.is_file():
+        raise FileNotFoundError(f"graphfit.load_pretrained: the shipped checkpoint {path} is "
+                                "missing from this installation")
+    return GraphFit.from_checkpoint(path)
+
+
+def load_pretrained() -> GraphFit:
+    """The pretrained GraphFit model shipped with the package, in eval mode, on the CPU.
+
+    Reads ``graphfit/pretrained/graphfit_small.pt`` from the installed package: no network access.
+    The same model object is returned on every call (do not train it in place).
+    """
+    return _cached_pretrained()
+
+
+def _as_points(points: ArrayLike) -> Tensor:
+    """Validates the cloud and returns it as a float64 CPU tensor."""
+    if isinstance(points, np.ndarray):
+        if not np.issubdtype(points.dtype, np.floating):
+            raise TypeError("graphfit.estimate_normals: expected points of a float dtype "
+                            f"(float32 or float64), got {points.dtype}")
+        tensor = torch.from_numpy(np.ascontiguousarray(points))
+    elif isinstance(points, Tensor):
+        if not points.is_floating_point():
+            raise TypeError("graphfit.estimate_normals: expected points of a float dtype "
+                            f"(float32 or float64), got {points.dtype}")
+        tensor = points.detach().cpu()
+    else:
+        raise TypeError("graphfit.estimate_normals: expected points as a numpy array or a torch "
+                        f"tensor, got {type(points).__name__}")
+    if tensor.dim() != 2 or tensor.shape[1] != 3:
+        raise ValueError("graphfit.estimate_normals: expected points of shape (N, 3), got "
+                         f"{tuple(tensor.shape)}")
+    tensor = tensor.double()
+    finite = torch.isfinite(tensor).all(1)
+    if not bool(finite.all()):
+        first = int((~finite).nonzero()[0, 0])
+        raise ValueError("graphfit.estimate_normals: expected finite points, got "
+                         f"{tensor[first].tolist()} at row {first}")
+    return tensor
+
+
+def _as_indices(indices: ArrayLike | None, count: int) -> Tensor:
+    if indices is None:
+        return torch.arange(count)
+    tensor = torch.as_tensor(np.asarray(indices) if not isinstance(indices, Tensor) else indices)
+    if tensor.dim() != 1 or tensor.is_floating_point() or tensor.dtype == torch.bool:
+        raise ValueError("graphfit.estimate_normals: expected indices as a 1-D integer array, got "
+                         f"shape {tuple(tensor.shape)} and dtype {tensor.dtype}")
+    tensor = tensor.long().cpu()
+    if tensor.numel() and (int(tensor.min()) < 0 or int(tensor.max()) >= count):
+        bad = int(tensor.min()) if int(tensor.min()) < 0 else int(tensor.max())
+        raise ValueError(f"graphfit.estimate_normals: expected indices in [0, {count}), got {bad}")
+    return tensor
+
+
+@contextlib.contextmanager
+def _threads(num_threads: int | None) -> Iterator[None]:
+    """Runs the block with ``num_threads`` torch threads (unchanged if None), then restores."""
+    if num_threads is None:
+        yield
+        return
+    if num_threads < 1:
+        raise ValueError(f"graphfit.estimate_normals: expected num_threads >= 1, got {num_threads}")
+    previous = torch.get_num_threads()
+    torch.set_num_threads(num_threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
+
+
+def _batches(count: int, batch_size: int, progress: bool) -> Iterator[slice]:
+    starts = range(0, count, batch_size)
+    if progress:
+        from tqdm import tqdm
+
+        starts = tqdm(starts, desc="normals", unit="batch", total=len(starts))
+    for start in starts:
+        yield slice(start, min(start + batch_size, count))
+
+
+def estimate_normals(
+    points: ArrayLike,
+    indices: ArrayLike | None = None,
+    model: GraphFit | None = None,
+    *,
+    batch_size: int = DEFAULT_BATCH_SIZE,
+    num_threads: int | None = None,
+    progress: bool = True,
+) -> ArrayLike:
+    """Estimates unit normals of a point cloud with a GraphFit model.
+
+    Args:
+        points: (N, 3) numpy array or torch tensor, float32 or float64, in any units and at any
+            position (the cloud is re-centred in float64 before the float32 kd-tree is built,
+            and every patch is normalised to the unit ball).
+        indices: optional (M,) integer indices of the points whose normals are wanted; the whole
+            cloud is still their neighbourhood. Default: every point.
+        model: a GraphFit model; default :func:`load_pretrained`.
+        batch_size: patches per network pass.
+        num_threads: torch threads for the call (restored afterwards); default: unchanged.
+        progress: show a progress bar.
+
+    Returns:
+        (N, 3) or (M, 3) unit normals, unoriented (the sign is arbitrary), of the same type
+        (numpy or torch) and dtype as ``points``. An empty cloud gives an empty result.
+
+    Raises:
+        TypeError, ValueError: naming the argument and the value, for points that are not a
+            float (N, 3) array, non-finite coordinates, fewer points than the model's patch
+            (``model.config.neighbors_per_patch``), bad indices or a bad batch size.
+
+    Example:
+        >>> normals = estimate_normals(np.random.rand(5000, 3), progress=False)
+    """
+    cloud = _as_points(points)
+    if batch_size < 1:
+        raise ValueError(f"graphfit.estimate_normals: expected batch_size >= 1, got {batch_size}")
+    model = load_pretrained() if model is None else model
+    config = model.config
+    queries = _as_indices(indices, cloud.shape[0])
+    result = torch.empty(queries.shape[0], 3, dtype=torch.float64)
+    if queries.numel():
+        neighbors = config.neighbors_per_patch
+        if cloud.shape[0] < neighbors:
+            raise ValueError(
+                f"graphfit.estimate_normals: expected at least {neighbors} points (the patch "
+                f"size of the model), got {cloud.shape[0]}"
+            )
+        tree = KDTree((cloud - cloud.mean(0)).float())
+        device = next(model.parameters()).device
+        was_training = model.training
+        model.eval()
+        try:
+            with _threads(num_threads), torch.inference_mode():
+                for batch in _batches(queries.shape[0], batch_size, progress):
+                    patches = make_patches(tree, queries[batch], config.points_per_patch,
+                                           neighbors)
+                    local = model(patches.points.to(device)).normal.cpu()
+                    world = to_world_frame(local[:, None, :], patches.rotation)[:, 0]
+                    result[batch] = torch.nn.functional.normalize(world.double(), dim=-1)
+        finally:
+            model.train(was_training)
+    if isinstance(points, np.ndarray):
+        return result.numpy().astype(points.dtype, copy=False)
+    return result.to(dtype=points.dtype, device=points.device)
