@@ -15,6 +15,7 @@ namespace {
 
 constexpr const char* kOp = "edge_features";
 constexpr const char* kBackwardOp = "_edge_features_backward";
+constexpr const char* kKnnOp = "feature_knn";
 // Rows (points) per task of the neighbour search, and (patch, channel) planes per task of the
 // gathers; both are a few microseconds of work.
 constexpr int64_t kRowsPerTask = 64;
@@ -119,18 +120,33 @@ void scatter_edge_gradients(const at::Tensor& grad_edges, const at::Tensor& idx,
 
 }  // namespace
 
-std::tuple<at::Tensor, at::Tensor> edge_features_cpu(const at::Tensor& features, int64_t k) {
+// Validates features and k for `op`; returns the contiguous features.
+static at::Tensor checked_features(const at::Tensor& features, int64_t k, const char* op) {
   TORCH_INTERNAL_ASSERT(features.device().is_cpu());
-  detail::check_shape(features, kOp, "features",
+  detail::check_shape(features, op, "features",
                       {detail::kAnySize, detail::kAnySize, detail::kAnySize}, "(B, C, P)");
-  detail::check_floating(features, kOp, "features");
-  const int64_t batch = features.size(0);
-  const int64_t channels = features.size(1);
+  detail::check_floating(features, op, "features");
   const int64_t points = features.size(2);
-  TORCH_CHECK(k >= 1 && k <= points, "graphfit::", kOp, ": expected k in [1, ", points,
+  TORCH_CHECK(k >= 1 && k <= points, "graphfit::", op, ": expected k in [1, ", points,
               "] (the number of points P), got k=", k);
-  detail::check_finite(features, kOp, "features");
-  const at::Tensor f = features.contiguous();
+  detail::check_finite(features, op, "features");
+  return features.contiguous();
+}
+
+at::Tensor feature_knn_cpu(const at::Tensor& features, int64_t k) {
+  const at::Tensor f = checked_features(features, k, kKnnOp);
+  at::Tensor idx = at::empty({f.size(0), f.size(2), k}, f.options().dtype(at::kLong));
+  if (idx.numel() == 0) return idx;
+  AT_DISPATCH_FLOATING_TYPES(f.scalar_type(), "feature_knn_cpu",
+                             [&] { find_neighbors<scalar_t>(f, k, idx); });
+  return idx;
+}
+
+std::tuple<at::Tensor, at::Tensor> edge_features_cpu(const at::Tensor& features, int64_t k) {
+  const at::Tensor f = checked_features(features, k, kOp);
+  const int64_t batch = f.size(0);
+  const int64_t channels = f.size(1);
+  const int64_t points = f.size(2);
   at::Tensor idx = at::empty({batch, points, k}, f.options().dtype(at::kLong));
   at::Tensor edges = at::empty({batch, 2 * channels, points, k}, f.options());
   if (idx.numel() == 0) return {edges, idx};
@@ -172,6 +188,7 @@ at::Tensor edge_features_backward_cpu(const at::Tensor& grad_edges, const at::Te
 TORCH_LIBRARY_IMPL(graphfit, CPU, m) {
   m.impl("edge_features", &edge_features_cpu);
   m.impl("_edge_features_backward", &edge_features_backward_cpu);
+  m.impl("feature_knn", &feature_knn_cpu);
 }
 
 }  // namespace graphfit

@@ -24,6 +24,10 @@ namespace graphfit {
 // edges is differentiable with respect to features (through _edge_features_backward); idx is not.
 std::tuple<at::Tensor, at::Tensor> edge_features_cpu(const at::Tensor& features, int64_t k);
 
+// The neighbour indices of edge_features alone (same contract), for callers that gather their own
+// per-neighbour quantities: (B, P, k) int64.
+at::Tensor feature_knn_cpu(const at::Tensor& features, int64_t k);
+
 // Gradient of edge_features with respect to features.
 //   grad_edges: (B, 2C, P, k), idx: (B, P, k) int64 as returned by the forward pass.
 //   Returns grad_features (B, C, P):

@@ -20,6 +20,7 @@ TORCH_LIBRARY(graphfit, m) {
   // (opcheck's autograd test sums the outputs in order and cannot start from an integer one).
   m.def("edge_features(Tensor features, int k) -> (Tensor edges, Tensor idx)");
   m.def("_edge_features_backward(Tensor grad_edges, Tensor idx) -> Tensor grad_features");
+  m.def("feature_knn(Tensor features, int k) -> Tensor idx");
   // Weighted least-squares jets: see jet_fit.h.
   m.def("jet_fit(Tensor points, Tensor weights, int order) -> "
         "(Tensor beta, Tensor normal, Tensor neighbor_normals, Tensor fitted_order)");

@@ -5,8 +5,8 @@ import math
 import pytest
 import torch
 
-from graphfit.ops import edge_features
-from graphfit.ops.reference import edge_features_ref
+from graphfit.ops import edge_features, feature_knn
+from graphfit.ops.reference import edge_features_ref, feature_knn_ref
 
 DTYPES = [torch.float32, torch.float64]
 
@@ -129,3 +129,25 @@ def test_errors(features, k, message):
 def test_backward_errors(grad_edges, idx, message):
     with pytest.raises(RuntimeError, match="graphfit::_edge_features_backward: " + message):
         torch.ops.graphfit._edge_features_backward(grad_edges, idx)
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_feature_knn_matches_edge_features_and_reference(dtype, generator):
+    features = torch.randn(4, 24, 70, generator=generator, dtype=dtype)
+    idx = feature_knn(features, 15)
+    assert torch.equal(idx, edge_features(features, 15).idx)
+    assert torch.equal(idx, feature_knn_ref(features, 15))
+
+
+@pytest.mark.parametrize(
+    "features,k,message",
+    [
+        (torch.zeros(4, 10), 3, r"expected features of shape \(B, C, P\), got \[4, 10\]"),
+        (torch.zeros(2, 4, 10, dtype=torch.int32), 3, "expected features of dtype float32 or float64, got Int"),
+        (torch.zeros(2, 4, 10), 12, r"expected k in \[1, 10\] \(the number of points P\), got k=12"),
+        (torch.zeros(2, 4, 10).index_fill_(1, torch.tensor([1]), math.inf), 3, r"expected finite features, got inf at \[0, 1, 0\]"),
+    ],
+)
+def test_feature_knn_errors(features, k, message):
+    with pytest.raises(RuntimeError, match="graphfit::feature_knn: " + message):
+        feature_knn(features, k)

@@ -17,7 +17,7 @@ from graphfit.synthetic import height_field_normals, height_field_patches
 # The released model's parameter count, read from the reference code.
 PAPER_PARAMETERS = 4_259_336
 # Parameters and forward GFLOP per patch documented in the preset docstrings.
-PRESET_SIZES = {"paper": (4_259_336, 6.22), "small": (939_528, 0.255), "tiny": (22_120, 0.0029)}
+PRESET_SIZES = {"paper": (4_259_336, 3.45), "small": (939_528, 0.169), "tiny": (22_120, 0.00169)}
 TINY = GraphFitConfig.tiny()
 
 

@@ -51,6 +51,11 @@ def test_edge_features_backward():
                           (torch.randn_like(edges), idx))
 
 
+@pytest.mark.parametrize("args", list(edge_samples()))
+def test_feature_knn(args):
+    torch.library.opcheck(torch.ops.graphfit.feature_knn.default, (args[0].detach(), args[1]))
+
+
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_extract_patches(dtype):
     points = torch.randn(200, 3, dtype=dtype)

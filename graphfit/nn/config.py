@@ -224,8 +224,9 @@ class GraphFitConfig(SerializableConfig):
     def paper(cls) -> Self:
         """The released GraphFit configuration: 500 points, k1 = 40, k2 = 20, order-3 jet.
 
-        4,259,336 parameters (the reference code's count; A2 alone is 44% of it) and 6.22 GFLOP
-        per patch forward (see the FLOP note in :meth:`small`).
+        4,259,336 parameters (the reference code's count; A2 alone is 44% of it) and 3.45 GFLOP
+        per patch forward (6.22 with the EdgeConv written out; see the FLOP note in
+        :meth:`small`).
         """
         return cls()
 
@@ -233,15 +234,17 @@ class GraphFitConfig(SerializableConfig):
     def small(cls) -> Self:
         """Half the released widths and neighbourhoods at 128 points, for training on CPU cores.
 
-        k1 = 20, k2 = 10 (the graph blocks dominate the cost and scale with k: k1 = 40, k2 = 20
-        would make it 0.40 GFLOP). 939,528 parameters and 0.255 GFLOP per patch forward. The
+        k1 = 20, k2 = 10 (the graph blocks scale with k). 939,528 parameters and 0.169 GFLOP per
+        patch forward (0.255 with the EdgeConv written out). The
         128 points are drawn from the 256 nearest neighbours (``patch_neighbors``), so that the
         patch spans the support of the paper's 256-point model at half its cost.
 
         FLOPs (all presets) are those of torch.utils.flop_counter.FlopCounterMode on one patch in
-        eval mode, 2 per multiply-add of the convolutions and matrix products; they leave out
-        the graphfit operators (the feature kNN adds 2 P^2 (C1 + C2), 0.1 GFLOP for
-        :meth:`paper`; the jet fit much less) and elementwise work (BatchNorm, activations).
+        eval mode, 2 per multiply-add of the convolutions and matrix products, for the model as
+        it runs on the C++ operators: the first EdgeConv layers decomposed into per-point maps
+        (see MultiScaleGraphLayer). They leave out the graphfit operators (the feature kNN adds
+        2 P^2 (C1 + C2), 0.09 GFLOP for :meth:`paper`; the jet fit much less) and elementwise
+        work (BatchNorm, activations, gathers).
         """
         return cls(
             points_per_patch=128,
@@ -259,7 +262,7 @@ class GraphFitConfig(SerializableConfig):
 
     @classmethod
     def tiny(cls) -> Self:
-        """32 points and narrow layers, for tests: 22,120 parameters, 2.9 MFLOP per patch."""
+        """32 points and narrow layers, for tests: 22,120 parameters, 1.7 MFLOP per patch."""
         return cls(
             points_per_patch=32,
             k1=12,

@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from graphfit.ops import edge_features
+from graphfit.ops import feature_knn
 from graphfit.ops.reference import edge_features_ref
 
 __all__ = [
@@ -196,8 +196,9 @@ class MultiScaleGraphLayer(nn.Module):
         channels: C, channels in and out.
         k1: neighbours of the large-scale branch, k1 <= P.
         k2: neighbours of the small-scale branch, k2 <= k1.
-        use_reference_ops: build the graph with ``graphfit.ops.reference.edge_features_ref``
-            instead of the C++ operator (same parameters, same results).
+        use_reference_ops: run the layer as written, with convolutions over the EdgeConv input
+            of ``graphfit.ops.reference.edge_features_ref``; otherwise the decomposed form on
+            the C++ ``feature_knn`` (same parameters, same results up to rounding).
 
     Shapes:
         forward(features (B, C, P)) -> (B, C, P).
@@ -209,7 +210,7 @@ class MultiScaleGraphLayer(nn.Module):
             raise ValueError(f"MultiScaleGraphLayer: expected 1 <= k2 <= k1, got k1={k1}, k2={k2}")
         self.k1 = k1
         self.k2 = k2
-        self._edge_features = edge_features_ref if use_reference_ops else edge_features
+        self.use_reference_ops = use_reference_ops
         edge_mlp: dict[str, Any] = {
             "edges": True,
             "bias": False,
@@ -220,11 +221,56 @@ class MultiScaleGraphLayer(nn.Module):
         self.fuse = PointConv(2 * channels, channels, **edge_mlp)
 
     def forward(self, features: Tensor) -> Tensor:
-        edges = self._edge_features(features, self.k1).edges  # (B, 2C, P, k1)
+        if self.use_reference_ops:
+            return self._forward_on_edges(features)
+        return self._forward_decomposed(features)
+
+    def _forward_on_edges(self, features: Tensor) -> Tensor:
+        """The layer as written: convolutions over the (B, 2C, P, k1) EdgeConv input."""
+        edges = edge_features_ref(features, self.k1).edges  # (B, 2C, P, k1)
         large = self.large(edges).amax(-1, keepdim=True)  # (B, C, P, 1)
         small = self.small(edges[..., : self.k2])  # (B, C, P, k2)
         both = torch.cat([small, large.expand_as(small)], dim=1)  # (B, 2C, P, k2)
         return self.fuse(both).amax(-1)  # (B, C, P)
+
+    def _forward_decomposed(self, features: Tensor) -> Tensor:
+        """The same function with the linear maps moved before the gathers.
+
+        The first conv of each branch is linear in ``[f_j - f_i, f_i]``:
+        ``W [f_j - f_i, f_i] = W1 f_j + (W2 - W1) f_i``, so both branches' maps run once per
+        point (one matrix product for the two) and only their results are gathered per edge.
+        Likewise the fuse conv of ``[small, large repeated]`` splits into a per-edge part and a
+        per-point part. Same parameters, same results up to rounding, a fraction of the FLOPs
+        and no (B, 2C, P, k1) edge tensor.
+        """
+        batch, channels, points = features.shape
+        idx = feature_knn(features, self.k1)  # (B, P, k1)
+        first = torch.cat([self.large[0][0].weight, self.small[0][0].weight])[..., 0, 0]
+        neighbor_map = first[:, :channels]  # (2C', C): W1 of both branches
+        center_map = first[:, channels:] - neighbor_map  # W2 - W1
+        per_neighbor = torch.matmul(neighbor_map, features)  # (B, 2C', P)
+        per_center = torch.matmul(center_map, features)
+        width = per_neighbor.shape[1]
+        gathered = torch.gather(
+            per_neighbor, 2, idx.reshape(batch, 1, points * self.k1).expand(-1, width, -1)
+        ).view(batch, width, points, self.k1)
+        pre_activation = gathered + per_center[..., None]  # (B, 2C', P, k1)
+        half = width // 2
+        large = _after_first_conv(self.large, pre_activation[:, :half]).amax(-1)  # (B, C, P)
+        small = _after_first_conv(self.small, pre_activation[:, half:, :, : self.k2])
+        fuse_weight = self.fuse[0].weight  # (C, 2C, 1, 1): [small part | large part]
+        fused = F.conv2d(small, fuse_weight[:, :half])  # (B, C, P, k2)
+        fused = fused + torch.matmul(fuse_weight[:, half:, 0, 0], large)[..., None]
+        return _after_first_conv(nn.Sequential(self.fuse), fused).amax(-1)  # (B, C, P)
+
+
+def _after_first_conv(mlp: nn.Sequential, pre_activation: Tensor) -> Tensor:
+    """Runs a shared MLP of PointConvs on the output of its first convolution (computed by the
+    caller): the first layer's BatchNorm and activation, then the remaining layers."""
+    first, *rest = mlp
+    for module in [*list(first)[1:], *rest]:
+        pre_activation = module(pre_activation)
+    return pre_activation
 
 
 class AdaptiveFusion(nn.Module):

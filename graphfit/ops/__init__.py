@@ -4,7 +4,7 @@ Each is a C++ torch operator (namespace ``graphfit``) with a pure-PyTorch twin i
 :mod:`graphfit.ops.reference`.
 """
 
-from graphfit.ops._edges import EdgeFeatures, edge_features
+from graphfit.ops._edges import EdgeFeatures, edge_features, feature_knn
 from graphfit.ops._jet import JetFit, jet_coefficient_count, jet_fit
 from graphfit.ops._patches import KDTree, Patches, extract_patches
 
@@ -15,6 +15,7 @@ __all__ = [
     "Patches",
     "edge_features",
     "extract_patches",
+    "feature_knn",
     "jet_coefficient_count",
     "jet_fit",
 ]

@@ -5,7 +5,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-__all__ = ["EdgeFeatures", "edge_features"]
+__all__ = ["EdgeFeatures", "edge_features", "feature_knn"]
 
 
 class EdgeFeatures(NamedTuple):
@@ -40,6 +40,22 @@ def edge_features(features: Tensor, k: int) -> EdgeFeatures:
     """
     edges, idx = torch.ops.graphfit.edge_features(features, int(k))
     return EdgeFeatures(idx, edges)
+
+
+def feature_knn(features: Tensor, k: int) -> Tensor:
+    """The neighbour indices of :func:`edge_features` alone: (B, P, k) int64, the point itself
+    first, then by increasing feature distance, ties by index. Not differentiable.
+
+    For layers that apply a linear map before gathering: ``W [f_j - f_i, f_i]`` equals
+    ``W1 f_j + (W2 - W1) f_i``, so the map runs once per point instead of once per edge.
+    """
+    return torch.ops.graphfit.feature_knn(features, int(k))
+
+
+@torch.library.register_fake("graphfit::feature_knn")
+def _(features: Tensor, k: int):
+    batch, _, points = features.shape
+    return features.new_empty((batch, points, k), dtype=torch.long)
 
 
 @torch.library.register_fake("graphfit::edge_features")

@@ -16,6 +16,7 @@ __all__ = [
     "MIN_JET_PIVOT",
     "edge_features_ref",
     "extract_patches_ref",
+    "feature_knn_ref",
     "jet_fit_ref",
     "jet_monomials",
 ]
@@ -67,15 +68,21 @@ def _nearest(points: Tensor, centers: Tensor, k: int) -> Tensor:
     return order[:, :k]
 
 
-def edge_features_ref(features: Tensor, k: int) -> EdgeFeatures:
-    """DGCNN-style twin of :func:`graphfit.ops.edge_features`: distances by a matrix product,
-    a sort, and gathers (differentiable by autograd)."""
-    batch, channels, points = features.shape
+def feature_knn_ref(features: Tensor, k: int) -> Tensor:
+    """Twin of :func:`graphfit.ops.feature_knn`: distances by a matrix product and a stable
+    sort, so ties go to the lower index."""
     with torch.no_grad():
         gram = torch.bmm(features.transpose(1, 2), features)  # (B, P, P)
         key = features.square().sum(1)[:, None, :] - 2 * gram  # |f_j|^2 - 2 f_i . f_j
         key.diagonal(dim1=1, dim2=2).fill_(-torch.inf)  # the point itself first
-        idx = torch.sort(key, dim=-1, stable=True).indices[..., :k]  # (B, P, k)
+        return torch.sort(key, dim=-1, stable=True).indices[..., :k]  # (B, P, k)
+
+
+def edge_features_ref(features: Tensor, k: int) -> EdgeFeatures:
+    """DGCNN-style twin of :func:`graphfit.ops.edge_features`: distances by a matrix product,
+    a sort, and gathers (differentiable by autograd)."""
+    batch, channels, points = features.shape
+    idx = feature_knn_ref(features, k)
     by_point = features.transpose(1, 2)  # (B, P, C)
     neighbors = torch.gather(
         by_point[:, None, :, :].expand(batch, points, points, channels),
