@@ -1,13 +1,18 @@
 """The ``graphfit`` command line: a thin shell over the library functions.
 
-    graphfit demo                      normals of the shipped demo cloud, with their errors
+    graphfit demo                               normals of the shipped demo cloud, with errors
+    graphfit estimate INPUT -o OUTPUT           normals of a point cloud file (PLY, XYZ, NPY, LAS/LAZ)
+    graphfit prepare-data MESHES OUT --validation NAME ...
+                                                a PCPNet-format dataset from meshes, with splits
+    graphfit train --config FILE [--set KEY=VALUE ...] [--resume STATE]
+    graphfit evaluate --data ROOT --list FILE [--checkpoint PATH] [--json OUT]
 """
 
 import argparse
 import sys
 from collections.abc import Sequence
 
-__all__ = ["main"]
+__all__ = ["build_parser", "main"]
 
 
 def _demo(args: argparse.Namespace) -> int:
@@ -17,15 +22,102 @@ def _demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _load_model(checkpoint: str | None):
+    from graphfit.inference import load_pretrained
+    from graphfit.nn import GraphFit
+
+    return load_pretrained() if checkpoint is None else GraphFit.from_checkpoint(checkpoint)
+
+
+def _estimate(args: argparse.Namespace) -> int:
+    from graphfit.inference import estimate_normals
+    from graphfit.io import read_point_cloud, write_point_cloud
+
+    cloud = read_point_cloud(args.input)
+    normals = estimate_normals(cloud.points, model=_load_model(args.checkpoint),
+                               batch_size=args.batch_size, num_threads=args.threads,
+                               progress=not args.quiet)
+    write_point_cloud(args.output, cloud.points, normals)
+    if not args.quiet:
+        print(f"wrote {len(normals):,} points with normals to {args.output}")
+    return 0
+
+
+def _prepare_data(args: argparse.Namespace) -> int:
+    from graphfit.train import prepare_dataset
+
+    summary = prepare_dataset(args.meshes, args.out, args.validation, count=args.count,
+                              eval_count=args.eval_count, seed=args.seed)
+    print(f"wrote {len(summary['train_shapes'])} training and "
+          f"{len(summary['validation_shapes'])} validation shapes to {args.out}")
+    return 0
+
+
+def _train(args: argparse.Namespace) -> int:
+    from graphfit.train import load_train_config, parse_overrides, train
+
+    config = load_train_config(args.config, parse_overrides(args.set))
+    print(f"final checkpoint: {train(config, resume=args.resume, progress=not args.quiet)}")
+    return 0
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    from graphfit.evaluate import evaluate
+    from graphfit.nn import GraphFit
+
+    model = GraphFit.from_checkpoint(args.checkpoint) if args.checkpoint else None
+    report = evaluate(args.data, args.list, model=model, progress=not args.quiet)
+    print(report.format_table())
+    if args.json:
+        report.to_json(args.json)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="graphfit", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     commands = parser.add_subparsers(dest="command", required=True)
+
     demo = commands.add_parser("demo", help="estimate normals of the shipped demo cloud")
     demo.add_argument("-o", "--output", default="graphfit-demo",
                       help="folder for the demo's files (default: ./graphfit-demo)")
-    demo.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     demo.set_defaults(run=_demo)
+
+    estimate = commands.add_parser("estimate", help="estimate the normals of a point cloud file")
+    estimate.add_argument("input", help="point cloud: .ply, .xyz/.txt/.pts, .npy, .las/.laz")
+    estimate.add_argument("-o", "--output", required=True,
+                          help="output file with points and normals (format by extension)")
+    estimate.add_argument("--checkpoint", help="a GraphFit checkpoint (default: the shipped one)")
+    estimate.add_argument("--threads", type=int, help="torch threads (default: all cores)")
+    estimate.add_argument("--batch-size", type=int, default=512, help="patches per pass")
+    estimate.set_defaults(run=_estimate)
+
+    prepare = commands.add_parser("prepare-data", help="sample a PCPNet-format dataset")
+    prepare.add_argument("meshes", help="folder of triangle meshes")
+    prepare.add_argument("out", help="output dataset folder")
+    prepare.add_argument("--validation", nargs="+", required=True,
+                         help="mesh names held out for validation")
+    prepare.add_argument("--count", type=int, default=100_000, help="points per shape")
+    prepare.add_argument("--eval-count", type=int, default=5000, help="evaluation points")
+    prepare.add_argument("--seed", type=int, default=0)
+    prepare.set_defaults(run=_prepare_data)
+
+    train = commands.add_parser("train", help="train a model from a TOML config")
+    train.add_argument("--config", required=True, help="TOML file (see configs/)")
+    train.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                       help="override a config value (repeatable), e.g. --set batch_size=32")
+    train.add_argument("--resume", help="last_state.pt of an interrupted run, or its folder")
+    train.set_defaults(run=_train)
+
+    evaluation = commands.add_parser("evaluate", help="PCPNet-protocol evaluation")
+    evaluation.add_argument("--data", required=True, help="PCPNet-format dataset folder")
+    evaluation.add_argument("--list", required=True, help="shape list file")
+    evaluation.add_argument("--checkpoint", help="model to evaluate (default: classical only)")
+    evaluation.add_argument("--json", help="write the full report as JSON here")
+    evaluation.set_defaults(run=_evaluate)
+
+    for command in (demo, estimate, prepare, train, evaluation):
+        command.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     return parser
 
 
@@ -34,6 +126,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.run(args)
-    except (ValueError, TypeError, FileNotFoundError, RuntimeError) as error:
-        print(f"graphfit {args.command}: error: {error}", file=sys.stderr)
+    except (ValueError, TypeError, FileNotFoundError, RuntimeError, OSError) as error:
+        message = str(error).strip().splitlines()[0] if str(error).strip() else repr(error)
+        print(f"graphfit {args.command}: error: {message}", file=sys.stderr)
         return 1

@@ -308,6 +308,8 @@ def test_checkpoint_errors(tmp_path):
     model = GraphFit(TINY)
     with pytest.raises(TypeError, match=r"in extra\['run'\]\['path'\], got PosixPath"):
         save_checkpoint(tmp_path / "bad.pt", model, {"run": {"path": tmp_path}})
+    with pytest.raises(TypeError, match=r"in extra\['torch'\], got TorchVersion"):
+        save_checkpoint(tmp_path / "bad.pt", model, {"torch": torch.__version__})
     checkpoint = save_checkpoint(tmp_path / "model.pt", model)
     with pytest.raises(ValueError, match="expected format_version 1, got 99"):
         GraphFit.from_checkpoint({**checkpoint, "format_version": 99})

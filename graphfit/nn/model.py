@@ -259,7 +259,8 @@ def _check_plain(value: Any, where: str) -> None:
     elif isinstance(value, list | tuple):
         for index, item in enumerate(value):
             _check_plain(item, f"{where}[{index}]")
-    elif not isinstance(value, _PLAIN_TYPES):
+    elif not (isinstance(value, Tensor) or type(value) in _PLAIN_TYPES):
+        # Exact types: subclasses such as torch's TorchVersion (a str) do not load back.
         raise TypeError(
             f"save_checkpoint: expected only dicts, lists, tuples, str, int, float, bool, None "
             f"and tensors in {where}, got {type(value).__name__}"

@@ -1,0 +1,352 @@
+"""graphfit.evaluate: the PCPNet protocol end to end on analytic shapes, the best-classical
+selection on constructed numbers, the JSON round trip, the table, and every error message."""
+
+import json
+
+import numpy as np
+import pytest
+
+from graphfit.data.meshes import SETTINGS
+from graphfit.data.pcpnet import write_shape, write_shape_list
+from graphfit.evaluate import (
+    AVERAGE,
+    MODEL_KEY,
+    EvaluationReport,
+    Scores,
+    ShapeResult,
+    classical_key,
+    evaluate,
+    setting_of_shape,
+)
+from graphfit.nn import GraphFit, GraphFitConfig
+
+SEED = 0
+CLOUD_POINTS = 5000
+EVAL_POINTS = 300
+# sigma of noise_med: 0.6% of the bounding-box diagonal of the unit sphere (2 sqrt(3)).
+NOISE_MED_SIGMA = 0.006 * 2 * np.sqrt(3)
+ELLIPSOID_AXES = np.array([1.0, 0.8, 0.6])
+# Jets on these clean, smooth shapes are exact to well under this (measured < 0.02 degrees).
+CLEAN_BEST_BOUND_DEG = 0.1
+
+
+def sphere_and_ellipsoid(rng):
+    """{stem: (points, exact normals)}: a unit sphere and an ellipsoid, CLOUD_POINTS each."""
+    directions = rng.normal(size=(CLOUD_POINTS, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    ellipsoid = directions * ELLIPSOID_AXES
+    return {
+        "sphere": (directions, directions.copy()),
+        "ellipsoid": (ellipsoid, ellipsoid / ELLIPSOID_AXES**2),  # gradient of the implicit
+    }
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    """Four shapes (sphere and ellipsoid, settings clean and noise_med) with a list file."""
+    rng = np.random.default_rng(SEED)
+    root = tmp_path_factory.mktemp("pcpnet")
+    names = []
+    for stem, (points, normals) in sphere_and_ellipsoid(rng).items():
+        indices = rng.choice(CLOUD_POINTS, size=EVAL_POINTS, replace=False)
+        noisy = points + NOISE_MED_SIGMA * rng.normal(size=points.shape)
+        for setting, cloud in (("clean", points), ("noise_med", noisy)):
+            write_shape(root, f"{stem}_{setting}", cloud, normals, eval_indices=indices)
+            names.append(f"{stem}_{setting}")
+    write_shape_list(root / "all.txt", names)
+    return root, names
+
+
+@pytest.fixture(scope="module")
+def classical_report(dataset):
+    root, _ = dataset
+    return evaluate(root, root / "all.txt", progress=False)
+
+
+def test_classical_report_follows_the_protocol(classical_report):
+    report = classical_report
+    assert report.settings == ("clean", "noise_med")
+    assert [s.name for s in report.shapes] == [
+        "sphere_clean",
+        "sphere_noise_med",
+        "ellipsoid_clean",
+        "ellipsoid_noise_med",
+    ]
+    assert all(s.eval_points == EVAL_POINTS for s in report.shapes)
+    assert MODEL_KEY not in report.keys and len(report.keys) == 15
+    for key in report.keys:  # per setting: mean over its shapes; headline: mean over settings
+        per_setting = report.setting_scores(key)
+        for setting in report.settings:
+            values = [s.scores[key].rmse for s in report.shapes if s.setting == setting]
+            assert per_setting[setting].rmse == pytest.approx(np.mean(values))
+        headline = np.mean([per_setting[s].rmse for s in report.settings])
+        assert report.average(key).rmse == pytest.approx(headline)
+    best = report.best_classical()
+    for setting in report.settings:  # the selection is the argmin over every (method, k)
+        rmse = {key: report.setting_scores(key)[setting].rmse for key in report.keys}
+        assert classical_key(best[setting].method, best[setting].k) == min(rmse, key=rmse.get)
+        assert best[setting].scores.rmse == min(rmse.values())
+    assert best["clean"].scores.rmse < CLEAN_BEST_BOUND_DEG
+    assert best["clean"].method != "pca"
+    assert best["noise_med"].scores.rmse > 10 * best["clean"].scores.rmse
+    assert best["noise_med"].k > best["clean"].k  # noise needs larger neighbourhoods
+    assert set(report.shapes[0].seconds) == {"classical"}
+    with pytest.raises(ValueError, match="needs both a model and classical methods"):
+        report.model_improvement()
+
+
+def test_errors_grow_with_noise_for_every_method(classical_report):
+    for key in classical_report.keys:
+        scores = classical_report.setting_scores(key)
+        assert scores["noise_med"].rmse > scores["clean"].rmse
+        assert scores["noise_med"].pgp5 <= scores["clean"].pgp5
+
+
+def test_all_points_are_evaluated_without_a_pidx_file(tmp_path, rng):
+    points, normals = sphere_and_ellipsoid(rng)["sphere"]
+    write_shape(tmp_path, "ball_clean", points[:600], normals[:600])
+    report = evaluate(tmp_path, ["ball_clean"], ks=(16,), methods=("pca",), progress=False)
+    assert report.shapes[0].eval_points == 600
+
+
+def test_untrained_tiny_model_runs_end_to_end(tmp_path, rng, capsys):
+    points, normals = sphere_and_ellipsoid(rng)["ellipsoid"]
+    indices = rng.choice(CLOUD_POINTS, size=64, replace=False)
+    write_shape(tmp_path, "egg_clean", points, normals, eval_indices=indices)
+    write_shape(tmp_path, "egg_noise_med", points, normals, eval_indices=indices)
+    model = GraphFit(GraphFitConfig.tiny()).train()
+    report = evaluate(
+        tmp_path, ["egg_clean", "egg_noise_med"], model=model, ks=(16, 32), batch_size=24
+    )
+    assert "evaluate" in capsys.readouterr().err  # the progress bar
+    assert model.training  # the model's mode is left as it was
+    for shape in report.shapes:
+        scores = shape.scores[MODEL_KEY]
+        assert np.isfinite(scores.rmse) and 0.0 <= scores.rmse <= 90.0
+        assert 0.0 <= scores.pgp5 <= scores.pgp10 <= 1.0
+        assert shape.seconds[MODEL_KEY] > 0
+    improvement = report.model_improvement()
+    assert set(improvement) == {"clean", "noise_med", AVERAGE}
+    assert all(np.isfinite(value) for value in improvement.values())
+    assert "model vs best (%)" in report.format_table()
+
+
+def test_model_only_evaluation(tmp_path, rng):
+    points, normals = sphere_and_ellipsoid(rng)["sphere"]
+    write_shape(tmp_path, "ball_clean", points, normals, eval_indices=np.arange(16))
+    report = evaluate(
+        tmp_path,
+        ["ball_clean"],
+        model=GraphFit(GraphFitConfig.tiny()),
+        classical=False,
+        progress=False,
+    )
+    assert report.keys == (MODEL_KEY,) and report.ks == () and report.methods == ()
+    assert 0.0 <= report.average(MODEL_KEY).rmse <= 90.0
+    assert "best classical" not in report.format_table()
+
+
+# ------------------------------------------------------------------ constructed numbers
+def shape(name, setting, rmse, model=None):
+    """A ShapeResult whose classical (and model) RMSEs are given; PGPs derived from them."""
+    scores = {key: Scores(value, 1 - value / 90, 1 - value / 180) for key, value in rmse.items()}
+    if model is not None:
+        scores[MODEL_KEY] = Scores(model, 1 - model / 90, 1 - model / 180)
+    return ShapeResult(name, setting, 100, scores, {"classical": 0.5})
+
+
+def constructed_report():
+    """Methods pca, jet2 at k 16, 32, with ties between ks and between methods."""
+    return EvaluationReport(
+        shapes=(
+            # clean: jet2@16 best; pca's best k is 32.
+            shape(
+                "a_clean", "clean", {"pca@16": 5, "pca@32": 4, "jet2@16": 3, "jet2@32": 3.5}, 2.1
+            ),
+            # noise_low, two shapes: means pca 10 and 10 (tie: k = 16), jet2 9 and 9 (k = 16).
+            shape(
+                "a_noise_low",
+                "noise_low",
+                {"pca@16": 10, "pca@32": 8, "jet2@16": 12, "jet2@32": 9},
+                8,
+            ),
+            shape(
+                "b_noise_low",
+                "noise_low",
+                {"pca@16": 10, "pca@32": 12, "jet2@16": 6, "jet2@32": 9},
+                10,
+            ),
+            # gradient: pca@32 and jet2@16 tie at 6: the first method in order wins.
+            shape(
+                "a_gradient", "gradient", {"pca@16": 7, "pca@32": 6, "jet2@16": 6, "jet2@32": 8}, 3
+            ),
+        ),
+        ks=(32, 16),
+        methods=("pca", "jet2"),
+        has_model=True,
+    )
+
+
+def test_best_selection_is_the_argmin_with_documented_ties():
+    report = constructed_report()
+    assert report.ks == (16, 32)
+    assert report.settings == ("clean", "noise_low", "gradient")
+    chosen = {s: (c.method, c.k, c.scores.rmse) for s, c in report.best_classical().items()}
+    assert chosen == {
+        "clean": ("jet2", 16, 3),
+        "noise_low": ("jet2", 16, 9),
+        "gradient": ("pca", 32, 6),
+    }
+    pca = {s: (c.k, c.scores.rmse) for s, c in report.best_k("pca").items()}
+    assert pca == {"clean": (32, 4), "noise_low": (16, 10), "gradient": (32, 6)}
+    jet2 = {s: (c.k, c.scores.rmse) for s, c in report.best_k("jet2").items()}
+    assert jet2 == {"clean": (16, 3), "noise_low": (16, 9), "gradient": (16, 6)}
+    assert report.mean_of_choices(report.best_classical()).rmse == pytest.approx(6.0)
+    assert report.average(MODEL_KEY).rmse == pytest.approx((2.1 + 9 + 3) / 3)
+    improvement = report.model_improvement()
+    assert improvement["clean"] == pytest.approx(0.3)
+    assert improvement["noise_low"] == pytest.approx(0.0)
+    assert improvement["gradient"] == pytest.approx(0.5)
+    assert improvement[AVERAGE] == pytest.approx(1 - 4.7 / 6)
+    with pytest.raises(KeyError, match="no classical method 'jet3'"):
+        report.best_k("jet3")
+    with pytest.raises(KeyError, match="no scores for 'jet3@16'"):
+        report.setting_scores("jet3@16")
+
+
+def test_zero_best_classical_rmse_has_no_improvement():
+    report = EvaluationReport(
+        (shape("p_clean", "clean", {"pca@16": 0.0}, 1.0),), (16,), ("pca",), True
+    )
+    assert report.model_improvement() == {"clean": None, AVERAGE: None}
+    assert "n/a" in report.format_table()
+    assert json.loads(json.dumps(report.to_dict()))[AVERAGE]["model_improvement"] is None
+
+
+def test_json_round_trip(tmp_path, classical_report):
+    for report in (constructed_report(), classical_report):
+        path = tmp_path / "report.json"
+        report.to_json(path)
+        assert EvaluationReport.from_json(path) == report
+    data = json.loads(path.read_text())  # plain JSON with the aggregates spelled out
+    assert data["settings"] == ["clean", "noise_med"]
+    assert set(data["per_setting"]["clean"]) == {"shapes", "scores", "best_k", "best_classical"}
+    best = classical_report.best_classical()["noise_med"]
+    assert data["per_setting"]["noise_med"]["best_classical"] == best.to_dict()
+    assert data[AVERAGE]["scores"]["pca@64"]["rmse"] == classical_report.average("pca@64").rmse
+    data = constructed_report().to_dict()
+    assert data["per_setting"]["gradient"]["best_classical"]["method"] == "pca"
+    assert data["per_setting"]["clean"]["model_improvement"] == pytest.approx(0.3)
+    assert data[AVERAGE]["best_classical"]["rmse"] == pytest.approx(6.0)
+
+
+def test_table_lists_every_setting_and_row():
+    shapes = [
+        shape(f"s_{setting}", setting, {"pca@16": 2.0 + i, "jet2@16": 1.5 + i}, 1.0 + i)
+        for i, setting in enumerate(SETTINGS)
+    ]
+    table = EvaluationReport(tuple(shapes), (16,), ("pca", "jet2"), True).format_table()
+    header = table.splitlines()[0].split()
+    assert header == [*SETTINGS, AVERAGE]
+    for label in ("model", "best classical", "pca (best k)", "jet2 (best k)", "model vs best (%)"):
+        assert label in table
+    for title in ("RMSE (degrees)", "PGP5 (%)", "PGP10 (%)", "chosen (method@k)"):
+        assert title in table
+    model_row = next(line for line in table.splitlines() if line.startswith("model "))
+    assert model_row.split()[1:] == ["1.00", "2.00", "3.00", "4.00", "5.00", "6.00", "3.50"]
+    assert "+33.3" in table  # clean: 1 - 1.0 / 1.5
+    labels = ("", "shapes", "model", "best classical", "pca (best k)", "jet2 (best k)")
+    rows = [line for line in table.splitlines() if line[:22].strip() in labels and line]
+    assert len(rows) == 2 + 3 * 4 + 3  # header, shapes, 3 blocks of 4 rows, 3 chosen rows
+    assert len({len(line) for line in rows}) == 1  # fixed width
+
+
+@pytest.mark.parametrize(
+    ("name", "setting"),
+    [("bunny_noise_med", "noise_med"), ("a_b_clean", "clean"), ("x_striped", "striped")],
+)
+def test_setting_of_shape(name, setting):
+    assert setting_of_shape(name) == setting
+
+
+@pytest.mark.parametrize("name", ["bunny", "clean", "bunny_noise", "bunny-clean"])
+def test_setting_of_shape_rejects_other_names(name):
+    with pytest.raises(ValueError, match=f"cannot tell the setting of shape '{name}'"):
+        setting_of_shape(name)
+
+
+# ------------------------------------------------------------------ errors
+@pytest.mark.parametrize(
+    ("kwargs", "error", "message"),
+    [
+        (
+            {"shape_list": ["sphere_clean", "nope_clean"]},
+            FileNotFoundError,
+            r"1 listed shape\(s\) have no .xyz file \(points\).*nope_clean",
+        ),
+        ({"shape_list": "missing.txt"}, FileNotFoundError, "shape list not found"),
+        ({"shape_list": []}, ValueError, "empty shape_list"),
+        ({"shape_list": ["sphere_clean"] * 2}, ValueError, "names a shape twice"),
+        ({"shape_list": ["sphere"]}, ValueError, "cannot tell the setting of shape 'sphere'"),
+        ({"ks": (8,)}, ValueError, r"method 'jet3' needs k >= 10, got k=8"),
+        (
+            {"ks": (16, 6000)},
+            ValueError,
+            "'sphere_clean' has 5000 points, fewer than the 6000 neighbours of k=6000",
+        ),
+        ({"ks": ()}, ValueError, "at least one k"),
+        ({"methods": ("pca", "nls")}, ValueError, "unknown method 'nls'"),
+        ({"classical": False}, ValueError, "nothing to evaluate"),
+        ({"model": "model.pt"}, TypeError, "expected model to be a graphfit GraphFit, got str"),
+        ({"batch_size": 0}, ValueError, "expected batch_size to be an int >= 1, got 0"),
+        ({"setting_of": lambda name: AVERAGE}, ValueError, "expected a str other than 'average'"),
+    ],
+)
+def test_evaluate_error_messages(dataset, kwargs, error, message):
+    root, _ = dataset
+    arguments = {"shape_list": ["sphere_clean"], "progress": False, **kwargs}
+    if arguments["shape_list"] == "missing.txt":
+        arguments["shape_list"] = root / "missing.txt"
+    with pytest.raises(error, match=message):
+        evaluate(root, **arguments)
+
+
+def test_missing_ground_truth_is_reported_before_any_work(tmp_path, rng):
+    points, normals = sphere_and_ellipsoid(rng)["sphere"]
+    write_shape(tmp_path, "good_clean", points[:100], normals[:100])
+    write_shape(tmp_path, "bare_clean", points[:100], None)
+    with pytest.raises(FileNotFoundError, match=r"no .normals file \(ground-truth normals\)"):
+        evaluate(tmp_path, ["good_clean", "bare_clean"], progress=False)
+
+
+def test_model_patches_larger_than_the_shape_are_rejected(tmp_path, rng):
+    points, normals = sphere_and_ellipsoid(rng)["sphere"]
+    write_shape(tmp_path, "dot_clean", points[:20], normals[:20])
+    with pytest.raises(
+        ValueError, match="has 20 points, fewer than the 32 neighbours of the model"
+    ):
+        evaluate(
+            tmp_path,
+            ["dot_clean"],
+            model=GraphFit(GraphFitConfig.tiny()),
+            classical=False,
+            progress=False,
+        )
+
+
+def test_report_validation_messages(tmp_path):
+    incomplete = shape("a_clean", "clean", {"pca@16": 1.0})
+    with pytest.raises(ValueError, match=r"'a_clean' has no scores for \['pca@32'\]"):
+        EvaluationReport((incomplete,), (16, 32), ("pca",), False)
+    with pytest.raises(ValueError, match="has no scores for \\['model'\\]"):
+        EvaluationReport((incomplete,), (16,), ("pca",), True)
+    with pytest.raises(ValueError, match="appears twice"):
+        EvaluationReport((incomplete, incomplete), (16,), ("pca",), False)
+    with pytest.raises(ValueError, match="at least one shape"):
+        EvaluationReport((), (16,), ("pca",), False)
+    with pytest.raises(ValueError, match="expected a model or classical methods"):
+        EvaluationReport((incomplete,), (), (), False)
+    path = tmp_path / "other.json"
+    path.write_text(json.dumps({"format": "something", "version": 1}))
+    with pytest.raises(ValueError, match="expected a 'graphfit-evaluation' version 1 dict"):
+        EvaluationReport.from_json(path)

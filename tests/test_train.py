@@ -1,0 +1,665 @@
+"""Tests of graphfit.train: configs, the patch sampler, train() with checkpoints and resume, and
+dataset preparation. Data: two synthetic meshes (a sphere, a box) made here with numpy."""
+
+import csv
+import dataclasses
+import json
+import math
+import signal
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+import pytest
+import torch
+
+import graphfit.train as train_module
+from graphfit.data.meshes import SETTINGS
+from graphfit.data.pcpnet import read_shape, read_shape_list, write_shape
+from graphfit.metrics import angle_errors_deg
+from graphfit.nn import GraphFit, GraphFitConfig, LossConfig
+from graphfit.train import (
+    BEST_CHECKPOINT,
+    LAST_CHECKPOINT,
+    LOG_FILE,
+    STATE_FILE,
+    TRAINING_SETTINGS,
+    Interval,
+    PatchSampler,
+    TrainConfig,
+    load_train_config,
+    parse_overrides,
+    prepare_dataset,
+    run_length,
+    train,
+    training_step,
+    validate,
+    write_split_lists,
+)
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+TINY_TOML = CONFIGS / "tiny.toml"
+POINTS_PER_SHAPE = 3000
+EVAL_POINTS = 200
+SPHERE_SUBDIVISIONS = 4  # 2048 faces: facet normals within ~3 degrees of the radial direction
+
+
+# ---------------------------------------------------------------------------------------------
+# Synthetic data
+# ---------------------------------------------------------------------------------------------
+
+
+def _sphere_mesh(subdivisions: int) -> tuple[np.ndarray, np.ndarray]:
+    """A unit sphere: an octahedron whose faces are split in 4, ``subdivisions`` times."""
+    vertices = [np.array(v, dtype=np.float64) for v in np.vstack([np.eye(3), -np.eye(3)])]
+    faces = [
+        (0, 1, 2), (1, 3, 2), (3, 4, 2), (4, 0, 2),
+        (1, 0, 5), (3, 1, 5), (4, 3, 5), (0, 4, 5),
+    ]  # fmt: skip
+    for _ in range(subdivisions):
+        cache: dict[tuple[int, int], int] = {}
+        split = []
+        for a, b, c in faces:
+            ab, bc, ca = (_midpoint(vertices, cache, *edge) for edge in ((a, b), (b, c), (c, a)))
+            split += [(a, ab, ca), (ab, b, bc), (ca, bc, c), (ab, bc, ca)]
+        faces = split
+    return np.array(vertices), np.array(faces)
+
+
+def _midpoint(vertices: list, cache: dict, a: int, b: int) -> int:
+    """Index of the edge midpoint of (a, b) pushed onto the unit sphere, added once."""
+    key = (min(a, b), max(a, b))
+    if key not in cache:
+        middle = vertices[a] + vertices[b]
+        vertices.append(middle / np.linalg.norm(middle))
+        cache[key] = len(vertices) - 1
+    return cache[key]
+
+
+def _box_mesh() -> tuple[np.ndarray, np.ndarray]:
+    """An axis-aligned 2 x 1.5 x 1 box, 12 outward-facing triangles."""
+    corners = np.array([[x, y, z] for x in (0, 2) for y in (0, 1.5) for z in (0, 1)], float)
+    quads = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
+    faces = [tri for a, b, c, d in quads for tri in ((a, b, c), (a, c, d))]
+    return corners, np.array(faces)
+
+
+def _write_off(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
+    lines = ["OFF", f"{len(vertices)} {len(faces)} 0"]
+    lines += [" ".join(f"{x:.17g}" for x in v) for v in vertices]
+    lines += [f"3 {a} {b} {c}" for a, b, c in faces]
+    path.write_text("\n".join(lines) + "\n")
+
+
+@pytest.fixture(scope="session")
+def mesh_dir(tmp_path_factory) -> Path:
+    folder = tmp_path_factory.mktemp("meshes")
+    _write_off(folder / "sphere.off", *_sphere_mesh(SPHERE_SUBDIVISIONS))
+    _write_off(folder / "box.off", *_box_mesh())
+    return folder
+
+
+@pytest.fixture(scope="session")
+def dataset(mesh_dir, tmp_path_factory) -> Path:
+    """Training: the sphere in 4 settings; validation: the box in 6 settings."""
+    root = tmp_path_factory.mktemp("dataset")
+    prepare_dataset(mesh_dir, root, ["box"], count=POINTS_PER_SHAPE, eval_count=EVAL_POINTS)
+    return root
+
+
+@pytest.fixture
+def one_thread():
+    """One intra-op thread (deterministic reductions), the caller's setting restored after."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+def _config(dataset: Path, out_dir: Path, **overrides) -> TrainConfig:
+    """configs/tiny.toml on the synthetic dataset (4 training shapes: 2 steps per epoch)."""
+    base = {"data_root": str(dataset), "out_dir": str(out_dir)}
+    return load_train_config(TINY_TOML, {**base, **overrides})
+
+
+def _log(out_dir: Path) -> list[dict[str, str]]:
+    with (out_dir / LOG_FILE).open(newline="") as file:
+        return list(csv.DictReader(file))
+
+
+def _losses(out_dir: Path) -> list[tuple[str, ...]]:
+    """The deterministic columns of the step log (everything but the timing)."""
+    return [tuple(v for k, v in row.items() if k != "seconds") for row in _log(out_dir)]
+
+
+# ---------------------------------------------------------------------------------------------
+# TrainConfig
+# ---------------------------------------------------------------------------------------------
+
+BASE = {"data_root": "data", "out_dir": "out"}
+
+
+@pytest.mark.parametrize(
+    ("overrides", "error", "message"),
+    [
+        ({"data_root": ""}, ValueError, "expected a non-empty data_root, got data_root=''"),
+        ({"out_dir": 3}, TypeError, "expected out_dir to be a str, got 3"),
+        ({"train_list": " "}, ValueError, "expected a non-empty train_list"),
+        ({"model": "huge"}, ValueError, r"expected model.preset in \['paper', 'small', 'tiny'\]"),
+        ({"model": 3}, TypeError, "expected model to be a GraphFitConfig, a preset name or a"),
+        ({"model": {"preset": "tiny", "k1": 99}}, ValueError, "invalid model: .*k1 <= "),
+        ({"model": {"bogus": 1}}, ValueError, r"invalid model: .*unknown keys \['bogus'\]"),
+        ({"loss": {"lambda_consistency": -1.0}}, ValueError, "invalid loss: .*lambda_consistency"),
+        ({"loss": 0.1}, TypeError, "expected loss to be a LossConfig or a dict, got 0.1"),
+        ({"batch_size": 1}, ValueError, "expected batch_size >= 2, got batch_size=1"),
+        ({"batch_size": 8.0}, TypeError, "expected batch_size to be an int, got 8.0"),
+        ({"patches_per_shape": 0}, ValueError, "expected patches_per_shape >= 1, got .*=0"),
+        ({"epochs": 0}, ValueError, "expected epochs >= 1, got epochs=0"),
+        ({"validation_patches": 0}, ValueError, "expected validation_patches >= 1"),
+        ({"seed": -1}, ValueError, "expected seed >= 0, got seed=-1"),
+        ({"validation_seed": True}, TypeError, "expected validation_seed to be an int"),
+        ({"learning_rate": 0.0}, ValueError, "expected a finite learning_rate > 0, got .*=0.0"),
+        ({"lr_gamma": 2.0}, ValueError, "expected lr_gamma <= 1, got lr_gamma=2.0"),
+        ({"lr_gamma": math.nan}, ValueError, "expected a finite lr_gamma > 0"),
+        ({"lr_milestones": (0.8, 0.5)}, ValueError, "expected strictly increasing lr_milestones"),
+        (
+            {"lr_milestones": (0.5, 1.0)},
+            ValueError,
+            r"expected lr_milestones as fractions of the run in \(0, 1\)",
+        ),
+        ({"lr_milestones": ("a",)}, TypeError, "expected lr_milestones to be a list of numbers"),
+        ({"num_threads": 0}, ValueError, "expected num_threads >= 1, got num_threads=0"),
+        ({"max_steps": 0}, ValueError, "expected max_steps >= 1, got max_steps=0"),
+        ({"max_hours": 0}, ValueError, "expected a finite max_hours > 0, got max_hours=0"),
+        ({"max_hours": "1"}, TypeError, "expected max_hours to be a number, got '1'"),
+        ({"device": "gpu"}, ValueError, "expected a torch device such as 'cpu' or 'cuda', got"),
+        ({"device": 0}, TypeError, "expected device to be a str, got 0"),
+        ({"checkpoint_every": "5 hours"}, ValueError, "expected checkpoint_every as an int of"),
+        ({"checkpoint_every": 2.5}, TypeError, "expected checkpoint_every as an int of steps"),
+        (
+            {"checkpoint_every": "x steps"},
+            ValueError,
+            "expected checkpoint_every as an int .*, got checkpoint_every='x steps'",
+        ),
+        (
+            {"validate_every": "1.5 epochs"},
+            ValueError,
+            "expected validate_every of a whole number >= 1 of epochs, got '1.5 epochs'",
+        ),
+        (
+            {"validate_every": 0},
+            ValueError,
+            "expected validate_every of a whole number >= 1 of steps, got 0",
+        ),
+        (
+            {"validate_every": "-1 min"},
+            ValueError,
+            "expected validate_every of a finite > 0 minutes, got '-1 min'",
+        ),
+    ],
+)
+def test_config_validation_messages(overrides, error, message):
+    with pytest.raises(error, match=f"TrainConfig: {message}"):
+        TrainConfig(**{**BASE, **overrides})
+
+
+def test_config_missing_and_unknown_keys():
+    with pytest.raises(ValueError, match=r"missing required keys \['out_dir'\]"):
+        TrainConfig.from_dict({"data_root": "d"})
+    with pytest.raises(ValueError, match=r"unknown keys \['bogus'\]; valid keys are \["):
+        TrainConfig.from_dict({**BASE, "bogus": 1})
+
+
+def test_config_defaults_are_the_paper_schedule():
+    config = TrainConfig(**BASE)
+    assert config.model == GraphFitConfig.paper()
+    assert config.loss == LossConfig()
+    assert (config.batch_size, config.patches_per_shape, config.epochs) == (256, 1000, 600)
+    assert (config.learning_rate, config.lr_gamma) == (1e-3, 0.1)
+    assert run_length(config, 32) == (125, 75_000, (25_000, 62_500))  # epochs 200 and 500
+
+
+@pytest.mark.parametrize(
+    ("value", "interval", "text"),
+    [
+        (300, Interval(300, "steps"), "300 steps"),
+        ("2 epoch", Interval(2, "epochs"), "2 epochs"),
+        (" 1.5 min ", Interval(1.5, "minutes"), "1.5 minutes"),
+        ("10 Minutes", Interval(10.0, "minutes"), "10 minutes"),
+        ("0.123456789 min", Interval(0.123456789, "minutes"), "0.123456789 minutes"),
+        (12_345_678, Interval(12_345_678, "steps"), "12345678 steps"),
+    ],
+)
+def test_intervals(value, interval, text):
+    config = TrainConfig(**BASE, checkpoint_every=value)
+    assert config.checkpoint_interval == interval
+    assert config.checkpoint_every == text
+
+
+def test_config_round_trip_and_model_forms():
+    config = TrainConfig(**BASE, model={"preset": "tiny", "jet_order": 2}, lr_milestones=[0.5])
+    assert config.model == dataclasses.replace(GraphFitConfig.tiny(), jet_order=2)
+    assert config.lr_milestones == (0.5,)
+    data = config.to_dict()
+    assert isinstance(data["model"], dict) and isinstance(data["loss"], dict)
+    json.dumps(data)  # plain data
+    assert TrainConfig.from_dict(data) == config
+    assert TrainConfig(**BASE, model="small").model == GraphFitConfig.small()
+    assert TrainConfig(**{**BASE, "data_root": Path("x")}).data_root == "x"
+
+
+# ---------------------------------------------------------------------------------------------
+# TOML files and overrides
+# ---------------------------------------------------------------------------------------------
+
+
+def test_shipped_configs_load():
+    tiny = load_train_config(TINY_TOML)
+    assert tiny.model == GraphFitConfig.tiny() and tiny.num_threads == 1
+    small = load_train_config(CONFIGS / "small.toml")
+    assert small.model == GraphFitConfig.small()
+    assert (small.batch_size, small.max_hours, small.device) == (64, 1.5, "cpu")
+    assert small.validation_patches == 1000
+    assert small.checkpoint_interval == Interval(5.0, "minutes")
+    # 39 training meshes x 4 settings; at the measured ~38 patches/s on 2 threads the whole
+    # schedule fits max_hours with slack, and an epoch takes a few minutes
+    rate = 38
+    length = run_length(small, 39 * len(TRAINING_SETTINGS))
+    assert length == (156, 2496, (832, 2080))
+    hours = length.total_steps * small.batch_size / rate / 3600
+    assert 1.0 < hours < 0.85 * small.max_hours
+    assert 3 < length.steps_per_epoch * small.batch_size / rate / 60 < 5  # minutes per epoch
+    paper = load_train_config(CONFIGS / "paper.toml")
+    assert paper.model == GraphFitConfig.paper() and paper.device == "cuda"
+    assert run_length(paper, 32) == (125, 75_000, (25_000, 62_500))
+
+
+def test_overrides():
+    parsed = parse_overrides(
+        [
+            "batch_size=32",
+            "model.jet_order = 2",
+            "device=cuda",
+            "checkpoint_every=5 minutes",
+            "lr_milestones=[0.5, 0.9]",
+            "max_hours=0.25",
+            "out_dir=runs/x",
+        ]
+    )
+    assert parsed == {
+        "batch_size": 32,
+        "model.jet_order": 2,
+        "device": "cuda",
+        "checkpoint_every": "5 minutes",
+        "lr_milestones": [0.5, 0.9],
+        "max_hours": 0.25,
+        "out_dir": "runs/x",
+    }
+    parsed["device"] = "cpu"
+    config = load_train_config(TINY_TOML, parsed)
+    assert config.model == dataclasses.replace(GraphFitConfig.tiny(), jet_order=2)
+    assert (config.batch_size, config.max_hours, config.out_dir) == (32, 0.25, "runs/x")
+    assert config.lr_milestones == (0.5, 0.9)
+    small = load_train_config(TINY_TOML, {"model.preset": "small", "loss.lambda_log_weight": 0})
+    assert small.model == GraphFitConfig.small() and small.loss.lambda_log_weight == 0
+    with pytest.raises(ValueError, match="expected an override 'key=value', got 'batch_size'"):
+        parse_overrides(["batch_size"])
+
+
+def test_toml_errors(tmp_path):
+    with pytest.raises(ValueError, match=r"tiny.toml: unknown override key 'bogus'; valid keys"):
+        load_train_config(TINY_TOML, {"bogus": 1})
+    with pytest.raises(ValueError, match=r"unknown override key 'batch_size.x'"):
+        load_train_config(TINY_TOML, {"batch_size.x": 1})
+    with pytest.raises(ValueError, match=r"invalid model: .*unknown keys \['k9'\]"):
+        load_train_config(TINY_TOML, {"model.k9": 1})
+    with pytest.raises(ValueError, match="tiny.toml: TrainConfig: expected batch_size >= 2"):
+        load_train_config(TINY_TOML, {"batch_size": 1})
+    bad = tmp_path / "bad.toml"
+    bad.write_text("bogus = 1\n" + TINY_TOML.read_text())
+    with pytest.raises(ValueError, match=r"bad.toml: TrainConfig.from_dict: unknown keys \['bog"):
+        load_train_config(bad)
+    bad.write_text("batch_size = \n")
+    with pytest.raises(ValueError, match="bad.toml: invalid TOML"):
+        load_train_config(bad)
+    bad.write_text('out_dir = "o"\n')
+    with pytest.raises(ValueError, match=r"bad.toml: .*missing required keys \['data_root'\]"):
+        load_train_config(bad)
+    with pytest.raises(FileNotFoundError, match="config file not found"):
+        load_train_config(tmp_path / "missing.toml")
+
+
+# ---------------------------------------------------------------------------------------------
+# The patch sampler
+# ---------------------------------------------------------------------------------------------
+
+
+def test_sampler_ground_truth_is_in_the_patch_frame(dataset, generator):
+    config = GraphFitConfig.tiny()
+    sampler = PatchSampler(dataset, ["sphere_clean"], config, generator)
+    batch = sampler.sample(64)
+    shape = read_shape(dataset, "sphere_clean")
+    assert batch.points.shape == (64, config.points_per_patch, 3)
+    assert batch.gt_neighbor_normals.shape == (64, config.points_per_patch, 3)
+    world = torch.from_numpy(shape.normals)[batch.point_index]  # (B, 3)
+    expected = (batch.rotation.transpose(1, 2) @ world[:, :, None])[:, :, 0]  # R^T n
+    torch.testing.assert_close(batch.gt_normal, expected, rtol=0, atol=1e-6)
+    # the facet normals are close to the sphere's radial normals
+    radial = torch.from_numpy(shape.points)[batch.point_index]
+    radial_local = (batch.rotation.transpose(1, 2) @ radial[:, :, None])[:, :, 0]
+    assert angle_errors_deg(batch.gt_normal, radial_local).max() < 5
+    # the PCA z axis of the patch is close to the normal
+    assert batch.gt_normal[:, 2].abs().min() > 0.9
+    # neighbour normals: the same rotation applied to the normals of the patch points
+    idx = sampler._trees[0].extract_patches(batch.point_index, config.neighbors_per_patch).idx
+    neighbours = torch.from_numpy(shape.normals)[idx]  # (B, P, 3)
+    torch.testing.assert_close(
+        batch.gt_neighbor_normals, neighbours @ batch.rotation, rtol=0, atol=1e-6
+    )
+    # the query point is the first patch point, at the origin
+    assert batch.points[:, 0].abs().max() == 0
+
+
+def test_sampler_is_driven_by_its_generator(dataset):
+    names = read_shape_list(dataset / "train.txt")
+    config = GraphFitConfig.tiny()
+    first = PatchSampler(dataset, names, config, torch.Generator().manual_seed(3))
+    second = PatchSampler(dataset, names, config, torch.Generator().manual_seed(3))
+    torch.manual_seed(123)  # the global RNG plays no part
+    a = first.sample(16)
+    torch.manual_seed(456)
+    b = second.sample(16)
+    for x, y in zip(a, b, strict=True):
+        assert torch.equal(x, y)
+    assert not torch.equal(first.sample(16).point_index, a.point_index)
+
+
+def test_sampler_draws_equally_from_shapes(dataset, generator):
+    names = read_shape_list(dataset / "train.txt")
+    sampler = PatchSampler(dataset, names, GraphFitConfig.tiny(), generator)
+    counts = torch.bincount(sampler.sample(4000).shape_index, minlength=len(names))
+    assert len(sampler) == len(names) == 4
+    assert counts.min() > 900 and counts.max() < 1100  # 1000 expected, sd ~27
+
+
+def test_fixed_patches_spread_over_shapes_on_eval_points(dataset, generator):
+    names = read_shape_list(dataset / "validation.txt")
+    sampler = PatchSampler(dataset, names, GraphFitConfig.tiny(), generator)
+    batch = sampler.fixed_patches(50)
+    counts = torch.bincount(batch.shape_index, minlength=len(names)).tolist()
+    assert counts == [9, 9, 8, 8, 8, 8]
+    for index, name in enumerate(names):
+        chosen = batch.point_index[batch.shape_index == index]
+        assert len(set(chosen.tolist())) == len(chosen)  # no repeats
+        assert set(chosen.tolist()) <= set(read_shape(dataset, name).eval_indices.tolist())
+
+
+def test_sampler_errors(dataset, tmp_path, generator):
+    config = GraphFitConfig.tiny()
+    with pytest.raises(TypeError, match="PatchSampler: expected a CPU torch.Generator, got 0"):
+        PatchSampler(dataset, ["sphere_clean"], config, 0)
+    with pytest.raises(ValueError, match="PatchSampler: expected at least one shape name"):
+        PatchSampler(dataset, [], config, generator)
+    points = np.random.default_rng(0).normal(size=(40, 3))
+    write_shape(tmp_path, "bare", points, None)
+    with pytest.raises(ValueError, match="shape 'bare' in .* has no normals"):
+        PatchSampler(tmp_path, ["bare"], config, generator)
+    write_shape(tmp_path, "few", points[:20], points[:20])
+    with pytest.raises(ValueError, match="at least neighbors_per_patch = 32 points, got 20"):
+        PatchSampler(tmp_path, ["few"], config, generator)
+
+
+# ---------------------------------------------------------------------------------------------
+# Steps and validation
+# ---------------------------------------------------------------------------------------------
+
+
+def test_loss_decreases_on_a_fixed_batch(dataset, generator, one_thread):
+    names = read_shape_list(dataset / "train.txt")
+    batch = PatchSampler(dataset, names, GraphFitConfig.tiny(), generator).sample(16)
+    model = GraphFit(GraphFitConfig.tiny())
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
+    losses = [training_step(model, optimizer, batch, LossConfig())["loss"] for _ in range(30)]
+    assert losses[-1] < 0.65 * losses[0], losses  # about halves (0.50-0.56 over seeds 0-4)
+
+
+def test_training_step_rejects_a_non_finite_loss(dataset, generator):
+    batch = PatchSampler(dataset, ["sphere_clean"], GraphFitConfig.tiny(), generator).sample(4)
+    model = GraphFit(GraphFitConfig.tiny())
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    bad = batch._replace(gt_normal=torch.full_like(batch.gt_normal, math.nan))
+    optimizer = torch.optim.Adam(model.parameters())
+    with pytest.raises(FloatingPointError, match="training_step: the loss is not finite"):
+        training_step(model, optimizer, bad, LossConfig())
+    for name, value in model.state_dict().items():
+        if not name.endswith(("running_mean", "running_var", "num_batches_tracked")):
+            assert torch.equal(value, before[name]), name
+
+
+class _ConstantNormal(torch.nn.Module):
+    """Predicts the z axis for every patch."""
+
+    class Output(NamedTuple):
+        normal: torch.Tensor
+
+    def forward(self, points):
+        return self.Output(torch.tensor([0.0, 0.0, 1.0]).expand(len(points), 3))
+
+
+def test_validate_is_the_mean_of_per_shape_rmse(dataset, generator):
+    names = read_shape_list(dataset / "validation.txt")
+    batch = PatchSampler(dataset, names, GraphFitConfig.tiny(), generator).fixed_patches(40)
+    model = _ConstantNormal().train()
+    result = validate(model, batch, batch_size=7)
+    assert model.training  # mode restored
+    z = torch.tensor([0.0, 0.0, 1.0]).expand(40, 3)
+    errors = angle_errors_deg(z, batch.gt_normal)
+    per_shape = [errors[batch.shape_index == s].square().mean().sqrt() for s in range(6)]
+    assert result["rmse_deg"] == pytest.approx(torch.stack(per_shape).mean().item(), rel=1e-12)
+    assert result["pgp5"] == pytest.approx((errors < 5).double().mean().item())
+    assert result["pgp10"] == pytest.approx((errors < 10).double().mean().item())
+
+
+# ---------------------------------------------------------------------------------------------
+# train()
+# ---------------------------------------------------------------------------------------------
+
+
+def test_train_writes_checkpoints_that_load(dataset, tmp_path):
+    config = _config(dataset, tmp_path / "run")
+    path = train(config, progress=False)
+    assert path == tmp_path / "run" / LAST_CHECKPOINT
+    written = sorted(p.name for p in (tmp_path / "run").iterdir())
+    assert written == [BEST_CHECKPOINT, "config.json", LAST_CHECKPOINT, STATE_FILE, LOG_FILE]
+    last = torch.load(path, weights_only=True)
+    meta = last["metadata"]
+    assert TrainConfig.from_dict(meta["train_config"]) == config
+    assert (meta["step"], meta["epoch"], meta["total_steps"]) == (4, 2, 4)
+    assert meta["patches_seen"] == 4 * config.batch_size
+    assert meta["device"] == "cpu" and meta["torch_version"] == str(torch.__version__)
+    assert meta["graphfit_version"] and meta["elapsed_hours"] > 0
+    assert meta["git_hash"] is None or len(meta["git_hash"]) >= 40
+    history = meta["validation_history"]
+    assert [entry["step"] for entry in history] == [2, 4]  # every epoch of 2 steps
+    assert meta["best_validation_rmse_deg"] == min(entry["rmse_deg"] for entry in history)
+    assert all(0 <= entry["rmse_deg"] <= 90 for entry in history)
+    best = torch.load(tmp_path / "run" / BEST_CHECKPOINT, weights_only=True)
+    assert best["metadata"]["step"] == meta["best_step"]
+
+    state = torch.load(tmp_path / "run" / STATE_FILE, weights_only=True)
+    for loaded in (GraphFit.from_checkpoint(path), GraphFit.from_checkpoint(best)):
+        assert loaded.config == config.model and not loaded.training
+    model = GraphFit.from_checkpoint(path)
+    for name, value in model.state_dict().items():
+        assert torch.equal(value, state["model"][name])
+    assert len(_log(tmp_path / "run")) == 4
+
+
+def test_train_is_deterministic(dataset, tmp_path):
+    train(_config(dataset, tmp_path / "a"), progress=False)
+    train(_config(dataset, tmp_path / "b"), progress=False)
+    train(_config(dataset, tmp_path / "c", seed=1), progress=False)
+    assert _losses(tmp_path / "a") == _losses(tmp_path / "b")
+    assert _losses(tmp_path / "a") != _losses(tmp_path / "c")
+
+
+def test_resume_repeats_the_uninterrupted_run(dataset, tmp_path):
+    # 4 steps per epoch, 8 steps; the lr drops at steps 4 and 6, after the interruption.
+    settings = {"patches_per_shape": 8}
+    full = train(_config(dataset, tmp_path / "full", **settings), progress=False)
+    part = _config(dataset, tmp_path / "part", max_steps=3, **settings)
+    train(part, progress=False)
+    assert torch.load(tmp_path / "part" / STATE_FILE, weights_only=True)["step"] == 3
+    rest = _config(dataset, tmp_path / "part", **settings)  # max_steps may change on resume
+    resumed = train(rest, resume=tmp_path / "part" / STATE_FILE, progress=False)
+
+    assert _losses(tmp_path / "part") == _losses(tmp_path / "full")
+    lrs = [float(row["lr"]) for row in _log(tmp_path / "full")]
+    assert lrs == pytest.approx([1e-3] * 4 + [1e-4] * 2 + [1e-5] * 2)
+    a, b = torch.load(full, weights_only=True), torch.load(resumed, weights_only=True)
+    for name, value in a["state_dict"].items():
+        assert torch.equal(value, b["state_dict"][name]), name
+    for key in ("step", "epoch", "patches_seen"):
+        assert a["metadata"][key] == b["metadata"][key]
+    # the resumed run validated once more (when it stopped at step 3)
+    assert [e["step"] for e in b["metadata"]["validation_history"]] == [3, 4, 8]
+    last_a, last_b = (
+        a["metadata"]["validation_history"][-1],
+        b["metadata"]["validation_history"][-1],
+    )
+    for key in ("step", "rmse_deg", "pgp5", "pgp10"):
+        assert last_a[key] == last_b[key], key
+    sa = torch.load(tmp_path / "full" / STATE_FILE, weights_only=True)
+    sb = torch.load(tmp_path / "part" / STATE_FILE, weights_only=True)
+    assert torch.equal(sa["generator"], sb["generator"])
+    assert sa["scheduler"]["last_epoch"] == sb["scheduler"]["last_epoch"] == 8
+
+
+def test_train_never_overwrites_a_run(dataset, tmp_path):
+    config = _config(dataset, tmp_path / "run", max_steps=1)
+    train(config, progress=False)
+    with pytest.raises(FileExistsError, match="last_state.pt exists: pass resume= to continue"):
+        train(config, progress=False)
+    # resuming a finished run adds no step and no second validation at the same step
+    path = train(config, resume=tmp_path / "run", progress=False)
+    meta = torch.load(path, weights_only=True)["metadata"]
+    assert meta["step"] == 1 and len(meta["validation_history"]) == 1
+
+
+def test_resume_rejects_another_config(dataset, tmp_path):
+    train(_config(dataset, tmp_path / "run", max_steps=1), progress=False)
+    other = _config(dataset, tmp_path / "run", learning_rate=0.01)
+    with pytest.raises(
+        ValueError, match=r"cannot resume .*\(learning_rate: saved 0.001, given 0.01\); only \["
+    ):
+        train(other, resume=tmp_path / "run", progress=False)
+    with pytest.raises(FileNotFoundError, match="resume state not found"):
+        train(other, resume=tmp_path / "nowhere.pt", progress=False)
+
+
+def test_max_hours_stops_after_the_first_step(dataset, tmp_path):
+    path = train(_config(dataset, tmp_path / "run", max_hours=1e-9), progress=False)
+    meta = torch.load(path, weights_only=True)["metadata"]
+    assert meta["step"] == 1 and [e["step"] for e in meta["validation_history"]] == [1]
+    assert torch.load(tmp_path / "run" / STATE_FILE, weights_only=True)["step"] == 1
+    assert (tmp_path / "run" / BEST_CHECKPOINT).is_file()
+    assert len(_log(tmp_path / "run")) == 1
+
+
+def test_ctrl_c_stops_cleanly_and_twice_interrupts(dataset, tmp_path, monkeypatch):
+    handler = signal.getsignal(signal.SIGINT)
+    calls = []
+
+    def interrupted_step(*args, signals=1):
+        calls.append(1)
+        if len(calls) == 2:
+            for _ in range(signals):
+                signal.raise_signal(signal.SIGINT)
+        return training_step(*args)
+
+    monkeypatch.setattr(train_module, "training_step", interrupted_step)
+    path = train(_config(dataset, tmp_path / "run"), progress=False)
+    assert torch.load(path, weights_only=True)["metadata"]["step"] == 2
+    assert signal.getsignal(signal.SIGINT) is handler
+
+    calls.clear()
+    monkeypatch.setattr(
+        train_module, "training_step", lambda *args: interrupted_step(*args, signals=2)
+    )
+    with pytest.raises(KeyboardInterrupt):
+        train(_config(dataset, tmp_path / "again"), progress=False)
+    assert signal.getsignal(signal.SIGINT) is handler
+
+
+def test_train_restores_threads_and_global_rng(dataset, tmp_path, one_thread):
+    torch.set_num_threads(2)  # tiny.toml trains with 1
+    torch.manual_seed(7)
+    expected = torch.rand(3)
+    torch.manual_seed(7)
+    train(_config(dataset, tmp_path / "run", max_steps=1), progress=False)
+    assert torch.get_num_threads() == 2
+    assert torch.equal(torch.rand(3), expected)
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the error without CUDA")
+def test_cuda_unavailable_is_an_error(dataset, tmp_path):
+    with pytest.raises(ValueError, match="train: device 'cuda' requested but CUDA is not"):
+        train(_config(dataset, tmp_path / "run", device="cuda"), progress=False)
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_train_on_cuda(dataset, tmp_path):
+    path = train(_config(dataset, tmp_path / "run", device="cuda"), progress=False)
+    meta = torch.load(path, weights_only=True, map_location="cpu")["metadata"]
+    assert meta["device"] == "cuda" and meta["step"] == 4
+    train(_config(dataset, tmp_path / "run", device="cuda"), resume=tmp_path / "run")
+    GraphFit.from_checkpoint(path)
+
+
+def test_train_rejects_other_configs():
+    with pytest.raises(TypeError, match="train: expected a TrainConfig, got dict"):
+        train(dict(BASE))
+
+
+# ---------------------------------------------------------------------------------------------
+# Dataset preparation
+# ---------------------------------------------------------------------------------------------
+
+
+def test_prepare_dataset_lists(dataset):
+    assert read_shape_list(dataset / "train.txt") == [
+        f"sphere_{setting}" for setting in TRAINING_SETTINGS
+    ]
+    assert read_shape_list(dataset / "validation.txt") == [f"box_{s}" for s in SETTINGS]
+    for setting in SETTINGS:
+        assert read_shape_list(dataset / f"validation_{setting}.txt") == [f"box_{setting}"]
+    info = json.loads((dataset / "dataset.json").read_text())
+    assert info["train_meshes"] == ["sphere"] and info["validation_meshes"] == ["box"]
+    assert (info["count"], info["eval_count"], info["seed"]) == (POINTS_PER_SHAPE, EVAL_POINTS, 0)
+    assert info["validation_setting_lists"]["striped"] == "validation_striped.txt"
+    # generate_dataset's own lists cover every mesh
+    assert read_shape_list(dataset / "clean.txt") == ["sphere_clean", "box_clean"]
+    assert len(read_shape(dataset, "box_noise_med").points) == POINTS_PER_SHAPE
+
+
+def test_prepare_dataset_errors(mesh_dir, tmp_path):
+    out = tmp_path / "out"
+    with pytest.raises(ValueError, match=r"validation meshes \['cow'\] are not in .*available"):
+        prepare_dataset(mesh_dir, out, ["cow"])
+    with pytest.raises(ValueError, match="at least one validation and one training mesh"):
+        prepare_dataset(mesh_dir, out, ["box", "sphere"])
+    with pytest.raises(ValueError, match="at least one validation and one training mesh"):
+        prepare_dataset(mesh_dir, out, [])
+    with pytest.raises(ValueError, match="validation_meshes lists a mesh twice"):
+        prepare_dataset(mesh_dir, out, ["box", "box"])
+    with pytest.raises(TypeError, match="expected validation_meshes to be a list of mesh stems"):
+        prepare_dataset(mesh_dir, out, "box")
+    with pytest.raises(FileNotFoundError, match="mesh folder not found"):
+        prepare_dataset(tmp_path / "none", out, ["box"])
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ValueError, match="no mesh files"):
+        prepare_dataset(tmp_path / "empty", out, ["box"])
+    assert not out.exists()
+    with pytest.raises(ValueError, match=r"disjoint training and validation meshes.*\['a'\]"):
+        write_split_lists(out, ["a"], ["a"])
