@@ -4,12 +4,14 @@ gather), forward and forward+backward.
     python benchmarks/bench_edge_features.py [--quick]
 """
 
-import torch
-import torch.utils.benchmark as benchmark
+import functools
 
-from common import Row, parse_args, print_environment, print_ratios, thread_counts, time_it
+import torch
+
 from graphfit.ops import edge_features
 from graphfit.ops.reference import edge_features_ref
+
+from common import parse_args, print_environment, print_ratios, sweep
 
 FULL_SIZE = (256, 64, 256, 40)  # patches B, channels C, points P, neighbours k (the issue's)
 QUICK_SIZE = (16, 64, 128, 20)
@@ -25,6 +27,17 @@ def check_against_reference(features, k):
     print("check: indices and edges equal to the reference")
 
 
+def forward(implementation, features, k):
+    with torch.no_grad():
+        implementation(features, k)
+
+
+def forward_backward(implementation, features, k):
+    leaf = features.detach().requires_grad_()
+    edges = implementation(leaf, k).edges
+    edges.backward(torch.ones_like(edges))
+
+
 def main():
     args = parse_args(__doc__)
     batch, channels, points, k = QUICK_SIZE if args.quick else FULL_SIZE
@@ -32,26 +45,17 @@ def main():
     features = torch.randn(batch, channels, points, generator=torch.Generator().manual_seed(0))
     check_against_reference(features, k)
     label = f"edge_features B={batch}, C={channels}, P={points}, k={k}"
-    measurements, rows = [], []
-    for pass_name in ("forward", "forward+backward"):
-        for threads in thread_counts():
-            seconds = {}
-            for name, implementation in IMPLEMENTATIONS.items():
-                if pass_name == "forward":
-                    def fn(implementation=implementation):
-                        with torch.no_grad():
-                            implementation(features, k)
-                else:
-                    def fn(implementation=implementation):
-                        leaf = features.detach().requires_grad_()
-                        edges = implementation(leaf, k).edges
-                        edges.backward(torch.ones_like(edges))
-                measurement = time_it(fn, label, f"{pass_name}, {threads} threads", name,
-                                      threads, args.quick)
-                measurements.append(measurement)
-                seconds[name] = measurement.median
-            rows.append(Row(f"{pass_name}, {threads} thr", batch, seconds))
-    benchmark.Compare(measurements).print()
+    cases = {
+        "forward": {
+            name: functools.partial(forward, implementation, features, k)
+            for name, implementation in IMPLEMENTATIONS.items()
+        },
+        "forward+backward": {
+            name: functools.partial(forward_backward, implementation, features, k)
+            for name, implementation in IMPLEMENTATIONS.items()
+        },
+    }
+    rows = sweep(label, cases, dict.fromkeys(cases, batch), args.quick)
     print_ratios(label, rows, "graphfit C++", "patches")
 
 

@@ -12,11 +12,11 @@ import math
 
 import numpy as np
 import torch
-import torch.utils.benchmark as benchmark
 from scipy.spatial import cKDTree
 
-from common import Row, parse_args, print_environment, print_ratios, thread_counts, time_it
 from graphfit.ops import KDTree, extract_patches
+
+from common import parse_args, print_environment, print_ratios, sweep
 
 FULL_SIZE = (1_000_000, 100_000, 256)  # cloud points, centres, k (the benchmark)
 QUICK_SIZE = (100_000, 10_000, 64)
@@ -49,10 +49,13 @@ def check_against_scipy(points, centers, k):
     ours = extract_patches(points, sample, k)
     cloud = points.numpy()
     idx, patches, _, scale = scipy_patches(cKDTree(cloud), cloud, sample.numpy(), k)
-    assert all(set(a) == set(b) for a, b in zip(ours.idx.numpy(), idx)), "neighbour sets differ"
+    assert all(set(a) == set(b) for a, b in zip(ours.idx.numpy(), idx, strict=True)), (
+        "neighbour sets differ"
+    )
     np.testing.assert_allclose(ours.scale.numpy(), scale, rtol=1e-5)
-    np.testing.assert_allclose(np.abs(ours.patches.numpy()).sum(1), np.abs(patches).sum(1),
-                               rtol=1e-3, atol=1e-3 * k)
+    np.testing.assert_allclose(
+        np.abs(ours.patches.numpy()).sum(1), np.abs(patches).sum(1), rtol=1e-3, atol=1e-3 * k
+    )
     print("check: neighbour sets equal to cKDTree's; scales and patch spreads agree")
 
 
@@ -68,30 +71,23 @@ def main():
     scipy_tree = cKDTree(cloud)
     our_tree = KDTree(points)
     label = f"patches: N={cloud_size:,}, Q={query_count:,}, k={k}"
-    measurements, rows = [], []
-    build = {
-        "graphfit C++": lambda: KDTree(points),
-        "scipy cKDTree + numpy": lambda: cKDTree(cloud),
+    cases = {
+        "build tree": {
+            "graphfit C++": lambda: KDTree(points),
+            "scipy cKDTree + numpy": lambda: cKDTree(cloud),
+        },
+        "query patches": {
+            "graphfit C++": lambda: our_tree.extract_patches(centers, k),
+            "scipy cKDTree + numpy": lambda: scipy_patches(scipy_tree, cloud, centers.numpy(), k),
+        },
     }
-    query = {
-        "graphfit C++": lambda: our_tree.extract_patches(centers, k),
-        "scipy cKDTree + numpy": lambda: scipy_patches(scipy_tree, cloud, centers.numpy(), k),
-    }
-    for stage, functions, items in (("build tree", build, cloud_size),
-                                    ("query patches", query, query_count)):
-        for threads in thread_counts():
-            seconds = {}
-            for name, fn in functions.items():
-                measurement = time_it(fn, label, f"{stage}, {threads} threads", name, threads,
-                                      args.quick)
-                measurements.append(measurement)
-                seconds[name] = measurement.median
-            rows.append(Row(f"{stage}, {threads} thr", items, seconds))
-    benchmark.Compare(measurements).print()
+    rows = sweep(label, cases, {"build tree": cloud_size, "query patches": query_count}, args.quick)
     print("(scipy's query uses workers=-1, all cores, whatever the torch thread count)")
     print_ratios(label, rows, "graphfit C++", "items")
-    print(f"rates: 'build tree' items are points indexed; 'query patches' items are patches; "
-          f"ln(N) = {math.log(cloud_size):.1f}")
+    print(
+        f"rates: 'build tree' items are points indexed; 'query patches' items are patches; "
+        f"ln(N) = {math.log(cloud_size):.1f}"
+    )
 
 
 if __name__ == "__main__":

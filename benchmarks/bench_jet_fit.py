@@ -7,13 +7,15 @@ Columns: the C++ operator; graphfit.ops.reference.jet_fit_ref; and a DeepFit-sty
 fastest plain-PyTorch formulation we know.
 """
 
-import torch
-import torch.utils.benchmark as benchmark
+import functools
 
-from common import Row, parse_args, print_environment, print_ratios, thread_counts, time_it
+import torch
+
 from graphfit.ops import jet_fit
 from graphfit.ops.reference import jet_fit_ref, jet_monomials
 from graphfit.synthetic import height_field_patches
+
+from common import parse_args, print_environment, print_ratios, sweep
 
 ORDER = 3
 FULL_SIZE = (16384, 256)  # patches, points per patch (the issue's benchmark)
@@ -30,23 +32,42 @@ def deepfit_style_solver(points, weights, order):
     powers = jet_monomials(order)
     basis = torch.stack([u**a * v**b for a, b in powers], -1)  # (B, P, n)
     weighted = basis * weights[..., None]
-    gamma = torch.linalg.solve(weighted.transpose(1, 2) @ basis,
-                               (weighted.transpose(1, 2) @ z[..., None]))[..., 0]
+    gamma = torch.linalg.solve(
+        weighted.transpose(1, 2) @ basis, (weighted.transpose(1, 2) @ z[..., None])
+    )[..., 0]
     degrees = torch.tensor([a + b for a, b in powers])
     beta = gamma / h**degrees
-    slope_x = sum(gamma[:, k, None] * a * u ** max(a - 1, 0) * v**b
-                  for k, (a, b) in enumerate(powers) if a) / h
-    slope_y = sum(gamma[:, k, None] * b * u**a * v ** max(b - 1, 0)
-                  for k, (a, b) in enumerate(powers) if b) / h
+    slope_x = (
+        sum(
+            gamma[:, k, None] * a * u ** max(a - 1, 0) * v**b
+            for k, (a, b) in enumerate(powers)
+            if a
+        )
+        / h
+    )
+    slope_y = (
+        sum(
+            gamma[:, k, None] * b * u**a * v ** max(b - 1, 0)
+            for k, (a, b) in enumerate(powers)
+            if b
+        )
+        / h
+    )
     ones = torch.ones_like(beta[:, 1])
-    normal = torch.nn.functional.normalize(torch.stack([-beta[:, 1], -beta[:, 2], ones], -1), dim=-1)
+    normal = torch.nn.functional.normalize(
+        torch.stack([-beta[:, 1], -beta[:, 2], ones], -1), dim=-1
+    )
     neighbor = torch.nn.functional.normalize(
-        torch.stack([-slope_x, -slope_y, torch.ones_like(slope_x)], -1), dim=-1)
+        torch.stack([-slope_x, -slope_y, torch.ones_like(slope_x)], -1), dim=-1
+    )
     return beta, normal, neighbor
 
 
-IMPLEMENTATIONS = {"graphfit C++": jet_fit, "reference.py": jet_fit_ref,
-                   "DeepFit-style torch": deepfit_style_solver}
+IMPLEMENTATIONS = {
+    "graphfit C++": jet_fit,
+    "reference.py": jet_fit_ref,
+    "DeepFit-style torch": deepfit_style_solver,
+}
 
 
 def make_inputs(batch, points, dtype):
@@ -63,11 +84,26 @@ def check_against_reference(patches, weights):
     expected = jet_fit_ref(patches[sample].double(), weights[sample].double(), ORDER)
     for name, implementation in IMPLEMENTATIONS.items():
         beta, normal, neighbor = implementation(patches[sample], weights[sample], ORDER)[:3]
-        torch.testing.assert_close(normal.double(), expected.normal, rtol=0, atol=1e-3,
-                                   msg=f"{name}: normals differ from the reference")
-        torch.testing.assert_close(neighbor.double(), expected.neighbor_normals, rtol=0,
-                                   atol=1e-3, msg=f"{name}: neighbour normals differ")
+        torch.testing.assert_close(
+            normal.double(),
+            expected.normal,
+            rtol=0,
+            atol=1e-3,
+            msg=f"{name}: normals differ from the reference",
+        )
+        torch.testing.assert_close(
+            neighbor.double(),
+            expected.neighbor_normals,
+            rtol=0,
+            atol=1e-3,
+            msg=f"{name}: neighbour normals differ",
+        )
     print("check: all implementations agree with the float64 reference (atol 1e-3 on normals)")
+
+
+def forward(implementation, patches, weights):
+    with torch.no_grad():
+        implementation(patches, weights, ORDER)
 
 
 def forward_backward(implementation, patches, weights):
@@ -84,26 +120,21 @@ def main():
     print_environment(dtype)
     patches, weights = make_inputs(batch, points, dtype)
     check_against_reference(patches, weights)
-    measurements, rows = [], []
-    for pass_name in ("forward", "forward+backward"):
-        for threads in thread_counts():
-            seconds = {}
-            for name, implementation in IMPLEMENTATIONS.items():
-                if pass_name == "forward":
-                    def fn(implementation=implementation):
-                        with torch.no_grad():
-                            implementation(patches, weights, ORDER)
-                else:
-                    def fn(implementation=implementation):
-                        forward_backward(implementation, patches, weights)
-                measurement = time_it(fn, f"jet_fit order {ORDER}, B={batch}, P={points}",
-                                      f"{pass_name}, {threads} threads", name, threads, args.quick)
-                measurements.append(measurement)
-                seconds[name] = measurement.median
-            rows.append(Row(f"{pass_name}, {threads} thr", batch, seconds))
-    benchmark.Compare(measurements).print()
-    print_ratios(f"jet_fit B={batch} P={points} order {ORDER} {dtype}", rows, "graphfit C++",
-                 "patches")
+    label = f"jet_fit order {ORDER}, B={batch}, P={points}"
+    cases = {
+        "forward": {
+            name: functools.partial(forward, implementation, patches, weights)
+            for name, implementation in IMPLEMENTATIONS.items()
+        },
+        "forward+backward": {
+            name: functools.partial(forward_backward, implementation, patches, weights)
+            for name, implementation in IMPLEMENTATIONS.items()
+        },
+    }
+    rows = sweep(label, cases, dict.fromkeys(cases, batch), args.quick)
+    print_ratios(
+        f"jet_fit B={batch} P={points} order {ORDER} {dtype}", rows, "graphfit C++", "patches"
+    )
 
 
 if __name__ == "__main__":

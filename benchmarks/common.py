@@ -9,7 +9,15 @@ from dataclasses import dataclass
 import torch
 import torch.utils.benchmark as benchmark
 
-__all__ = ["Row", "parse_args", "print_environment", "print_ratios", "thread_counts", "time_it"]
+__all__ = [
+    "Row",
+    "parse_args",
+    "print_environment",
+    "print_ratios",
+    "sweep",
+    "thread_counts",
+    "time_it",
+]
 
 # Minimum measuring time per timed statement (torch.utils.benchmark.Timer.blocked_autorange).
 MIN_RUN_TIME_S = 1.0
@@ -35,16 +43,57 @@ def print_environment(dtype: torch.dtype) -> None:
             cpu = next(line.split(":", 1)[1].strip() for line in cpuinfo if "model name" in line)
     except (OSError, StopIteration):
         pass
-    print(f"torch {torch.__version__} | cores {os.cpu_count()} | torch threads "
-          f"{torch.get_num_threads()} | CPU {cpu} | dtype {dtype}")
+    print(
+        f"torch {torch.__version__} | cores {os.cpu_count()} | torch threads "
+        f"{torch.get_num_threads()} | CPU {cpu} | dtype {dtype}"
+    )
 
 
-def time_it(fn: Callable[[], object], label: str, sub_label: str, description: str,
-            threads: int, quick: bool) -> benchmark.Measurement:
+def time_it(
+    fn: Callable[[], object],
+    label: str,
+    sub_label: str,
+    description: str,
+    threads: int,
+    quick: bool,
+) -> benchmark.Measurement:
     """Median wall time of ``fn()`` at ``threads`` threads (torch.utils.benchmark)."""
-    timer = benchmark.Timer(stmt="fn()", globals={"fn": fn}, label=label, sub_label=sub_label,
-                            description=description, num_threads=threads)
+    timer = benchmark.Timer(
+        stmt="fn()",
+        globals={"fn": fn},
+        label=label,
+        sub_label=sub_label,
+        description=description,
+        num_threads=threads,
+    )
     return timer.blocked_autorange(min_run_time=QUICK_MIN_RUN_TIME_S if quick else MIN_RUN_TIME_S)
+
+
+def sweep(
+    label: str,
+    cases: dict[str, dict[str, Callable[[], object]]],
+    items: dict[str, int],
+    quick: bool,
+) -> list["Row"]:
+    """Times every implementation of every case at 1 and all threads, prints the
+    torch.utils.benchmark comparison table and returns one :class:`Row` per case and thread count.
+
+    Args:
+        label: the table's title.
+        cases: case name (e.g. "forward") -> implementation name -> a call running it once.
+        items: case name -> work items per call, for the rates.
+    """
+    measurements, rows = [], []
+    for case, implementations in cases.items():
+        for threads in thread_counts():
+            seconds = {}
+            for name, fn in implementations.items():
+                measurement = time_it(fn, label, f"{case}, {threads} threads", name, threads, quick)
+                measurements.append(measurement)
+                seconds[name] = measurement.median
+            rows.append(Row(f"{case}, {threads} thr", items[case], seconds))
+    benchmark.Compare(measurements).print()
+    return rows
 
 
 @dataclass(frozen=True)
@@ -67,6 +116,8 @@ def print_ratios(title: str, rows: Sequence[Row], ours: str, unit: str) -> None:
     for row in rows:
         line = f"{row.name:<36} {row.items / row.seconds[ours]:>22,.0f}"
         for name in others:
-            line += (f" {row.items / row.seconds[name]:>24,.0f}"
-                     f" {row.seconds[name] / row.seconds[ours]:>16.2f}")
+            line += (
+                f" {row.items / row.seconds[name]:>24,.0f}"
+                f" {row.seconds[name] / row.seconds[ours]:>16.2f}"
+            )
         print(line)

@@ -5,9 +5,12 @@ Importing the package loads the C++ operator library (``graphfit._C``) and nothi
 
 import torch  # noqa: F401  (libtorch must be loaded before the operator library)
 
-from graphfit import _C  # noqa: F401  (registers the graphfit:: operators)
-from graphfit import ops
-from graphfit import losses, nn
+from graphfit import (
+    _C,  # noqa: F401  (registers the graphfit:: operators)
+    losses,
+    nn,
+    ops,
+)
 from graphfit.nn import GraphFit, GraphFitConfig
 
 __version__ = "0.1.0"

@@ -1,11 +1,11 @@
 """The ``graphfit`` command line: a thin shell over the library functions.
 
-    graphfit demo                               normals of the shipped demo cloud, with errors
-    graphfit estimate INPUT -o OUTPUT           normals of a point cloud file (PLY, XYZ, NPY, LAS/LAZ)
-    graphfit prepare-data MESHES OUT --validation NAME ...
-                                                a PCPNet-format dataset from meshes, with splits
-    graphfit train --config FILE [--set KEY=VALUE ...] [--resume STATE]
-    graphfit evaluate --data ROOT --list FILE [--checkpoint PATH] [--json OUT]
+graphfit demo                               normals of the shipped demo cloud, with errors
+graphfit estimate INPUT -o OUTPUT           normals of a point cloud file (PLY, XYZ, NPY, LAS/LAZ)
+graphfit prepare-data MESHES OUT --validation NAME ...
+                                            a PCPNet-format dataset from meshes, with splits
+graphfit train --config FILE [--set KEY=VALUE ...] [--resume STATE]
+graphfit evaluate --data ROOT --list FILE [--checkpoint PATH] [--json OUT]
 """
 
 import argparse
@@ -34,9 +34,15 @@ def _estimate(args: argparse.Namespace) -> int:
     from graphfit.io import read_point_cloud, write_point_cloud
 
     cloud = read_point_cloud(args.input)
-    normals = estimate_normals(cloud.points, model=_load_model(args.checkpoint),
-                               batch_size=args.batch_size, num_threads=args.threads,
-                               progress=not args.quiet)
+    normals = estimate_normals(
+        cloud.points,
+        model=_load_model(args.checkpoint),
+        batch_size=args.batch_size,
+        num_threads=args.threads,
+        orient=args.orient,
+        viewpoint=args.viewpoint,
+        progress=not args.quiet,
+    )
     write_point_cloud(args.output, cloud.points, normals)
     if not args.quiet:
         print(f"wrote {len(normals):,} points with normals to {args.output}")
@@ -46,10 +52,18 @@ def _estimate(args: argparse.Namespace) -> int:
 def _prepare_data(args: argparse.Namespace) -> int:
     from graphfit.train import prepare_dataset
 
-    summary = prepare_dataset(args.meshes, args.out, args.validation, count=args.count,
-                              eval_count=args.eval_count, seed=args.seed)
-    print(f"wrote {len(summary['train_shapes'])} training and "
-          f"{len(summary['validation_shapes'])} validation shapes to {args.out}")
+    summary = prepare_dataset(
+        args.meshes,
+        args.out,
+        args.validation,
+        count=args.count,
+        eval_count=args.eval_count,
+        seed=args.seed,
+    )
+    print(
+        f"wrote {len(summary['train_shapes'])} training and "
+        f"{len(summary['validation_shapes'])} validation shapes to {args.out}"
+    )
     return 0
 
 
@@ -74,29 +88,44 @@ def _evaluate(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="graphfit", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="graphfit", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     commands = parser.add_subparsers(dest="command", required=True)
 
     demo = commands.add_parser("demo", help="estimate normals of the shipped demo cloud")
-    demo.add_argument("-o", "--output", default="graphfit-demo",
-                      help="folder for the demo's files (default: ./graphfit-demo)")
+    demo.add_argument(
+        "-o",
+        "--output",
+        default="graphfit-demo",
+        help="folder for the demo's files (default: ./graphfit-demo)",
+    )
     demo.set_defaults(run=_demo)
 
     estimate = commands.add_parser("estimate", help="estimate the normals of a point cloud file")
     estimate.add_argument("input", help="point cloud: .ply, .xyz/.txt/.pts, .npy, .las/.laz")
-    estimate.add_argument("-o", "--output", required=True,
-                          help="output file with points and normals (format by extension)")
+    estimate.add_argument(
+        "-o",
+        "--output",
+        required=True,
+        help="output file with points and normals (format by extension)",
+    )
     estimate.add_argument("--checkpoint", help="a GraphFit checkpoint (default: the shipped one)")
     estimate.add_argument("--threads", type=int, help="torch threads (default: all cores)")
     estimate.add_argument("--batch-size", type=int, default=512, help="patches per pass")
+    estimate.add_argument("--orient", choices=["mst", "viewpoint"],
+                          help="orient the normals: mst (consistent, outward on closed shapes) "
+                          "or viewpoint (facing --viewpoint); default: unoriented")
+    estimate.add_argument("--viewpoint", type=float, nargs=3, metavar=("X", "Y", "Z"),
+                          help="position the normals face, for --orient viewpoint")
     estimate.set_defaults(run=_estimate)
 
     prepare = commands.add_parser("prepare-data", help="sample a PCPNet-format dataset")
     prepare.add_argument("meshes", help="folder of triangle meshes")
     prepare.add_argument("out", help="output dataset folder")
-    prepare.add_argument("--validation", nargs="+", required=True,
-                         help="mesh names held out for validation")
+    prepare.add_argument(
+        "--validation", nargs="+", required=True, help="mesh names held out for validation"
+    )
     prepare.add_argument("--count", type=int, default=100_000, help="points per shape")
     prepare.add_argument("--eval-count", type=int, default=5000, help="evaluation points")
     prepare.add_argument("--seed", type=int, default=0)
@@ -104,8 +133,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     train = commands.add_parser("train", help="train a model from a TOML config")
     train.add_argument("--config", required=True, help="TOML file (see configs/)")
-    train.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                       help="override a config value (repeatable), e.g. --set batch_size=32")
+    train.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config value (repeatable), e.g. --set batch_size=32",
+    )
     train.add_argument("--resume", help="last_state.pt of an interrupted run, or its folder")
     train.set_defaults(run=_train)
 

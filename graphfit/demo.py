@@ -39,8 +39,13 @@ def run_demo(output_dir: str | Path = "graphfit-demo", *, progress: bool = True)
     start = time.perf_counter()
     model = load_pretrained()
     normals = estimate_normals(points, model=model, progress=progress)
-    results = {"GraphFit (shipped model)": (Scores.of(normals, truth),
-                                            time.perf_counter() - start, normals)}
+    results = {
+        "GraphFit (shipped model)": (
+            Scores.of(normals, truth),
+            time.perf_counter() - start,
+            normals,
+        )
+    }
     start = time.perf_counter()
     sweep = classical_normals(points, ks=CLASSICAL_KS)
     sweep_seconds = time.perf_counter() - start
@@ -48,24 +53,35 @@ def run_demo(output_dir: str | Path = "graphfit-demo", *, progress: bool = True)
         best_k = min(CLASSICAL_KS, key=lambda k: Scores.of(sweep[(method, k)], truth).rmse)
         estimate = sweep[(method, best_k)]
         results[f"{method} at its best k = {best_k}"] = (
-            Scores.of(estimate, truth), sweep_seconds / len(sweep), estimate)
+            Scores.of(estimate, truth),
+            sweep_seconds / len(sweep),
+            estimate,
+        )
 
-    print(f"demo cloud: {DEMO_CLOUD} ({len(points):,} points, noise 0.125% of the diagonal); "
-          f"model: {model.config.points_per_patch} points from {model.config.neighbors_per_patch}"
-          " neighbours")
+    print(
+        f"demo cloud: {DEMO_CLOUD} ({len(points):,} points, noise 0.125% of the diagonal); "
+        f"model: {model.config.points_per_patch} points from {model.config.neighbors_per_patch}"
+        " neighbours"
+    )
     print(f"{'method':<32} {'RMSE (deg)':>10} {'PGP5':>7} {'PGP10':>7} {'seconds':>8}")
     for name, (scores, seconds, _) in results.items():
-        print(f"{name:<32} {scores.rmse:>10.2f} {scores.pgp5:>7.3f} {scores.pgp10:>7.3f} "
-              f"{seconds:>8.2f}")
+        print(
+            f"{name:<32} {scores.rmse:>10.2f} {scores.pgp5:>7.3f} {scores.pgp10:>7.3f} "
+            f"{seconds:>8.2f}"
+        )
     print("(classical k chosen with the ground truth, in their favour)")
 
     write_point_cloud(output / "normals.ply", points, normals)
-    best_classical = min((name for name in results if "best k" in name),
-                         key=lambda name: results[name][0].rmse)
-    errors = [angle_errors_deg(results[name][2], truth)
-              for name in ("GraphFit (shipped model)", best_classical)]
-    write_png(output / "angle_error.png",
-              render_panels(points, errors, _PICTURE_MAX_ERROR_DEG))
-    print(f"wrote {output / 'normals.ply'} and {output / 'angle_error.png'} (left: GraphFit, "
-          f"right: {best_classical}; colour 0 to {_PICTURE_MAX_ERROR_DEG:.0f} degrees)")
+    best_classical = min(
+        (name for name in results if "best k" in name), key=lambda name: results[name][0].rmse
+    )
+    errors = [
+        angle_errors_deg(results[name][2], truth)
+        for name in ("GraphFit (shipped model)", best_classical)
+    ]
+    write_png(output / "angle_error.png", render_panels(points, errors, _PICTURE_MAX_ERROR_DEG))
+    print(
+        f"wrote {output / 'normals.ply'} and {output / 'angle_error.png'} (left: GraphFit, "
+        f"right: {best_classical}; colour 0 to {_PICTURE_MAX_ERROR_DEG:.0f} degrees)"
+    )
     return {name: scores for name, (scores, _, _) in results.items()}

@@ -506,11 +506,14 @@ def _evaluate_shape(
     ks: tuple[int, ...],
     methods: tuple[str, ...],
     batch_size: int,
+    max_eval_points: int | None,
 ) -> ShapeResult:
     if shape.eval_indices is None:
         indices = np.arange(len(shape.points), dtype=np.int64)
     else:
         indices = shape.eval_indices
+    if max_eval_points is not None:
+        indices = indices[:max_eval_points]
     if len(indices) == 0:
         raise ValueError(f"shape {shape.name!r} has no evaluation points")
     gt = shape.normals[indices]
@@ -521,8 +524,9 @@ def _evaluate_shape(
     seconds: dict[str, float] = {}
     if model is not None:
         start = time.perf_counter()
-        normals = estimate_normals(shape.points, indices, model, batch_size=batch_size,
-                                   progress=False)
+        normals = estimate_normals(
+            shape.points, indices, model, batch_size=batch_size, progress=False
+        )
         seconds[MODEL_KEY] = time.perf_counter() - start + tree_seconds
         scores[MODEL_KEY] = Scores.of(normals, gt)
     if methods:
@@ -544,6 +548,7 @@ def evaluate(
     methods: Sequence[str] = CLASSICAL_METHODS,
     batch_size: int = DEFAULT_BATCH_SIZE,
     setting_of: Callable[[str], str] = setting_of_shape,
+    max_eval_points: int | None = None,
     progress: bool = True,
 ) -> EvaluationReport:
     """Runs the PCPNet benchmark protocol on a list of shapes (see the module docstring).
@@ -562,6 +567,8 @@ def evaluate(
         setting_of: maps a shape name to its setting. Default :func:`setting_of_shape`
             (``<stem>_<setting>``, the names that
             :func:`graphfit.data.pcpnet.generate_dataset` writes).
+        max_eval_points: evaluate only the first this many evaluation points of each shape (a
+            fixed subset, for quicker runs); default None, all of them as the protocol says.
         progress: show a progress bar over shapes (tqdm, on stderr). Default True.
 
     Returns:
@@ -586,6 +593,14 @@ def evaluate(
     else:
         ks, methods = (), ()
     batch_size = _check_batch_size(batch_size)
+    if max_eval_points is not None and (
+        isinstance(max_eval_points, bool)
+        or not isinstance(max_eval_points, int)
+        or max_eval_points < 1
+    ):
+        raise ValueError(
+            f"expected max_eval_points to be None or an int >= 1, got {max_eval_points!r}"
+        )
     root = Path(data_root)
     names = _shape_names(shape_list)
     settings = {name: setting_of(name) for name in names}
@@ -603,5 +618,7 @@ def evaluate(
             _check_shape_size(shape, ks[-1], f"k={ks[-1]}")
         if model is not None:
             _check_shape_size(shape, model.config.neighbors_per_patch, "the model's patches")
-        results.append(_evaluate_shape(shape, settings[name], model, ks, methods, batch_size))
+        results.append(
+            _evaluate_shape(shape, settings[name], model, ks, methods, batch_size, max_eval_points)
+        )
     return EvaluationReport(tuple(results), ks, methods, model is not None)

@@ -13,6 +13,7 @@ from torch import Tensor
 from graphfit.data.patches import make_patches, to_world_frame
 from graphfit.nn import GraphFit
 from graphfit.ops import KDTree
+from graphfit.orient import ORIENTATIONS, orient_normals
 
 __all__ = ["DEFAULT_BATCH_SIZE", "PRETRAINED_CHECKPOINT", "estimate_normals", "load_pretrained"]
 
@@ -34,8 +35,10 @@ def pretrained_path() -> Path:
 def _cached_pretrained() -> GraphFit:
     path = pretrained_path()
     if not path.is_file():
-        raise FileNotFoundError(f"graphfit.load_pretrained: the shipped checkpoint {path} is "
-                                "missing from this installation")
+        raise FileNotFoundError(
+            f"graphfit.load_pretrained: the shipped checkpoint {path} is "
+            "missing from this installation"
+        )
     return GraphFit.from_checkpoint(path)
 
 
@@ -52,26 +55,35 @@ def _as_points(points: ArrayLike) -> Tensor:
     """Validates the cloud and returns it as a float64 CPU tensor."""
     if isinstance(points, np.ndarray):
         if not np.issubdtype(points.dtype, np.floating):
-            raise TypeError("graphfit.estimate_normals: expected points of a float dtype "
-                            f"(float32 or float64), got {points.dtype}")
+            raise TypeError(
+                "graphfit.estimate_normals: expected points of a float dtype "
+                f"(float32 or float64), got {points.dtype}"
+            )
         tensor = torch.from_numpy(np.ascontiguousarray(points))
     elif isinstance(points, Tensor):
         if not points.is_floating_point():
-            raise TypeError("graphfit.estimate_normals: expected points of a float dtype "
-                            f"(float32 or float64), got {points.dtype}")
+            raise TypeError(
+                "graphfit.estimate_normals: expected points of a float dtype "
+                f"(float32 or float64), got {points.dtype}"
+            )
         tensor = points.detach().cpu()
     else:
-        raise TypeError("graphfit.estimate_normals: expected points as a numpy array or a torch "
-                        f"tensor, got {type(points).__name__}")
+        raise TypeError(
+            "graphfit.estimate_normals: expected points as a numpy array or a torch "
+            f"tensor, got {type(points).__name__}"
+        )
     if tensor.dim() != 2 or tensor.shape[1] != 3:
-        raise ValueError("graphfit.estimate_normals: expected points of shape (N, 3), got "
-                         f"{tuple(tensor.shape)}")
+        raise ValueError(
+            f"graphfit.estimate_normals: expected points of shape (N, 3), got {tuple(tensor.shape)}"
+        )
     tensor = tensor.double()
     finite = torch.isfinite(tensor).all(1)
     if not bool(finite.all()):
         first = int((~finite).nonzero()[0, 0])
-        raise ValueError("graphfit.estimate_normals: expected finite points, got "
-                         f"{tensor[first].tolist()} at row {first}")
+        raise ValueError(
+            "graphfit.estimate_normals: expected finite points, got "
+            f"{tensor[first].tolist()} at row {first}"
+        )
     return tensor
 
 
@@ -80,8 +92,10 @@ def _as_indices(indices: ArrayLike | None, count: int) -> Tensor:
         return torch.arange(count)
     tensor = torch.as_tensor(np.asarray(indices) if not isinstance(indices, Tensor) else indices)
     if tensor.dim() != 1 or tensor.is_floating_point() or tensor.dtype == torch.bool:
-        raise ValueError("graphfit.estimate_normals: expected indices as a 1-D integer array, got "
-                         f"shape {tuple(tensor.shape)} and dtype {tensor.dtype}")
+        raise ValueError(
+            "graphfit.estimate_normals: expected indices as a 1-D integer array, got "
+            f"shape {tuple(tensor.shape)} and dtype {tensor.dtype}"
+        )
     tensor = tensor.long().cpu()
     if tensor.numel() and (int(tensor.min()) < 0 or int(tensor.max()) >= count):
         bad = int(tensor.min()) if int(tensor.min()) < 0 else int(tensor.max())
@@ -122,6 +136,8 @@ def estimate_normals(
     *,
     batch_size: int = DEFAULT_BATCH_SIZE,
     num_threads: int | None = None,
+    orient: str | None = None,
+    viewpoint: ArrayLike | None = None,
     progress: bool = True,
 ) -> ArrayLike:
     """Estimates unit normals of a point cloud with a GraphFit model.
@@ -135,11 +151,17 @@ def estimate_normals(
         model: a GraphFit model; default :func:`load_pretrained`.
         batch_size: patches per network pass.
         num_threads: torch threads for the call (restored afterwards); default: unchanged.
+        orient: None (the method's normals are unoriented: arbitrary signs), "mst" (consistent
+            signs by propagation over a neighbour graph, outward on closed shapes) or
+            "viewpoint" (facing ``viewpoint``); see :func:`graphfit.orient.orient_normals`.
+            "mst" orients over the estimated points only, so use it with ``indices=None`` or
+            indices that sample the surface densely.
+        viewpoint: (3,) position for ``orient="viewpoint"``, in the units of ``points``.
         progress: show a progress bar.
 
     Returns:
-        (N, 3) or (M, 3) unit normals, unoriented (the sign is arbitrary), of the same type
-        (numpy or torch) and dtype as ``points``. An empty cloud gives an empty result.
+        (N, 3) or (M, 3) unit normals of the same type (numpy or torch) and dtype as
+        ``points``. An empty cloud gives an empty result.
 
     Raises:
         TypeError, ValueError: naming the argument and the value, for points that are not a
@@ -150,6 +172,9 @@ def estimate_normals(
         >>> normals = estimate_normals(np.random.rand(5000, 3), progress=False)
     """
     cloud = _as_points(points)
+    if orient is not None and orient not in ORIENTATIONS:
+        raise ValueError(f"graphfit.estimate_normals: expected orient None or one of "
+                         f"{ORIENTATIONS}, got {orient!r}")
     if batch_size < 1:
         raise ValueError(f"graphfit.estimate_normals: expected batch_size >= 1, got {batch_size}")
     model = load_pretrained() if model is None else model
@@ -170,13 +195,17 @@ def estimate_normals(
         try:
             with _threads(num_threads), torch.inference_mode():
                 for batch in _batches(queries.shape[0], batch_size, progress):
-                    patches = make_patches(tree, queries[batch], config.points_per_patch,
-                                           neighbors)
+                    patches = make_patches(tree, queries[batch], config.points_per_patch, neighbors)
                     local = model(patches.points.to(device)).normal.cpu()
                     world = to_world_frame(local[:, None, :], patches.rotation)[:, 0]
                     result[batch] = torch.nn.functional.normalize(world.double(), dim=-1)
         finally:
             model.train(was_training)
+    if orient is not None and queries.numel():
+        result = torch.from_numpy(
+            orient_normals(cloud[queries].numpy(), result.numpy(), orient,
+                           viewpoint=None if viewpoint is None else np.asarray(viewpoint))
+        )
     if isinstance(points, np.ndarray):
         return result.numpy().astype(points.dtype, copy=False)
     return result.to(dtype=points.dtype, device=points.device)

@@ -37,8 +37,10 @@ class PointCloud(NamedTuple):
 def _extension(path: Path) -> str:
     extension = path.suffix.lower()
     if extension not in SUPPORTED_EXTENSIONS:
-        raise ValueError(f"unsupported point cloud format {path.suffix!r} of {path}; expected one "
-                         f"of {', '.join(SUPPORTED_EXTENSIONS)}")
+        raise ValueError(
+            f"unsupported point cloud format {path.suffix!r} of {path}; expected one "
+            f"of {', '.join(SUPPORTED_EXTENSIONS)}"
+        )
     return extension
 
 
@@ -80,8 +82,9 @@ def _read_ply(path: Path) -> PointCloud:
     points = np.stack([np.asarray(vertex[name], dtype=np.float64) for name in "xyz"], 1)
     normals = None
     if set(_NORMAL_NAMES) <= set(names):
-        normals = np.stack([np.asarray(vertex[name], dtype=np.float64) for name in _NORMAL_NAMES],
-                           1)
+        normals = np.stack(
+            [np.asarray(vertex[name], dtype=np.float64) for name in _NORMAL_NAMES], 1
+        )
     return PointCloud(points, normals)
 
 
@@ -115,13 +118,15 @@ def _read_las(path: Path) -> PointCloud:
     names = set(las.point_format.dimension_names)
     normals = None
     if set(_LAS_NORMAL_NAMES) <= names:
-        normals = np.stack([np.asarray(las[name], dtype=np.float64) for name in _LAS_NORMAL_NAMES],
-                           1)
+        normals = np.stack(
+            [np.asarray(las[name], dtype=np.float64) for name in _LAS_NORMAL_NAMES], 1
+        )
     return PointCloud(points.astype(np.float64), normals)
 
 
-def write_point_cloud(path: str | Path, points: np.ndarray, normals: np.ndarray | None = None
-                      ) -> None:
+def write_point_cloud(
+    path: str | Path, points: np.ndarray, normals: np.ndarray | None = None
+) -> None:
     """Writes points (N, 3) and optional normals (N, 3); the format follows the extension.
 
     Raises:
@@ -172,8 +177,9 @@ def _write_las(path: Path, points: np.ndarray, normals: np.ndarray | None) -> No
     header.offsets = points.min(0) if len(points) else np.zeros(3)
     header.scales = np.full(3, _LAS_SCALE)
     if normals is not None:
-        header.add_extra_dims([laspy.ExtraBytesParams(name=name, type=np.float32)
-                               for name in _LAS_NORMAL_NAMES])
+        header.add_extra_dims(
+            [laspy.ExtraBytesParams(name=name, type=np.float32) for name in _LAS_NORMAL_NAMES]
+        )
     las = laspy.LasData(header)
     las.x, las.y, las.z = points[:, 0], points[:, 1], points[:, 2]
     if normals is not None:

@@ -40,10 +40,16 @@ def _colors(values: np.ndarray, maximum: float) -> np.ndarray:
 def _view_rotation() -> np.ndarray:
     azimuth = np.deg2rad(_VIEW_AZIMUTH_DEG)
     elevation = np.deg2rad(_VIEW_ELEVATION_DEG)
-    about_z = np.array([[np.cos(azimuth), -np.sin(azimuth), 0],
-                        [np.sin(azimuth), np.cos(azimuth), 0], [0, 0, 1]])
-    about_x = np.array([[1, 0, 0], [0, np.cos(elevation), -np.sin(elevation)],
-                        [0, np.sin(elevation), np.cos(elevation)]])
+    about_z = np.array(
+        [[np.cos(azimuth), -np.sin(azimuth), 0], [np.sin(azimuth), np.cos(azimuth), 0], [0, 0, 1]]
+    )
+    about_x = np.array(
+        [
+            [1, 0, 0],
+            [0, np.cos(elevation), -np.sin(elevation)],
+            [0, np.sin(elevation), np.cos(elevation)],
+        ]
+    )
     return about_x @ about_z
 
 
@@ -80,8 +86,10 @@ def render_panels(points: np.ndarray, values: Sequence[np.ndarray], maximum: flo
     Returns:
         (H, W, 3) uint8 RGB image.
     """
-    panels = [_panel(np.asarray(points, dtype=np.float64), _colors(np.asarray(v), maximum))
-              for v in values]
+    panels = [
+        _panel(np.asarray(points, dtype=np.float64), _colors(np.asarray(v), maximum))
+        for v in values
+    ]
     picture = np.concatenate(panels, axis=1)
     ramp = _colors(np.linspace(0, maximum, picture.shape[1] - 2 * _MARGIN), maximum)
     bar = np.full((_COLORBAR_HEIGHT + _MARGIN, picture.shape[1], 3), _BACKGROUND, np.uint8)
@@ -96,9 +104,17 @@ def write_png(path: str | Path, image: np.ndarray) -> None:
     raw = b"".join(b"\x00" + image[row].tobytes() for row in range(height))
 
     def chunk(kind: bytes, data: bytes) -> bytes:
-        return (struct.pack(">I", len(data)) + kind + data
-                + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF))
+        return (
+            struct.pack(">I", len(data))
+            + kind
+            + data
+            + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+        )
 
     header = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)  # 8-bit RGB
-    Path(path).write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header)
-                           + chunk(b"IDAT", zlib.compress(raw, 9)) + chunk(b"IEND", b""))
+    Path(path).write_bytes(
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", header)
+        + chunk(b"IDAT", zlib.compress(raw, 9))
+        + chunk(b"IEND", b"")
+    )

@@ -75,4 +75,6 @@ def _order_of(coefficient_count: int) -> int:
     for order in range(8):
         if jet_coefficient_count(order) == coefficient_count:
             return order
-    raise ValueError(f"expected a jet coefficient count (1, 3, 6, 10, ...), got {coefficient_count}")
+    raise ValueError(
+        f"expected a jet coefficient count (1, 3, 6, 10, ...), got {coefficient_count}"
+    )

@@ -21,16 +21,16 @@ OUTPUT = Path(__file__).resolve().parent.parent / "graphfit" / "demo_data" / "pi
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("mesh", type=Path)
     args = parser.parse_args()
     rng = np.random.default_rng(SEED)
     vertices, faces = load_mesh(args.mesh)
     points, normals, _ = sample_surface(vertices, faces, POINT_COUNT, rng)
     noisy = add_gaussian_noise(points, NOISE_LEVELS["low"], rng)
-    np.savez_compressed(OUTPUT, points=noisy.astype(np.float32),
-                        normals=normals.astype(np.float32))
+    np.savez_compressed(OUTPUT, points=noisy.astype(np.float32), normals=normals.astype(np.float32))
     print(f"wrote {OUTPUT} ({OUTPUT.stat().st_size / 1024:.0f} KB)")
 
 

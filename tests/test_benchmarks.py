@@ -10,10 +10,16 @@ import pytest
 BENCHMARKS = Path(__file__).resolve().parent.parent / "benchmarks"
 
 
-@pytest.mark.parametrize("script", ["bench_jet_fit.py", "bench_extract_patches.py",
-                                    "bench_edge_features.py"])
+@pytest.mark.parametrize(
+    "script", ["bench_jet_fit.py", "bench_extract_patches.py", "bench_edge_features.py"]
+)
 def test_quick_benchmark(script):
-    completed = subprocess.run([sys.executable, str(BENCHMARKS / script), "--quick"],
-                               capture_output=True, text=True, timeout=600, check=False)
+    completed = subprocess.run(
+        [sys.executable, str(BENCHMARKS / script), "--quick"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        check=False,
+    )
     assert completed.returncode == 0, completed.stderr[-2000:]
     assert "check:" in completed.stdout and " x vs " in completed.stdout

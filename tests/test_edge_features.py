@@ -14,13 +14,18 @@ DTYPES = [torch.float32, torch.float64]
 def sorted_distances(features, idx):
     """(B, P, k) Euclidean feature distances of each point to its listed neighbours."""
     by_point = features.transpose(1, 2)
-    gathered = torch.gather(by_point[:, None].expand(-1, idx.shape[1], -1, -1), 2,
-                            idx[..., None].expand(-1, -1, -1, by_point.shape[-1]))
+    gathered = torch.gather(
+        by_point[:, None].expand(-1, idx.shape[1], -1, -1),
+        2,
+        idx[..., None].expand(-1, -1, -1, by_point.shape[-1]),
+    )
     return (gathered - by_point[:, :, None]).norm(dim=-1)
 
 
 @pytest.mark.parametrize("dtype", DTYPES)
-@pytest.mark.parametrize("batch,channels,points,k", [(1, 3, 10, 10), (3, 16, 64, 20), (2, 64, 128, 40)])
+@pytest.mark.parametrize(
+    "batch,channels,points,k", [(1, 3, 10, 10), (3, 16, 64, 20), (2, 64, 128, 40)]
+)
 def test_matches_reference(dtype, batch, channels, points, k, generator):
     features = torch.randn(batch, channels, points, generator=generator, dtype=dtype)
     ours = edge_features(features, k)
@@ -65,8 +70,9 @@ def test_gradients_match_reference_autograd(generator):
     features = torch.randn(3, 16, 50, generator=generator, dtype=torch.float64, requires_grad=True)
     seed = torch.randn(3, 32, 50, 12, generator=generator, dtype=torch.float64)
     ours = torch.autograd.grad((edge_features(features, 12).edges * seed).sum(), features)[0]
-    expected = torch.autograd.grad((edge_features_ref(features, 12).edges * seed).sum(),
-                                   features)[0]
+    expected = torch.autograd.grad((edge_features_ref(features, 12).edges * seed).sum(), features)[
+        0
+    ]
     torch.testing.assert_close(ours, expected, rtol=1e-12, atol=1e-12)
 
 
@@ -79,7 +85,7 @@ def test_thread_count_invariance(generator, thread_counts):
         out = edge_features(features, 16)
         grad = torch.autograd.grad((out.edges * seed).sum(), features)[0]
         results.append((out.idx, out.edges.detach(), grad))
-    for single, multi in zip(*results):
+    for single, multi in zip(*results, strict=True):
         assert torch.equal(single, multi)
 
 
@@ -104,10 +110,22 @@ def test_empty_batch():
     "features,k,message",
     [
         (torch.zeros(4, 10), 3, r"expected features of shape \(B, C, P\), got \[4, 10\]"),
-        (torch.zeros(2, 4, 10, dtype=torch.int64), 3, "expected features of dtype float32 or float64, got Long"),
-        (torch.zeros(2, 4, 10), 11, r"expected k in \[1, 10\] \(the number of points P\), got k=11"),
+        (
+            torch.zeros(2, 4, 10, dtype=torch.int64),
+            3,
+            "expected features of dtype float32 or float64, got Long",
+        ),
+        (
+            torch.zeros(2, 4, 10),
+            11,
+            r"expected k in \[1, 10\] \(the number of points P\), got k=11",
+        ),
         (torch.zeros(2, 4, 10), 0, r"expected k in \[1, 10\] \(the number of points P\), got k=0"),
-        (torch.zeros(2, 4, 10).index_fill_(2, torch.tensor([5]), math.nan), 3, r"expected finite features, got nan at \[0, 0, 5\]"),
+        (
+            torch.zeros(2, 4, 10).index_fill_(2, torch.tensor([5]), math.nan),
+            3,
+            r"expected finite features, got nan at \[0, 0, 5\]",
+        ),
     ],
 )
 def test_errors(features, k, message):
@@ -118,12 +136,36 @@ def test_errors(features, k, message):
 @pytest.mark.parametrize(
     "grad_edges,idx,message",
     [
-        (torch.zeros(2, 8, 10, 3), torch.zeros(2, 10, dtype=torch.long), r"expected idx of shape \(B, P, k\), got \[2, 10\]"),
-        (torch.zeros(2, 8, 10, 3), torch.zeros(2, 10, 3, dtype=torch.int32), "expected idx of dtype Long, got Int"),
-        (torch.zeros(2, 7, 10, 3), torch.zeros(2, 10, 3, dtype=torch.long), r"expected grad_edges of shape \(B, 2C, P, k\), got \[2, 7, 10, 3\]"),
-        (torch.zeros(2, 8, 10, 4), torch.zeros(2, 10, 3, dtype=torch.long), r"expected grad_edges of shape \(B, 2C, P, k\) matching idx, got \[2, 8, 10, 4\]"),
-        (torch.zeros(2, 8, 10, 3, dtype=torch.int32), torch.zeros(2, 10, 3, dtype=torch.long), "expected grad_edges of dtype float32 or float64, got Int"),
-        (torch.zeros(2, 8, 10, 3), torch.full((2, 10, 3), 10), r"expected idx in \[0, 10\), got 10"),
+        (
+            torch.zeros(2, 8, 10, 3),
+            torch.zeros(2, 10, dtype=torch.long),
+            r"expected idx of shape \(B, P, k\), got \[2, 10\]",
+        ),
+        (
+            torch.zeros(2, 8, 10, 3),
+            torch.zeros(2, 10, 3, dtype=torch.int32),
+            "expected idx of dtype Long, got Int",
+        ),
+        (
+            torch.zeros(2, 7, 10, 3),
+            torch.zeros(2, 10, 3, dtype=torch.long),
+            r"expected grad_edges of shape \(B, 2C, P, k\), got \[2, 7, 10, 3\]",
+        ),
+        (
+            torch.zeros(2, 8, 10, 4),
+            torch.zeros(2, 10, 3, dtype=torch.long),
+            r"expected grad_edges of shape \(B, 2C, P, k\) matching idx, got \[2, 8, 10, 4\]",
+        ),
+        (
+            torch.zeros(2, 8, 10, 3, dtype=torch.int32),
+            torch.zeros(2, 10, 3, dtype=torch.long),
+            "expected grad_edges of dtype float32 or float64, got Int",
+        ),
+        (
+            torch.zeros(2, 8, 10, 3),
+            torch.full((2, 10, 3), 10),
+            r"expected idx in \[0, 10\), got 10",
+        ),
     ],
 )
 def test_backward_errors(grad_edges, idx, message):
@@ -143,9 +185,21 @@ def test_feature_knn_matches_edge_features_and_reference(dtype, generator):
     "features,k,message",
     [
         (torch.zeros(4, 10), 3, r"expected features of shape \(B, C, P\), got \[4, 10\]"),
-        (torch.zeros(2, 4, 10, dtype=torch.int32), 3, "expected features of dtype float32 or float64, got Int"),
-        (torch.zeros(2, 4, 10), 12, r"expected k in \[1, 10\] \(the number of points P\), got k=12"),
-        (torch.zeros(2, 4, 10).index_fill_(1, torch.tensor([1]), math.inf), 3, r"expected finite features, got inf at \[0, 1, 0\]"),
+        (
+            torch.zeros(2, 4, 10, dtype=torch.int32),
+            3,
+            "expected features of dtype float32 or float64, got Int",
+        ),
+        (
+            torch.zeros(2, 4, 10),
+            12,
+            r"expected k in \[1, 10\] \(the number of points P\), got k=12",
+        ),
+        (
+            torch.zeros(2, 4, 10).index_fill_(1, torch.tensor([1]), math.inf),
+            3,
+            r"expected finite features, got inf at \[0, 1, 0\]",
+        ),
     ],
 )
 def test_feature_knn_errors(features, k, message):

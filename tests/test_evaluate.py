@@ -299,6 +299,11 @@ def test_setting_of_shape_rejects_other_names(name):
         ({"classical": False}, ValueError, "nothing to evaluate"),
         ({"model": "model.pt"}, TypeError, "expected model to be a graphfit GraphFit, got str"),
         ({"batch_size": 0}, ValueError, "expected batch_size to be an int >= 1, got 0"),
+        (
+            {"max_eval_points": 0},
+            ValueError,
+            "expected max_eval_points to be None or an int >= 1, got 0",
+        ),
         ({"setting_of": lambda name: AVERAGE}, ValueError, "expected a str other than 'average'"),
     ],
 )
@@ -309,6 +314,15 @@ def test_evaluate_error_messages(dataset, kwargs, error, message):
         arguments["shape_list"] = root / "missing.txt"
     with pytest.raises(error, match=message):
         evaluate(root, **arguments)
+
+
+def test_max_eval_points_takes_the_first_evaluation_points(dataset):
+    root, _ = dataset
+    full = evaluate(root, ["sphere_clean"], ks=(16,), methods=("pca",), progress=False)
+    subset = evaluate(
+        root, ["sphere_clean"], ks=(16,), methods=("pca",), max_eval_points=7, progress=False
+    )
+    assert subset.shapes[0].eval_points == 7 < full.shapes[0].eval_points
 
 
 def test_missing_ground_truth_is_reported_before_any_work(tmp_path, rng):

@@ -28,16 +28,19 @@ def test_neighbors_match_ckdtree(dtype, k, generator):
     points = torch.randn(3000, 3, generator=generator, dtype=dtype)
     centers = torch.randperm(3000, generator=generator)[:500]
     result = extract_patches(points, centers, k)
-    distances, neighbors = cKDTree(points.double().numpy()).query(points[centers].double().numpy(),
-                                                                   k)
+    distances, neighbors = cKDTree(points.double().numpy()).query(
+        points[centers].double().numpy(), k
+    )
     neighbors = neighbors.reshape(len(centers), k)
     ours = result.idx.numpy()
-    assert all(set(a) == set(b) for a, b in zip(ours, neighbors))
+    assert all(set(a) == set(b) for a, b in zip(ours, neighbors, strict=True))
     assert (ours[:, 0] == centers.numpy()).all()
-    our_distances = np.linalg.norm(points.double().numpy()[ours]
-                                   - points.double().numpy()[centers.numpy()][:, None], axis=-1)
-    np.testing.assert_allclose(np.sort(our_distances, 1), distances.reshape(len(centers), k),
-                               rtol=1e-6, atol=1e-6)
+    our_distances = np.linalg.norm(
+        points.double().numpy()[ours] - points.double().numpy()[centers.numpy()][:, None], axis=-1
+    )
+    np.testing.assert_allclose(
+        np.sort(our_distances, 1), distances.reshape(len(centers), k), rtol=1e-6, atol=1e-6
+    )
     assert (np.diff(our_distances, axis=1) >= -1e-6).all()  # sorted by distance
 
 
@@ -50,8 +53,9 @@ def test_matches_reference(dtype, generator):
     assert torch.equal(ours.idx, reference.idx)
     tol = 1e-5 if dtype == torch.float32 else 1e-12
     for name in ("patches", "rotation", "scale"):
-        torch.testing.assert_close(getattr(ours, name), getattr(reference, name), rtol=tol,
-                                   atol=tol)
+        torch.testing.assert_close(
+            getattr(ours, name), getattr(reference, name), rtol=tol, atol=tol
+        )
 
 
 def test_frame_convention(generator):
@@ -61,11 +65,13 @@ def test_frame_convention(generator):
     rotation, patches, scale = result.rotation, result.patches, result.scale
     identity = torch.eye(3, dtype=torch.float64).expand_as(rotation)
     torch.testing.assert_close(rotation @ rotation.transpose(1, 2), identity)
-    torch.testing.assert_close(torch.linalg.det(rotation), torch.ones(len(centers),
-                                                                        dtype=torch.float64))
+    torch.testing.assert_close(
+        torch.linalg.det(rotation), torch.ones(len(centers), dtype=torch.float64)
+    )
     assert patches[:, 0].abs().max() == 0  # the centre sits at the origin
-    torch.testing.assert_close(patches.norm(dim=-1).amax(-1), torch.ones(len(centers),
-                                                                         dtype=torch.float64))
+    torch.testing.assert_close(
+        patches.norm(dim=-1).amax(-1), torch.ones(len(centers), dtype=torch.float64)
+    )
     # Undoing the frame recovers the points.
     world = points[centers][:, None] + scale[:, None, None] * patches @ rotation.transpose(1, 2)
     torch.testing.assert_close(world, points[result.idx])
@@ -86,8 +92,9 @@ def test_kdtree_reuse_matches_free_function(generator):
     assert len(tree) == 2000 and tree.points.data_ptr() == points.data_ptr()
     for start in (0, 100, 1500):
         centers = torch.arange(start, start + 64)
-        for ours, expected in zip(tree.extract_patches(centers, 12),
-                                  extract_patches(points, centers, 12)):
+        for ours, expected in zip(
+            tree.extract_patches(centers, 12), extract_patches(points, centers, 12), strict=False
+        ):
             assert torch.equal(ours, expected)
 
 
@@ -98,7 +105,7 @@ def test_thread_count_invariance(generator, thread_counts):
     for threads in thread_counts:
         torch.set_num_threads(threads)
         results.append(extract_patches(points, centers, 40))
-    for single, multi in zip(*results):
+    for single, multi in zip(*results, strict=True):
         assert torch.equal(single, multi)
 
 
@@ -107,8 +114,10 @@ def test_non_contiguous_inputs(generator):
     points = wide[:, 1:]
     centers = torch.arange(0, 400)[::2]
     assert not points.is_contiguous() and not centers.is_contiguous()
-    for ours, expected in zip(extract_patches(points, centers, 10),
-                              extract_patches(points.contiguous(), centers.contiguous(), 10)):
+    for ours, expected in zip(
+        extract_patches(points, centers, 10),
+        extract_patches(points.contiguous(), centers.contiguous(), 10), strict=False,
+    ):
         assert torch.equal(ours, expected)
 
 
@@ -154,14 +163,54 @@ def test_k_equals_n_and_empty_queries(generator):
 @pytest.mark.parametrize(
     "points,centers,k,message",
     [
-        (torch.rand(10, 3), torch.arange(3), 11, r"expected k in \[1, 10\] \(the number of points\), got k=11"),
-        (torch.rand(10, 3), torch.arange(3), 0, r"expected k in \[1, 10\] \(the number of points\), got k=0"),
-        (torch.rand(10, 2), torch.arange(3), 2, r"graphfit::KDTree: expected points of shape \(N, 3\), got \[10, 2\]"),
-        (torch.rand(10, 3, 1), torch.arange(3), 2, r"graphfit::KDTree: expected points of shape \(N, 3\), got \[10, 3, 1\]"),
-        (torch.ones(10, 3, dtype=torch.int64), torch.arange(3), 2, "graphfit::KDTree: expected points of dtype float32 or float64, got Long"),
-        (torch.rand(10, 3).index_fill_(0, torch.tensor([4]), math.inf), torch.arange(3), 2, r"graphfit::KDTree: expected finite points, got inf at \[4, 0\]"),
-        (torch.rand(10, 3), torch.arange(3, dtype=torch.int32), 2, "expected center_idx of dtype Long, got Int"),
-        (torch.rand(10, 3), torch.zeros(2, 2, dtype=torch.long), 2, r"expected center_idx of shape \(Q,\), got \[2, 2\]"),
+        (
+            torch.rand(10, 3),
+            torch.arange(3),
+            11,
+            r"expected k in \[1, 10\] \(the number of points\), got k=11",
+        ),
+        (
+            torch.rand(10, 3),
+            torch.arange(3),
+            0,
+            r"expected k in \[1, 10\] \(the number of points\), got k=0",
+        ),
+        (
+            torch.rand(10, 2),
+            torch.arange(3),
+            2,
+            r"graphfit::KDTree: expected points of shape \(N, 3\), got \[10, 2\]",
+        ),
+        (
+            torch.rand(10, 3, 1),
+            torch.arange(3),
+            2,
+            r"graphfit::KDTree: expected points of shape \(N, 3\), got \[10, 3, 1\]",
+        ),
+        (
+            torch.ones(10, 3, dtype=torch.int64),
+            torch.arange(3),
+            2,
+            "graphfit::KDTree: expected points of dtype float32 or float64, got Long",
+        ),
+        (
+            torch.rand(10, 3).index_fill_(0, torch.tensor([4]), math.inf),
+            torch.arange(3),
+            2,
+            r"graphfit::KDTree: expected finite points, got inf at \[4, 0\]",
+        ),
+        (
+            torch.rand(10, 3),
+            torch.arange(3, dtype=torch.int32),
+            2,
+            "expected center_idx of dtype Long, got Int",
+        ),
+        (
+            torch.rand(10, 3),
+            torch.zeros(2, 2, dtype=torch.long),
+            2,
+            r"expected center_idx of shape \(Q,\), got \[2, 2\]",
+        ),
         (torch.rand(10, 3), torch.tensor([0, 10]), 2, r"expected center_idx in \[0, 10\), got 10"),
         (torch.rand(10, 3), torch.tensor([-1, 3]), 2, r"expected center_idx in \[0, 10\), got -1"),
     ],

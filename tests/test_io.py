@@ -7,8 +7,15 @@ from graphfit.io import SUPPORTED_EXTENSIONS, read_point_cloud, write_point_clou
 
 # Storage precision of each format for coordinates of magnitude ~10 (PLY: float32; LAS: 1e-4
 # integer steps).
-TOLERANCE = {".ply": 2e-6, ".xyz": 1e-7, ".txt": 1e-7, ".pts": 1e-7, ".npy": 0.0, ".las": 6e-5,
-             ".laz": 6e-5}
+TOLERANCE = {
+    ".ply": 2e-6,
+    ".xyz": 1e-7,
+    ".txt": 1e-7,
+    ".pts": 1e-7,
+    ".npy": 0.0,
+    ".las": 6e-5,
+    ".laz": 6e-5,
+}
 
 
 @pytest.mark.parametrize("extension", SUPPORTED_EXTENSIONS)
@@ -57,8 +64,11 @@ def test_bad_contents(tmp_path):
         read_point_cloud(garbage)
     array = tmp_path / "wrong.npy"
     np.save(array, np.zeros((5, 4)))
-    with pytest.raises(ValueError, match=r"expected an \(N, 3\) or \(N, 6\) array in .*, got "
-                                         r"shape \(5, 4\)"):
+    with pytest.raises(
+        ValueError,
+        match=r"expected an \(N, 3\) or \(N, 6\) array in .*, got "
+        r"shape \(5, 4\)",
+    ):
         read_point_cloud(array)
 
 
@@ -68,7 +78,9 @@ def test_ply_without_coordinates(tmp_path):
     path = tmp_path / "colors.ply"
     vertex = np.zeros(3, dtype=[("red", "u1")])
     PlyData([PlyElement.describe(vertex, "vertex")]).write(str(path))
-    with pytest.raises(ValueError, match=r"expected vertex properties x, y, z in .*, got \['red'\]"):
+    with pytest.raises(
+        ValueError, match=r"expected vertex properties x, y, z in .*, got \['red'\]"
+    ):
         read_point_cloud(path)
     faces_only = tmp_path / "faces.ply"
     face = np.zeros(1, dtype=[("value", "f4")])

@@ -41,8 +41,9 @@ def test_matches_reference(dtype, order, batch, points, generator):
     expected = jet_fit_ref(patches.double(), weights.double(), order)
     actual = jet_fit(patches, weights, order)
     assert actual.beta.dtype == dtype
-    assert_fits_close(actual, JetFit(*[t.to(a.dtype) for t, a in zip(expected, actual)]),
-                      TOLERANCE[dtype])
+    assert_fits_close(
+        actual, JetFit(*[t.to(a.dtype) for t, a in zip(expected, actual, strict=True)]), TOLERANCE[dtype]
+    )
 
 
 @pytest.mark.parametrize("order", [3, 4])
@@ -54,8 +55,9 @@ def test_recovers_exact_cubic(order, generator):
     expected = torch.cat([cubic, cubic.new_zeros(6, jet_coefficient_count(order) - 10)], -1)
     torch.testing.assert_close(fit.beta, expected, rtol=0, atol=1e-8)
     x, y = patches[..., 0], patches[..., 1]
-    torch.testing.assert_close(fit.neighbor_normals, height_field_normals(cubic, x, y),
-                               rtol=0, atol=1e-8)
+    torch.testing.assert_close(
+        fit.neighbor_normals, height_field_normals(cubic, x, y), rtol=0, atol=1e-8
+    )
     torch.testing.assert_close(fit.normal, fit.neighbor_normals[:, 0], rtol=0, atol=1e-12)
 
 
@@ -69,7 +71,9 @@ def test_sphere_cap_normals(generator):
     outward = torch.stack([theta.sin() * phi.cos(), theta.sin() * phi.sin(), theta.cos()], -1)
     points = radius * outward - torch.tensor([0.0, 0.0, radius], dtype=torch.float64)
     fit = jet_fit(points, torch.ones(8, 128, dtype=torch.float64), 3)
-    neighbor_error = torch.rad2deg(torch.arccos((fit.neighbor_normals * outward).sum(-1).clamp(max=1)))
+    neighbor_error = torch.rad2deg(
+        torch.arccos((fit.neighbor_normals * outward).sum(-1).clamp(max=1))
+    )
     query_error = torch.rad2deg(torch.arccos((fit.normal * outward[:, 0]).sum(-1).clamp(max=1)))
     assert neighbor_error.max() < 0.3 and neighbor_error.mean() < 0.06
     assert query_error.max() < 0.03
@@ -87,8 +91,12 @@ def test_scale_invariant_normals(scale, generator):
 
 def test_weight_scale_invariance(generator):
     patches, weights = noisy_patches(8, 50, 3, generator)
-    torch.testing.assert_close(jet_fit(patches, 1e6 * weights, 3).beta,
-                               jet_fit(patches, weights, 3).beta, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(
+        jet_fit(patches, 1e6 * weights, 3).beta,
+        jet_fit(patches, weights, 3).beta,
+        rtol=1e-10,
+        atol=1e-12,
+    )
 
 
 def gradcheck_inputs(kind, generator):
@@ -97,8 +105,9 @@ def gradcheck_inputs(kind, generator):
     if kind == "planar":
         patches[..., 2] = 0
     elif kind == "nearly_planar":
-        patches[..., 2] = 1e-4 * torch.randn(batch, points, generator=generator,
-                                               dtype=torch.float64)
+        patches[..., 2] = 1e-4 * torch.randn(
+            batch, points, generator=generator, dtype=torch.float64
+        )
     return patches.requires_grad_(), weights.requires_grad_()
 
 
@@ -114,15 +123,17 @@ def test_gradients_match_reference_autograd(order, generator):
     patches, weights = noisy_patches(9, 40, order, generator)
     patches.requires_grad_()
     weights.requires_grad_()
-    seeds = [torch.randn(s, generator=generator, dtype=torch.float64)
-             for s in [(9, jet_coefficient_count(order)), (9, 3), (9, 40, 3)]]
+    seeds = [
+        torch.randn(s, generator=generator, dtype=torch.float64)
+        for s in [(9, jet_coefficient_count(order)), (9, 3), (9, 40, 3)]
+    ]
 
     def gradients(fit_fn):
         fit = fit_fn(patches, weights, order)
-        loss = sum((out * seed).sum() for out, seed in zip(fit[:3], seeds))
+        loss = sum((out * seed).sum() for out, seed in zip(fit[:3], seeds, strict=True))
         return torch.autograd.grad(loss, (patches, weights))
 
-    for ours, theirs in zip(gradients(jet_fit), gradients(jet_fit_ref)):
+    for ours, theirs in zip(gradients(jet_fit), gradients(jet_fit_ref), strict=True):
         torch.testing.assert_close(ours, theirs, rtol=1e-8, atol=1e-9)
 
 
@@ -157,8 +168,9 @@ def test_degenerate_geometry_gives_z_normal(degenerate, generator):
     fit = jet_fit(patches, weights, 3)
     assert fit.fitted_order.tolist() == [0, 3]
     torch.testing.assert_close(fit.normal[0], torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64))
-    torch.testing.assert_close(fit.beta[0, 0], (weights[0] * patches[0, :, 2]).sum()
-                               / weights[0].sum())
+    torch.testing.assert_close(
+        fit.beta[0, 0], (weights[0] * patches[0, :, 2]).sum() / weights[0].sum()
+    )
     assert_fits_close(fit, jet_fit_ref(patches, weights, 3), 1e-10)
 
 
@@ -176,8 +188,9 @@ def test_partially_zero_weights_ignore_those_points(generator):
     patches, weights = noisy_patches(3, 40, 3, generator)
     weights[:, 20:] = 0
     expected = jet_fit(patches[:, :20], weights[:, :20], 3)
-    torch.testing.assert_close(jet_fit(patches, weights, 3).beta, expected.beta,
-                               rtol=1e-9, atol=1e-10)
+    torch.testing.assert_close(
+        jet_fit(patches, weights, 3).beta, expected.beta, rtol=1e-9, atol=1e-10
+    )
 
 
 def test_thread_count_invariance(generator, thread_counts):
@@ -188,10 +201,11 @@ def test_thread_count_invariance(generator, thread_counts):
     for threads in thread_counts:
         torch.set_num_threads(threads)
         fit = jet_fit(patches, weights, 3)
-        grads = torch.autograd.grad(fit.normal.sum() + fit.neighbor_normals.sum(),
-                                    (patches, weights))
+        grads = torch.autograd.grad(
+            fit.normal.sum() + fit.neighbor_normals.sum(), (patches, weights)
+        )
         results.append([t.detach() for t in (*fit, *grads)])
-    for single, multi in zip(*results):
+    for single, multi in zip(*results, strict=True):
         assert torch.equal(single, multi)
 
 
@@ -220,14 +234,44 @@ def test_empty_batch():
 @pytest.mark.parametrize(
     "points,weights,order,message",
     [
-        (torch.zeros(4, 7, 2), torch.ones(4, 7), 3, r"expected points of shape \(B, P, 3\), got \[4, 7, 2\]"),
-        (torch.zeros(4, 7, 3, dtype=torch.int32), torch.ones(4, 7), 3, "expected points of dtype float32 or float64, got Int"),
-        (torch.zeros(4, 7, 3), torch.ones(4, 7, 1), 3, r"expected weights of shape \(B, P\), got \[4, 7, 1\]"),
-        (torch.zeros(4, 7, 3), torch.ones(4, 7, dtype=torch.float64), 3, r"expected weights of the same dtype as points \(Float\), got Double"),
+        (
+            torch.zeros(4, 7, 2),
+            torch.ones(4, 7),
+            3,
+            r"expected points of shape \(B, P, 3\), got \[4, 7, 2\]",
+        ),
+        (
+            torch.zeros(4, 7, 3, dtype=torch.int32),
+            torch.ones(4, 7),
+            3,
+            "expected points of dtype float32 or float64, got Int",
+        ),
+        (
+            torch.zeros(4, 7, 3),
+            torch.ones(4, 7, 1),
+            3,
+            r"expected weights of shape \(B, P\), got \[4, 7, 1\]",
+        ),
+        (
+            torch.zeros(4, 7, 3),
+            torch.ones(4, 7, dtype=torch.float64),
+            3,
+            r"expected weights of the same dtype as points \(Float\), got Double",
+        ),
         (torch.zeros(4, 7, 3), torch.ones(4, 7), 0, r"expected order in \[1, 4\], got 0"),
         (torch.zeros(4, 7, 3), torch.ones(4, 7), 5, r"expected order in \[1, 4\], got 5"),
-        (torch.zeros(4, 7, 3).index_fill_(1, torch.tensor([2]), math.nan), torch.ones(4, 7), 3, r"expected finite points, got nan at \[0, 2, 0\]"),
-        (torch.zeros(4, 7, 3), torch.ones(4, 7).index_fill_(1, torch.tensor([6]), math.inf), 3, r"expected finite weights, got inf at \[0, 6\]"),
+        (
+            torch.zeros(4, 7, 3).index_fill_(1, torch.tensor([2]), math.nan),
+            torch.ones(4, 7),
+            3,
+            r"expected finite points, got nan at \[0, 2, 0\]",
+        ),
+        (
+            torch.zeros(4, 7, 3),
+            torch.ones(4, 7).index_fill_(1, torch.tensor([6]), math.inf),
+            3,
+            r"expected finite weights, got inf at \[0, 6\]",
+        ),
         (torch.zeros(4, 7, 3), -torch.ones(4, 7), 3, "expected non-negative weights, got -1"),
     ],
 )
@@ -256,18 +300,48 @@ def backward_args(**overrides):
     [
         ({"order": 7}, r"expected order in \[1, 4\], got 7"),
         ({"points": torch.rand(2, 5)}, r"expected points of shape \(B, P, 3\), got \[2, 5\]"),
-        ({"points": torch.zeros(2, 5, 3, dtype=torch.long)}, "expected points of dtype float32 or float64, got Long"),
+        (
+            {"points": torch.zeros(2, 5, 3, dtype=torch.long)},
+            "expected points of dtype float32 or float64, got Long",
+        ),
         ({"weights": torch.ones(2, 4)}, r"expected weights of shape \(B, P\), got \[2, 4\]"),
-        ({"grad_beta": torch.zeros(2, 10)}, r"expected grad_beta of shape \(B, \(order \+ 1\)\(order \+ 2\) / 2\), got \[2, 10\]"),
-        ({"grad_normal": torch.zeros(2, 2)}, r"expected grad_normal of shape \(B, 3\), got \[2, 2\]"),
-        ({"grad_neighbor_normals": torch.zeros(2, 3)}, r"expected grad_neighbor_normals of shape \(B, P, 3\), got \[2, 3\]"),
-        ({"fitted_order": torch.full((3,), 2)}, r"expected fitted_order of shape \(B,\), got \[3\]"),
+        (
+            {"grad_beta": torch.zeros(2, 10)},
+            r"expected grad_beta of shape \(B, \(order \+ 1\)\(order \+ 2\) / 2\), got \[2, 10\]",
+        ),
+        (
+            {"grad_normal": torch.zeros(2, 2)},
+            r"expected grad_normal of shape \(B, 3\), got \[2, 2\]",
+        ),
+        (
+            {"grad_neighbor_normals": torch.zeros(2, 3)},
+            r"expected grad_neighbor_normals of shape \(B, P, 3\), got \[2, 3\]",
+        ),
+        (
+            {"fitted_order": torch.full((3,), 2)},
+            r"expected fitted_order of shape \(B,\), got \[3\]",
+        ),
         ({"fitted_order": torch.full((2,), 2.0)}, "expected fitted_order of dtype Long, got Float"),
-        ({"fitted_order": torch.tensor([2, 3])}, r"expected fitted_order in \[0, 2\], got values in \[2, 3\]"),
-        ({"weights": torch.ones(2, 5, dtype=torch.float64)}, r"expected weights of the same dtype as points \(Float\), got Double"),
-        ({"grad_beta": torch.zeros(2, 6, dtype=torch.float64)}, r"expected grad_beta of the same dtype as points \(Float\), got Double"),
-        ({"grad_normal": torch.zeros(2, 3, dtype=torch.float64)}, r"expected grad_normal of the same dtype"),
-        ({"grad_neighbor_normals": torch.zeros(2, 5, 3, dtype=torch.float64)}, r"expected grad_neighbor_normals of the same dtype"),
+        (
+            {"fitted_order": torch.tensor([2, 3])},
+            r"expected fitted_order in \[0, 2\], got values in \[2, 3\]",
+        ),
+        (
+            {"weights": torch.ones(2, 5, dtype=torch.float64)},
+            r"expected weights of the same dtype as points \(Float\), got Double",
+        ),
+        (
+            {"grad_beta": torch.zeros(2, 6, dtype=torch.float64)},
+            r"expected grad_beta of the same dtype as points \(Float\), got Double",
+        ),
+        (
+            {"grad_normal": torch.zeros(2, 3, dtype=torch.float64)},
+            r"expected grad_normal of the same dtype",
+        ),
+        (
+            {"grad_neighbor_normals": torch.zeros(2, 5, 3, dtype=torch.float64)},
+            r"expected grad_neighbor_normals of the same dtype",
+        ),
     ],
 )
 def test_backward_errors(overrides, message):

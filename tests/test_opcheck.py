@@ -35,8 +35,9 @@ def test_jet_fit_backward():
     points, weights, order = next(jet_samples())
     fit = torch.ops.graphfit.jet_fit(points, weights, order)
     grads = [torch.randn_like(t) for t in fit[:3]]
-    torch.library.opcheck(torch.ops.graphfit._jet_fit_backward.default,
-                          (*grads, points, weights, fit[3], order))
+    torch.library.opcheck(
+        torch.ops.graphfit._jet_fit_backward.default, (*grads, points, weights, fit[3], order)
+    )
 
 
 @pytest.mark.parametrize("args", list(edge_samples()))
@@ -47,8 +48,9 @@ def test_edge_features(args):
 def test_edge_features_backward():
     features, k = next(edge_samples())
     edges, idx = torch.ops.graphfit.edge_features(features, k)
-    torch.library.opcheck(torch.ops.graphfit._edge_features_backward.default,
-                          (torch.randn_like(edges), idx))
+    torch.library.opcheck(
+        torch.ops.graphfit._edge_features_backward.default, (torch.randn_like(edges), idx)
+    )
 
 
 @pytest.mark.parametrize("args", list(edge_samples()))
@@ -59,5 +61,6 @@ def test_feature_knn(args):
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_extract_patches(dtype):
     points = torch.randn(200, 3, dtype=dtype)
-    torch.library.opcheck(torch.ops.graphfit.extract_patches.default,
-                          (points, torch.arange(0, 200, 3), 12))
+    torch.library.opcheck(
+        torch.ops.graphfit.extract_patches.default, (points, torch.arange(0, 200, 3), 12)
+    )

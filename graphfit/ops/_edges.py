@@ -83,6 +83,4 @@ def _backward(ctx, grad_edges, grad_idx):
     return torch.ops.graphfit._edge_features_backward(grad_edges, idx), None
 
 
-torch.library.register_autograd(
-    "graphfit::edge_features", _backward, setup_context=_setup_context
-)
+torch.library.register_autograd("graphfit::edge_features", _backward, setup_context=_setup_context)

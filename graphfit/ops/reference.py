@@ -157,7 +157,9 @@ def jet_fit_ref(points: Tensor, weights: Tensor, order: int = 3) -> JetFit:
     degrees = torch.tensor([a + b for a, b in jet_monomials(order)], device=points.device)
     beta = gamma / h[:, None] ** degrees
     ones = torch.ones_like(beta[:, 1])
-    normal = torch.nn.functional.normalize(torch.stack([-beta[:, 1], -beta[:, 2], ones], -1), dim=-1)
+    normal = torch.nn.functional.normalize(
+        torch.stack([-beta[:, 1], -beta[:, 2], ones], -1), dim=-1
+    )
     slope_x = _evaluate(gamma, u, v, order, "u") / h[:, None]
     slope_y = _evaluate(gamma, u, v, order, "v") / h[:, None]
     neighbor_normals = torch.nn.functional.normalize(

@@ -1,0 +1,108 @@
+"""Consistent orientation of unoriented normals.
+
+Normal estimators (GraphFit, PCA, jets) return normals with an arbitrary sign; surface
+reconstruction (Poisson) needs them oriented. Two rules:
+
+* ``"viewpoint"``: each normal points towards a viewpoint (for a scan, the scanner position).
+* ``"mst"``: Hoppe et al., "Surface reconstruction from unorganized points", SIGGRAPH 1992. Signs
+  are propagated over the minimum spanning tree of the k-nearest-neighbour graph whose edge
+  weights are 1 - |n_i . n_j| (so propagation runs along smooth regions first); a child's normal
+  is flipped when it disagrees with its parent's. Each connected part of the graph starts from
+  its highest point (largest z), whose normal is made to point up (+z): on a closed surface that
+  is outward, so a closed shape comes out with outward normals.
+"""
+
+import numpy as np
+import torch
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import breadth_first_order, connected_components, minimum_spanning_tree
+
+from graphfit.ops import KDTree
+
+__all__ = ["DEFAULT_ORIENTATION_NEIGHBORS", "ORIENTATIONS", "orient_normals"]
+
+ORIENTATIONS = ("viewpoint", "mst")
+# Neighbours of the Riemannian graph of the "mst" rule (Hoppe et al. use about this many).
+DEFAULT_ORIENTATION_NEIGHBORS = 12
+# Added to the edge weights so that edges between parallel normals (weight 0) stay in the sparse
+# graph, which scipy would otherwise read as "no edge".
+_WEIGHT_FLOOR = 1e-9
+
+
+def orient_normals(
+    points: np.ndarray,
+    normals: np.ndarray,
+    method: str = "mst",
+    *,
+    viewpoint: np.ndarray | None = None,
+    neighbors: int = DEFAULT_ORIENTATION_NEIGHBORS,
+) -> np.ndarray:
+    """Flips normals so that their signs agree (see the module docstring).
+
+    Args:
+        points: (N, 3) float array.
+        normals: (N, 3) unit normals, any signs.
+        method: "mst" (consistent propagation) or "viewpoint".
+        viewpoint: (3,) position the normals should face; required by "viewpoint".
+        neighbors: k of the neighbour graph of "mst", 2 <= k <= N.
+
+    Returns:
+        (N, 3) float64: the normals, some negated.
+
+    Raises:
+        ValueError: naming the argument and value, for mismatched shapes, an unknown method, a
+            missing or malformed viewpoint, or a bad number of neighbours.
+    """
+    points = np.asarray(points, dtype=np.float64)
+    normals = np.asarray(normals, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3 or normals.shape != points.shape:
+        raise ValueError(f"orient_normals: expected points and normals of the same shape (N, 3), "
+                         f"got {points.shape} and {normals.shape}")
+    if method not in ORIENTATIONS:
+        raise ValueError(f"orient_normals: expected method in {ORIENTATIONS}, got {method!r}")
+    if method == "viewpoint":
+        if viewpoint is None or np.shape(viewpoint) != (3,):
+            raise ValueError("orient_normals: the 'viewpoint' method needs viewpoint=(x, y, z), "
+                             f"got {viewpoint!r}")
+        facing = np.einsum("ij,ij->i", normals, np.asarray(viewpoint, np.float64) - points)
+        return np.where(facing[:, None] < 0, -normals, normals)
+    if len(points) < 2:
+        return normals.copy()
+    if not 2 <= neighbors <= len(points):
+        raise ValueError(f"orient_normals: expected neighbors in [2, {len(points)}], got "
+                         f"{neighbors}")
+    return normals * _propagated_signs(points, normals, neighbors)[:, None]
+
+
+def _propagated_signs(points: np.ndarray, normals: np.ndarray, neighbors: int) -> np.ndarray:
+    """(N,) +-1 per point: the signs that make the normals agree along the minimum spanning tree
+    of the neighbour graph, with the highest point of each part facing +z."""
+    count = len(points)
+    centered = torch.from_numpy(points - points.mean(0)).float()
+    idx = KDTree(centered).extract_patches(torch.arange(count), neighbors).idx.numpy()
+    rows = np.repeat(np.arange(count), neighbors - 1)
+    columns = idx[:, 1:].reshape(-1)  # column 0 is the point itself
+    alignment = np.einsum("ij,ij->i", normals[rows], normals[columns])
+    graph = coo_matrix((1.0 - np.abs(alignment) + _WEIGHT_FLOOR, (rows, columns)),
+                       shape=(count, count)).tocsr()
+    tree = minimum_spanning_tree(graph + graph.T)
+    tree = tree + tree.T
+    parts, labels = connected_components(tree, directed=False)
+    parent = np.arange(count)
+    roots = np.empty(parts, dtype=np.int64)
+    for part in range(parts):
+        members = np.flatnonzero(labels == part)
+        roots[part] = members[np.argmax(points[members, 2])]
+        order, predecessors = breadth_first_order(tree, roots[part], directed=False,
+                                                  return_predecessors=True)
+        parent[order[1:]] = predecessors[order[1:]]
+    # Relative sign of each point to its parent, then to its root by pointer jumping: after
+    # round r, flip[i] holds the parity of the flips along the 2^r edges above i.
+    flip = np.einsum("ij,ij->i", normals, normals[parent]) < 0
+    pointer = parent.copy()
+    while not np.array_equal(pointer, pointer[pointer]) or flip[pointer].any():
+        flip = flip ^ flip[pointer]
+        pointer = pointer[pointer]
+    root_up = normals[roots, 2] >= 0
+    signs = np.where(flip == root_up[labels], -1.0, 1.0)
+    return signs

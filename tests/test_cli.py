@@ -1,0 +1,91 @@
+"""The graphfit command line: subcommands end to end, and one-line errors with exit code 1."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from graphfit.cli import main
+from graphfit.io import read_point_cloud, write_point_cloud
+from graphfit.nn import GraphFit, GraphFitConfig, save_checkpoint
+from graphfit.synthetic import sphere_cloud
+
+
+@pytest.fixture
+def tiny_checkpoint(tmp_path):
+    torch.manual_seed(0)
+    path = tmp_path / "tiny.pt"
+    save_checkpoint(path, GraphFit(GraphFitConfig.tiny()))
+    return path
+
+
+@pytest.fixture
+def sphere_file(tmp_path, generator):
+    points, _ = sphere_cloud(400, generator)
+    path = tmp_path / "sphere.xyz"
+    write_point_cloud(path, points.numpy())
+    return path
+
+
+def test_estimate_writes_unit_normals(tmp_path, tiny_checkpoint, sphere_file):
+    output = tmp_path / "sphere.ply"
+    code = main(
+        [
+            "estimate",
+            str(sphere_file),
+            "-o",
+            str(output),
+            "--checkpoint",
+            str(tiny_checkpoint),
+            "--threads",
+            "1",
+            "-q",
+        ]
+    )
+    assert code == 0
+    cloud = read_point_cloud(output)
+    assert cloud.points.shape == (400, 3)
+    np.testing.assert_allclose(np.linalg.norm(cloud.normals, axis=1), 1, atol=1e-5)
+
+
+@pytest.mark.parametrize(
+    "arguments,message",
+    [
+        (["estimate", "{tmp}/absent.xyz", "-o", "{tmp}/out.ply"], "no such point cloud file"),
+        (["estimate", "{sphere}", "-o", "{tmp}/out.obj"], "unsupported point cloud format '.obj'"),
+        (
+            ["estimate", "{sphere}", "-o", "{tmp}/out.ply", "--checkpoint", "{tmp}/none.pt"],
+            "No such file",
+        ),
+        (
+            ["estimate", "{sphere}", "-o", "{tmp}/out.ply", "--batch-size", "0"],
+            "expected batch_size >= 1, got 0",
+        ),
+    ],
+)
+def test_errors_are_one_line(tmp_path, sphere_file, tiny_checkpoint, capsys, arguments, message):
+    filled = [a.format(tmp=tmp_path, sphere=sphere_file) for a in arguments]
+    if "--checkpoint" not in filled:
+        filled += ["--checkpoint", str(tiny_checkpoint)]
+    assert main([*filled, "-q"]) == 1
+    error = capsys.readouterr().err
+    assert error.startswith("graphfit estimate: error: ") and message in error
+    assert error.count("\n") == 1
+
+
+def test_estimate_with_orientation(tmp_path, tiny_checkpoint, sphere_file):
+    output = tmp_path / "sphere.npy"
+    code = main(["estimate", str(sphere_file), "-o", str(output), "--checkpoint",
+                 str(tiny_checkpoint), "--orient", "viewpoint", "--viewpoint", "0", "0", "0", "-q"])
+    assert code == 0
+    cloud = read_point_cloud(output)
+    assert (np.einsum("ij,ij->i", cloud.normals, cloud.points) <= 0).all()
+
+
+def test_module_entry_point():
+    completed = subprocess.run(
+        [sys.executable, "-m", "graphfit", "--help"], capture_output=True, text=True, check=False
+    )
+    assert completed.returncode == 0 and "estimate" in completed.stdout

@@ -1,0 +1,168 @@
+"""graphfit.estimate_normals: types, invariances, errors, and the shipped model's accuracy."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from graphfit.inference import estimate_normals, load_pretrained
+from graphfit.metrics import angle_errors_deg, rmse_deg
+from graphfit.nn import GraphFit, GraphFitConfig
+from graphfit.synthetic import sphere_cloud
+
+
+@pytest.fixture(scope="module")
+def tiny_model() -> GraphFit:
+    torch.manual_seed(0)
+    return GraphFit(GraphFitConfig.tiny()).eval()
+
+
+@pytest.fixture
+def cloud(generator) -> np.ndarray:
+    points, _ = sphere_cloud(600, generator)
+    return points.numpy()
+
+
+@pytest.mark.parametrize("as_tensor", [False, True])
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_type_dtype_and_unit_length(tiny_model, cloud, as_tensor, dtype):
+    points = cloud.astype(dtype)
+    points = torch.from_numpy(points) if as_tensor else points
+    normals = estimate_normals(points, model=tiny_model, progress=False)
+    assert type(normals) is type(points) and normals.dtype == points.dtype
+    assert normals.shape == (600, 3)
+    np.testing.assert_allclose(
+        np.linalg.norm(np.asarray(normals, dtype=np.float64), axis=1), 1, atol=1e-6
+    )
+
+
+def test_indices_select_rows(tiny_model, cloud):
+    full = estimate_normals(cloud, model=tiny_model, progress=False)
+    indices = np.array([5, 0, 599, 5])
+    np.testing.assert_allclose(
+        estimate_normals(cloud, indices, tiny_model, progress=False), full[indices], atol=1e-6
+    )
+
+
+def test_invariant_to_position_and_units(tiny_model, cloud):
+    """Scan coordinates far from the origin, in other units: the same normals."""
+    base = estimate_normals(cloud, model=tiny_model, progress=False)
+    moved = estimate_normals(
+        cloud * 1000.0 + np.array([4.2e5, -7e4, 3e3]), model=tiny_model, progress=False
+    )
+    assert angle_errors_deg(moved, base).max() < 0.05
+
+
+def test_invariant_to_batch_size_and_threads(tiny_model, cloud, thread_counts):
+    reference = estimate_normals(cloud, model=tiny_model, batch_size=512, progress=False)
+    small_batches = estimate_normals(cloud, model=tiny_model, batch_size=7, progress=False)
+    assert angle_errors_deg(small_batches, reference).max() < 1e-3
+    for threads in thread_counts:
+        threaded = estimate_normals(cloud, model=tiny_model, num_threads=threads, progress=False)
+        assert angle_errors_deg(threaded, reference).max() < 1e-3
+
+
+def test_duplicates_and_planar_clouds_give_finite_normals(tiny_model, rng):
+    plane = np.concatenate([rng.uniform(-1, 1, (300, 2)), np.zeros((300, 1))], 1)
+    duplicated = np.concatenate([plane, plane])
+    normals = estimate_normals(duplicated, model=tiny_model, progress=False)
+    assert np.isfinite(normals).all()
+
+
+def test_oriented_normals_point_outward_on_a_sphere(tiny_model, generator):
+    points, outward = sphere_cloud(2000, generator)
+    oriented = estimate_normals(points, model=tiny_model, orient="mst", progress=False)
+    unoriented = estimate_normals(points, model=tiny_model, progress=False)
+    agreement = (oriented * outward).sum(1)
+    # The same lines as the unoriented estimate, and consistently signed: an untrained model's
+    # normals are poor, so the bound is on the majority, not on every point.
+    torch.testing.assert_close(oriented.abs(), unoriented.abs())
+    assert (agreement > 0).float().mean() > 0.9
+    toward_center = estimate_normals(points, model=tiny_model, orient="viewpoint",
+                                     viewpoint=[0.0, 0.0, 0.0], progress=False)
+    assert ((toward_center * points).sum(1) <= 0).all()
+
+
+def test_empty_cloud(tiny_model):
+    assert estimate_normals(np.zeros((0, 3)), model=tiny_model).shape == (0, 3)
+
+
+@pytest.mark.parametrize(
+    "points,kwargs,error,message",
+    [
+        (
+            np.zeros((50, 3), dtype=np.int64),
+            {},
+            TypeError,
+            "expected points of a float dtype .*, got int64",
+        ),
+        (
+            torch.zeros(50, 3, dtype=torch.int32),
+            {},
+            TypeError,
+            "expected points of a float dtype .*, got torch.int32",
+        ),
+        (
+            [[0.0, 0.0, 0.0]],
+            {},
+            TypeError,
+            "expected points as a numpy array or a torch tensor, got list",
+        ),
+        (np.zeros((50, 2)), {}, ValueError, r"expected points of shape \(N, 3\), got \(50, 2\)"),
+        (
+            np.full((50, 3), math.nan),
+            {},
+            ValueError,
+            r"expected finite points, got \[nan, nan, nan\] at row 0",
+        ),
+        (
+            np.zeros((20, 3)),
+            {},
+            ValueError,
+            r"expected at least 32 points \(the patch size of the model\), got 20",
+        ),
+        (
+            np.zeros((50, 3)),
+            {"indices": np.zeros((2, 2), dtype=int)},
+            ValueError,
+            r"expected indices as a 1-D integer array, got shape \(2, 2\)",
+        ),
+        (
+            np.zeros((50, 3)),
+            {"indices": np.array([0.5])},
+            ValueError,
+            "expected indices as a 1-D integer array, got shape .* and dtype torch.float64",
+        ),
+        (
+            np.zeros((50, 3)),
+            {"indices": np.array([50])},
+            ValueError,
+            r"expected indices in \[0, 50\), got 50",
+        ),
+        (
+            np.zeros((50, 3)),
+            {"indices": np.array([-1])},
+            ValueError,
+            r"expected indices in \[0, 50\), got -1",
+        ),
+        (np.zeros((50, 3)), {"batch_size": 0}, ValueError, "expected batch_size >= 1, got 0"),
+        (np.zeros((50, 3)), {"num_threads": 0}, ValueError, "expected num_threads >= 1, got 0"),
+        (np.zeros((50, 3)), {"orient": "outward"}, ValueError, r"expected orient None or one of \('viewpoint', 'mst'\), got 'outward'"),
+    ],
+)
+def test_errors(tiny_model, points, kwargs, error, message):
+    with pytest.raises(error, match="graphfit.estimate_normals: " + message):
+        estimate_normals(points, model=tiny_model, progress=False, **kwargs)
+
+
+# The shipped model on a noisy sphere it never saw: RMSE bound in degrees.
+PRETRAINED_SPHERE_RMSE_DEG = 6.0
+
+
+def test_pretrained_model_on_a_noisy_sphere(generator):
+    points, truth = sphere_cloud(20_000, generator)
+    noisy = points + 0.005 * torch.randn(points.shape, generator=generator, dtype=points.dtype)
+    indices = torch.arange(0, 20_000, 10)
+    normals = estimate_normals(noisy, indices, load_pretrained(), progress=False)
+    assert rmse_deg(normals, truth[indices]) < PRETRAINED_SPHERE_RMSE_DEG
