@@ -1,6 +1,12 @@
 """graphfit: learned normal estimation for 3D point clouds (GraphFit, ECCV 2022).
 
-Importing the package loads the C++ operator library (``graphfit._C``) and nothing else.
+    >>> import graphfit
+    >>> normals = graphfit.estimate_normals(points)          # the shipped pretrained model
+
+Importing the package loads the C++ operator library (``graphfit._C``) and the Python modules;
+it does no file I/O, thread setup or device probing. ``graphfit.train`` and
+``graphfit.evaluate`` are the library functions (their modules stay importable as
+``graphfit.train`` / ``graphfit.evaluate`` with ``from ... import``).
 """
 
 import torch  # noqa: F401  (libtorch must be loaded before the operator library)
@@ -11,8 +17,23 @@ from graphfit import (
     nn,
     ops,
 )
+from graphfit._version import __version__
+from graphfit.evaluate import evaluate
+from graphfit.inference import estimate_normals, load_pretrained
 from graphfit.nn import GraphFit, GraphFitConfig
+from graphfit.orient import orient_normals
+from graphfit.train import train
 
-__version__ = "0.1.0"
-
-__all__ = ["GraphFit", "GraphFitConfig", "losses", "nn", "ops", "__version__"]
+__all__ = [
+    "GraphFit",
+    "GraphFitConfig",
+    "__version__",
+    "estimate_normals",
+    "evaluate",
+    "load_pretrained",
+    "losses",
+    "nn",
+    "ops",
+    "orient_normals",
+    "train",
+]

@@ -42,7 +42,7 @@ import torch
 from torch import Tensor
 from tqdm import tqdm
 
-from graphfit import __version__ as graphfit_version
+from graphfit._version import __version__ as graphfit_version
 from graphfit.data.meshes import SETTINGS
 from graphfit.data.patches import make_patches, to_patch_frame
 from graphfit.data.pcpnet import (

@@ -1,0 +1,25 @@
+"""The README's main job: the demo on the shipped cloud with the shipped model."""
+
+import numpy as np
+
+from graphfit.demo import load_demo_cloud, run_demo
+
+# Bounds on the demo cloud (pinion, 0.125% noise): the shipped model's RMSE in degrees, and the
+# margin by which it must beat PCA at PCA's best k.
+DEMO_MODEL_RMSE_DEG = 20.0
+
+
+def test_demo_cloud_is_consistent():
+    points, normals = load_demo_cloud()
+    assert points.shape == normals.shape == (20_000, 3)
+    np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1, atol=1e-5)
+
+
+def test_demo_writes_its_files_and_scores(tmp_path):
+    scores = run_demo(tmp_path, progress=False)
+    model = scores["GraphFit (shipped model)"]
+    pca = next(value for name, value in scores.items() if name.startswith("pca"))
+    assert model.rmse < DEMO_MODEL_RMSE_DEG
+    assert model.rmse < pca.rmse
+    assert (tmp_path / "normals.ply").stat().st_size > 20_000 * 24
+    assert (tmp_path / "angle_error.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
