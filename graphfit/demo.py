@@ -4,41 +4,60 @@ classical estimators, with their errors against the ground truth, a PLY and a pi
 import time
 from importlib import resources
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
 from graphfit.baselines import CLASSICAL_KS, classical_normals
+from graphfit.data.meshes import NOISE_LEVELS, add_gaussian_noise, load_mesh, sample_surface
 from graphfit.evaluate import Scores
 from graphfit.inference import estimate_normals, load_pretrained
 from graphfit.io import write_point_cloud
 from graphfit.metrics import angle_errors_deg
 from graphfit.render import render_panels, write_png
 
-__all__ = ["DEMO_CLOUD", "load_demo_cloud", "run_demo"]
+__all__ = ["DemoCloud", "load_demo_cloud", "run_demo"]
 
-DEMO_CLOUD = "pinion.npz"
+DEMO_MESH = "pinion.off"
+DEMO_POINTS = 100_000
+DEMO_EVAL_POINTS = 5000
+DEMO_SEED = 2022
 # Angle error (degrees) shown in the brightest colour of the picture.
 _PICTURE_MAX_ERROR_DEG = 30.0
 
 
-def load_demo_cloud() -> tuple[np.ndarray, np.ndarray]:
-    """The shipped demo cloud: points (20000, 3) float32 and ground-truth normals (see
-    scripts/make_demo_cloud.py: the pinion gear, which training held out, with 0.125% noise)."""
-    with resources.as_file(resources.files("graphfit") / "demo_data" / DEMO_CLOUD) as path:
-        data = np.load(path)
-        return data["points"], data["normals"]
+class DemoCloud(NamedTuple):
+    """points (N, 3) float32 with noise, ground-truth normals (N, 3), and the evaluation points
+    (E,) int64 where normals are estimated."""
+
+    points: np.ndarray
+    normals: np.ndarray
+    eval_indices: np.ndarray
+
+
+def load_demo_cloud() -> DemoCloud:
+    """The demo cloud, sampled from the shipped mesh (see graphfit/demo_data/README.md): the
+    same points on every run."""
+    rng = np.random.default_rng(DEMO_SEED)
+    with resources.as_file(resources.files("graphfit") / "demo_data" / DEMO_MESH) as path:
+        vertices, faces = load_mesh(path)
+    points, normals, _ = sample_surface(vertices, faces, DEMO_POINTS, rng)
+    noisy = add_gaussian_noise(points, NOISE_LEVELS["low"], rng)
+    eval_indices = np.sort(rng.permutation(DEMO_POINTS)[:DEMO_EVAL_POINTS])
+    return DemoCloud(noisy.astype(np.float32), normals.astype(np.float32), eval_indices)
 
 
 def run_demo(output_dir: str | Path = "graphfit-demo", *, progress: bool = True) -> dict:
-    """Runs the demo, prints its table and writes ``normals.ply`` (points with the model's
-    normals) and ``angle_error.png`` (per-point error: the model left, the best classical
-    estimator right) into ``output_dir``. Returns the scores by method."""
+    """Runs the demo, prints its table and writes into ``output_dir``: ``normals.ply`` (the
+    evaluation points with the model's normals) and ``angle_error.png`` (per-point error: the
+    model left, the best classical estimator right). Returns the scores by method."""
     output = Path(output_dir)
     output.mkdir(parents=True, exist_ok=True)
-    points, truth = load_demo_cloud()
+    cloud, truth_all, indices = load_demo_cloud()
+    truth = truth_all[indices]
     start = time.perf_counter()
     model = load_pretrained()
-    normals = estimate_normals(points, model=model, progress=progress)
+    normals = estimate_normals(cloud, indices, model, progress=progress)
     results = {
         "GraphFit (shipped model)": (
             Scores.of(normals, truth),
@@ -47,7 +66,7 @@ def run_demo(output_dir: str | Path = "graphfit-demo", *, progress: bool = True)
         )
     }
     start = time.perf_counter()
-    sweep = classical_normals(points, ks=CLASSICAL_KS)
+    sweep = classical_normals(cloud, indices, ks=CLASSICAL_KS)
     sweep_seconds = time.perf_counter() - start
     for method in ("pca", "jet2", "jet3"):
         best_k = min(CLASSICAL_KS, key=lambda k: Scores.of(sweep[(method, k)], truth).rmse)
@@ -59,7 +78,8 @@ def run_demo(output_dir: str | Path = "graphfit-demo", *, progress: bool = True)
         )
 
     print(
-        f"demo cloud: {DEMO_CLOUD} ({len(points):,} points, noise 0.125% of the diagonal); "
+        f"demo cloud: {DEMO_MESH} ({len(cloud):,} points, noise 0.125% of the diagonal), "
+        f"normals at {len(indices):,} of them; "
         f"model: {model.config.points_per_patch} points from {model.config.neighbors_per_patch}"
         " neighbours"
     )
@@ -71,6 +91,7 @@ def run_demo(output_dir: str | Path = "graphfit-demo", *, progress: bool = True)
         )
     print("(classical k chosen with the ground truth, in their favour)")
 
+    points = cloud[indices]
     write_point_cloud(output / "normals.ply", points, normals)
     best_classical = min(
         (name for name in results if "best k" in name), key=lambda name: results[name][0].rmse

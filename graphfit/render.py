@@ -22,7 +22,7 @@ _RAMP = np.array([
 _BACKGROUND = 255
 _PANEL_SIZE = 480  # pixels per side of one panel
 _MARGIN = 16
-_SPLAT_RADIUS = 1  # a point covers (2r + 1)^2 pixels
+_SPLAT_RADIUS = 2  # a point covers (2r + 1)^2 pixels
 _COLORBAR_HEIGHT = 14
 # View: rotate about z by 35 degrees, then tilt by 25 degrees about x.
 _VIEW_AZIMUTH_DEG = 35.0

@@ -9,10 +9,13 @@ from graphfit.demo import load_demo_cloud, run_demo
 DEMO_MODEL_RMSE_DEG = 20.0
 
 
-def test_demo_cloud_is_consistent():
-    points, normals = load_demo_cloud()
-    assert points.shape == normals.shape == (20_000, 3)
-    np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1, atol=1e-5)
+def test_demo_cloud_is_reproducible():
+    first, second = load_demo_cloud(), load_demo_cloud()
+    assert first.points.shape == first.normals.shape == (100_000, 3)
+    assert first.eval_indices.shape == (5000,)
+    np.testing.assert_allclose(np.linalg.norm(first.normals, axis=1), 1, atol=1e-5)
+    for a, b in zip(first, second, strict=True):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_demo_writes_its_files_and_scores(tmp_path):
@@ -21,5 +24,5 @@ def test_demo_writes_its_files_and_scores(tmp_path):
     pca = next(value for name, value in scores.items() if name.startswith("pca"))
     assert model.rmse < DEMO_MODEL_RMSE_DEG
     assert model.rmse < pca.rmse
-    assert (tmp_path / "normals.ply").stat().st_size > 20_000 * 24
+    assert (tmp_path / "normals.ply").stat().st_size > 5000 * 24
     assert (tmp_path / "angle_error.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

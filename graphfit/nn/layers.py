@@ -22,6 +22,8 @@ __all__ = [
     "AdaptiveFusion",
     "MultiScaleGraphLayer",
     "PointConv",
+    "PointwiseConv1d",
+    "PointwiseConv2d",
     "SpatialTransformer",
     "quaternion_to_rotation",
     "shared_mlp",
@@ -31,6 +33,28 @@ __all__ = [
 GRAPH_NEGATIVE_SLOPE = 0.2
 # The identity quaternion (w, x, y, z), added to the input transformer's raw output.
 _IDENTITY_QUATERNION = (1.0, 0.0, 0.0, 0.0)
+
+
+class _MatmulPointwise:
+    """Mixin for 1x1 convolutions that runs them as one batched matrix product,
+    ``W (C_out, C_in) @ x (B, C_in, P[*k])``: on CPU about twice as fast as the oneDNN
+    convolution for these shapes (measured on (256, 64, 128, 20) edges, 2 threads), with the
+    same parameters (so checkpoints are those of plain Conv1d/Conv2d)."""
+
+    def forward(self, features: Tensor) -> Tensor:
+        weight = self.weight.view(self.out_channels, self.in_channels)
+        out = torch.matmul(weight, features.flatten(2))  # (B, C_out, P[*k])
+        if self.bias is not None:
+            out = out + self.bias[:, None]
+        return out.view(features.shape[0], self.out_channels, *features.shape[2:])
+
+
+class PointwiseConv1d(_MatmulPointwise, nn.Conv1d):
+    """A 1x1 Conv1d on (B, C, P), computed as a matrix product."""
+
+
+class PointwiseConv2d(_MatmulPointwise, nn.Conv2d):
+    """A 1x1 Conv2d on (B, C, P, k), computed as a matrix product."""
 
 
 class PointConv(nn.Sequential):
@@ -55,7 +79,7 @@ class PointConv(nn.Sequential):
         bias: bool = True,
         negative_slope: float | None = 0.0,
     ) -> None:
-        conv = nn.Conv2d if edges else nn.Conv1d
+        conv = PointwiseConv2d if edges else PointwiseConv1d
         norm = nn.BatchNorm2d if edges else nn.BatchNorm1d
         layers: list[nn.Module] = [
             conv(in_channels, out_channels, kernel_size=1, bias=bias),
@@ -258,9 +282,11 @@ class MultiScaleGraphLayer(nn.Module):
         half = width // 2
         large = _after_first_conv(self.large, pre_activation[:, :half]).amax(-1)  # (B, C, P)
         small = _after_first_conv(self.small, pre_activation[:, half:, :, : self.k2])
-        fuse_weight = self.fuse[0].weight  # (C, 2C, 1, 1): [small part | large part]
-        fused = F.conv2d(small, fuse_weight[:, :half])  # (B, C, P, k2)
-        fused = fused + torch.matmul(fuse_weight[:, half:, 0, 0], large)[..., None]
+        fuse_weight = self.fuse[0].weight[..., 0, 0]  # (C, 2C): [small part | large part]
+        fused = torch.matmul(fuse_weight[:, :half], small.flatten(2)).view(
+            batch, -1, points, self.k2
+        )  # (B, C, P, k2)
+        fused = fused + torch.matmul(fuse_weight[:, half:], large)[..., None]
         return _after_first_conv(nn.Sequential(self.fuse), fused).amax(-1)  # (B, C, P)
 
 

@@ -12,6 +12,7 @@ from graphfit.nn.layers import (
     AdaptiveFusion,
     MultiScaleGraphLayer,
     PointConv,
+    PointwiseConv1d,
     SpatialTransformer,
     shared_mlp,
 )
@@ -115,8 +116,10 @@ class GraphFit(nn.Module):
         # The global feature is max-pooled right after BN, without an activation.
         self.global_feature = PointConv(skip_width, c.global_width, negative_slope=None)
         self.head = shared_mlp(c.global_width + skip_width, c.head_widths)
-        self.weight_logit = nn.Conv1d(c.head_widths[-1], 1, kernel_size=1)
-        self.offset = nn.Conv1d(c.head_widths[-1], 3, kernel_size=1) if c.use_offsets else None
+        self.weight_logit = PointwiseConv1d(c.head_widths[-1], 1, kernel_size=1)
+        self.offset = (
+            PointwiseConv1d(c.head_widths[-1], 3, kernel_size=1) if c.use_offsets else None
+        )
         self._jet_fit = jet_fit_ref if c.use_reference_ops else jet_fit
 
     def forward(self, points: Tensor) -> GraphFitOutput:
