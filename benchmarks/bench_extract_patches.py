@@ -16,18 +16,10 @@ from scipy.spatial import cKDTree
 
 from graphfit.ops import KDTree, extract_patches
 
-from common import parse_args, print_environment, print_ratios, sweep
+from common import parse_args, print_environment, print_ratios, scan_like_cloud, sweep
 
 FULL_SIZE = (1_000_000, 100_000, 256)  # cloud points, centres, k (the issue's benchmark)
 QUICK_SIZE = (100_000, 10_000, 64)
-
-
-def scan_like_cloud(count: int, generator: torch.Generator) -> torch.Tensor:
-    """Points on a wavy closed surface (a bumpy sphere) with a little noise, like a scan."""
-    direction = torch.nn.functional.normalize(torch.randn(count, 3, generator=generator), dim=-1)
-    bumps = 1 + 0.1 * torch.sin(5 * direction[:, 0]) * torch.cos(4 * direction[:, 1])
-    noise = 1e-3 * torch.randn(count, 1, generator=generator)
-    return (direction * (bumps[:, None] + noise)).float()
 
 
 def scipy_patches(tree: cKDTree, cloud: np.ndarray, centers: np.ndarray, k: int):

@@ -14,6 +14,7 @@ __all__ = [
     "parse_args",
     "print_environment",
     "print_ratios",
+    "scan_like_cloud",
     "sweep",
     "thread_counts",
     "time_it",
@@ -22,6 +23,14 @@ __all__ = [
 # Minimum measuring time per timed statement (torch.utils.benchmark.Timer.blocked_autorange).
 MIN_RUN_TIME_S = 1.0
 QUICK_MIN_RUN_TIME_S = 0.2
+
+
+def scan_like_cloud(count: int, generator: torch.Generator) -> torch.Tensor:
+    """Points on a wavy closed surface (a bumpy sphere) with a little noise, like a scan."""
+    direction = torch.nn.functional.normalize(torch.randn(count, 3, generator=generator), dim=-1)
+    bumps = 1 + 0.1 * torch.sin(5 * direction[:, 0]) * torch.cos(4 * direction[:, 1])
+    noise = 1e-3 * torch.randn(count, 1, generator=generator)
+    return (direction * (bumps[:, None] + noise)).float()
 
 
 def parse_args(description: str) -> argparse.Namespace:

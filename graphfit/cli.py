@@ -113,11 +113,19 @@ def build_parser() -> argparse.ArgumentParser:
     estimate.add_argument("--checkpoint", help="a GraphFit checkpoint (default: the shipped one)")
     estimate.add_argument("--threads", type=int, help="torch threads (default: all cores)")
     estimate.add_argument("--batch-size", type=int, default=512, help="patches per pass")
-    estimate.add_argument("--orient", choices=["mst", "viewpoint"],
-                          help="orient the normals: mst (consistent, outward on closed shapes) "
-                          "or viewpoint (facing --viewpoint); default: unoriented")
-    estimate.add_argument("--viewpoint", type=float, nargs=3, metavar=("X", "Y", "Z"),
-                          help="position the normals face, for --orient viewpoint")
+    estimate.add_argument(
+        "--orient",
+        choices=["mst", "viewpoint"],
+        help="orient the normals: mst (consistent, outward on closed shapes) "
+        "or viewpoint (facing --viewpoint); default: unoriented",
+    )
+    estimate.add_argument(
+        "--viewpoint",
+        type=float,
+        nargs=3,
+        metavar=("X", "Y", "Z"),
+        help="position the normals face, for --orient viewpoint",
+    )
     estimate.set_defaults(run=_estimate)
 
     prepare = commands.add_parser("prepare-data", help="sample a PCPNet-format dataset")

@@ -12,6 +12,7 @@ from torch import Tensor
 
 from graphfit.data.patches import make_patches, to_world_frame
 from graphfit.nn import GraphFit
+from graphfit.nn.layers import fold_batch_norm
 from graphfit.ops import KDTree
 from graphfit.orient import ORIENTATIONS, orient_normals
 
@@ -173,8 +174,10 @@ def estimate_normals(
     """
     cloud = _as_points(points)
     if orient is not None and orient not in ORIENTATIONS:
-        raise ValueError(f"graphfit.estimate_normals: expected orient None or one of "
-                         f"{ORIENTATIONS}, got {orient!r}")
+        raise ValueError(
+            f"graphfit.estimate_normals: expected orient None or one of "
+            f"{ORIENTATIONS}, got {orient!r}"
+        )
     if batch_size < 1:
         raise ValueError(f"graphfit.estimate_normals: expected batch_size >= 1, got {batch_size}")
     model = load_pretrained() if model is None else model
@@ -190,21 +193,21 @@ def estimate_normals(
             )
         tree = KDTree((cloud - cloud.mean(0)).float())
         device = next(model.parameters()).device
-        was_training = model.training
-        model.eval()
-        try:
-            with _threads(num_threads), torch.inference_mode():
-                for batch in _batches(queries.shape[0], batch_size, progress):
-                    patches = make_patches(tree, queries[batch], config.points_per_patch, neighbors)
-                    local = model(patches.points.to(device)).normal.cpu()
-                    world = to_world_frame(local[:, None, :], patches.rotation)[:, 0]
-                    result[batch] = torch.nn.functional.normalize(world.double(), dim=-1)
-        finally:
-            model.train(was_training)
+        network = fold_batch_norm(model)  # an eval-mode copy: the caller's model is untouched
+        with _threads(num_threads), torch.inference_mode():
+            for batch in _batches(queries.shape[0], batch_size, progress):
+                patches = make_patches(tree, queries[batch], config.points_per_patch, neighbors)
+                local = network(patches.points.to(device)).normal.cpu()
+                world = to_world_frame(local[:, None, :], patches.rotation)[:, 0]
+                result[batch] = torch.nn.functional.normalize(world.double(), dim=-1)
     if orient is not None and queries.numel():
         result = torch.from_numpy(
-            orient_normals(cloud[queries].numpy(), result.numpy(), orient,
-                           viewpoint=None if viewpoint is None else np.asarray(viewpoint))
+            orient_normals(
+                cloud[queries].numpy(),
+                result.numpy(),
+                orient,
+                viewpoint=None if viewpoint is None else np.asarray(viewpoint),
+            )
         )
     if isinstance(points, np.ndarray):
         return result.numpy().astype(points.dtype, copy=False)

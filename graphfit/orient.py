@@ -56,21 +56,26 @@ def orient_normals(
     points = np.asarray(points, dtype=np.float64)
     normals = np.asarray(normals, dtype=np.float64)
     if points.ndim != 2 or points.shape[1] != 3 or normals.shape != points.shape:
-        raise ValueError(f"orient_normals: expected points and normals of the same shape (N, 3), "
-                         f"got {points.shape} and {normals.shape}")
+        raise ValueError(
+            f"orient_normals: expected points and normals of the same shape (N, 3), "
+            f"got {points.shape} and {normals.shape}"
+        )
     if method not in ORIENTATIONS:
         raise ValueError(f"orient_normals: expected method in {ORIENTATIONS}, got {method!r}")
     if method == "viewpoint":
         if viewpoint is None or np.shape(viewpoint) != (3,):
-            raise ValueError("orient_normals: the 'viewpoint' method needs viewpoint=(x, y, z), "
-                             f"got {viewpoint!r}")
+            raise ValueError(
+                "orient_normals: the 'viewpoint' method needs viewpoint=(x, y, z), "
+                f"got {viewpoint!r}"
+            )
         facing = np.einsum("ij,ij->i", normals, np.asarray(viewpoint, np.float64) - points)
         return np.where(facing[:, None] < 0, -normals, normals)
     if len(points) < 2:
         return normals.copy()
     if not 2 <= neighbors <= len(points):
-        raise ValueError(f"orient_normals: expected neighbors in [2, {len(points)}], got "
-                         f"{neighbors}")
+        raise ValueError(
+            f"orient_normals: expected neighbors in [2, {len(points)}], got {neighbors}"
+        )
     return normals * _propagated_signs(points, normals, neighbors)[:, None]
 
 
@@ -83,8 +88,9 @@ def _propagated_signs(points: np.ndarray, normals: np.ndarray, neighbors: int) -
     rows = np.repeat(np.arange(count), neighbors - 1)
     columns = idx[:, 1:].reshape(-1)  # column 0 is the point itself
     alignment = np.einsum("ij,ij->i", normals[rows], normals[columns])
-    graph = coo_matrix((1.0 - np.abs(alignment) + _WEIGHT_FLOOR, (rows, columns)),
-                       shape=(count, count)).tocsr()
+    graph = coo_matrix(
+        (1.0 - np.abs(alignment) + _WEIGHT_FLOOR, (rows, columns)), shape=(count, count)
+    ).tocsr()
     tree = minimum_spanning_tree(graph + graph.T)
     tree = tree + tree.T
     parts, labels = connected_components(tree, directed=False)
@@ -93,8 +99,9 @@ def _propagated_signs(points: np.ndarray, normals: np.ndarray, neighbors: int) -
     for part in range(parts):
         members = np.flatnonzero(labels == part)
         roots[part] = members[np.argmax(points[members, 2])]
-        order, predecessors = breadth_first_order(tree, roots[part], directed=False,
-                                                  return_predecessors=True)
+        order, predecessors = breadth_first_order(
+            tree, roots[part], directed=False, return_predecessors=True
+        )
         parent[order[1:]] = predecessors[order[1:]]
     # Relative sign of each point to its parent, then to its root by pointer jumping: after
     # round r, flip[i] holds the parity of the flips along the 2^r edges above i.

@@ -77,8 +77,23 @@ def test_errors_are_one_line(tmp_path, sphere_file, tiny_checkpoint, capsys, arg
 
 def test_estimate_with_orientation(tmp_path, tiny_checkpoint, sphere_file):
     output = tmp_path / "sphere.npy"
-    code = main(["estimate", str(sphere_file), "-o", str(output), "--checkpoint",
-                 str(tiny_checkpoint), "--orient", "viewpoint", "--viewpoint", "0", "0", "0", "-q"])
+    code = main(
+        [
+            "estimate",
+            str(sphere_file),
+            "-o",
+            str(output),
+            "--checkpoint",
+            str(tiny_checkpoint),
+            "--orient",
+            "viewpoint",
+            "--viewpoint",
+            "0",
+            "0",
+            "0",
+            "-q",
+        ]
+    )
     assert code == 0
     cloud = read_point_cloud(output)
     assert (np.einsum("ij,ij->i", cloud.normals, cloud.points) <= 0).all()

@@ -116,7 +116,8 @@ def test_non_contiguous_inputs(generator):
     assert not points.is_contiguous() and not centers.is_contiguous()
     for ours, expected in zip(
         extract_patches(points, centers, 10),
-        extract_patches(points.contiguous(), centers.contiguous(), 10), strict=False,
+        extract_patches(points.contiguous(), centers.contiguous(), 10),
+        strict=False,
     ):
         assert torch.equal(ours, expected)
 

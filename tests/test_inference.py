@@ -79,8 +79,9 @@ def test_oriented_normals_point_outward_on_a_sphere(tiny_model, generator):
     # normals are poor, so the bound is on the majority, not on every point.
     torch.testing.assert_close(oriented.abs(), unoriented.abs())
     assert (agreement > 0).float().mean() > 0.9
-    toward_center = estimate_normals(points, model=tiny_model, orient="viewpoint",
-                                     viewpoint=[0.0, 0.0, 0.0], progress=False)
+    toward_center = estimate_normals(
+        points, model=tiny_model, orient="viewpoint", viewpoint=[0.0, 0.0, 0.0], progress=False
+    )
     assert ((toward_center * points).sum(1) <= 0).all()
 
 
@@ -148,7 +149,12 @@ def test_empty_cloud(tiny_model):
         ),
         (np.zeros((50, 3)), {"batch_size": 0}, ValueError, "expected batch_size >= 1, got 0"),
         (np.zeros((50, 3)), {"num_threads": 0}, ValueError, "expected num_threads >= 1, got 0"),
-        (np.zeros((50, 3)), {"orient": "outward"}, ValueError, r"expected orient None or one of \('viewpoint', 'mst'\), got 'outward'"),
+        (
+            np.zeros((50, 3)),
+            {"orient": "outward"},
+            ValueError,
+            r"expected orient None or one of \('viewpoint', 'mst'\), got 'outward'",
+        ),
     ],
 )
 def test_errors(tiny_model, points, kwargs, error, message):

@@ -42,7 +42,9 @@ def test_matches_reference(dtype, order, batch, points, generator):
     actual = jet_fit(patches, weights, order)
     assert actual.beta.dtype == dtype
     assert_fits_close(
-        actual, JetFit(*[t.to(a.dtype) for t, a in zip(expected, actual, strict=True)]), TOLERANCE[dtype]
+        actual,
+        JetFit(*[t.to(a.dtype) for t, a in zip(expected, actual, strict=True)]),
+        TOLERANCE[dtype],
     )
 
 

@@ -11,7 +11,12 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from graphfit.losses import LossConfig, graphfit_loss, sine_loss
 from graphfit.nn import GraphFit, GraphFitConfig, GraphFitOutput, save_checkpoint
-from graphfit.nn.layers import AdaptiveFusion, MultiScaleGraphLayer, SpatialTransformer
+from graphfit.nn.layers import (
+    AdaptiveFusion,
+    MultiScaleGraphLayer,
+    SpatialTransformer,
+    fold_batch_norm,
+)
 from graphfit.synthetic import height_field_normals, height_field_patches
 
 # The released model's parameter count, read from the reference code.
@@ -338,3 +343,24 @@ def test_overfits_eight_patches(generator):
     assert last_normal < 0.35 * first_normal
     with torch.no_grad():
         assert sine_loss(model.train()(points).normal, normal).mean() < 0.35 * first_normal
+
+
+@pytest.mark.parametrize("use_reference_ops", [False, True])
+def test_folded_batch_norm_gives_the_same_outputs(use_reference_ops, generator):
+    """fold_batch_norm (used for inference) keeps the function: BN statistics made non-trivial
+    by a few training-mode passes first."""
+    torch.manual_seed(0)
+    model = GraphFit(dataclasses.replace(TINY, use_reference_ops=use_reference_ops))
+    patches = torch.randn(6, TINY.points_per_patch, 3, generator=generator)
+    with torch.no_grad():
+        for _ in range(3):
+            model(patches)  # updates the running statistics
+    model.eval()
+    folded = fold_batch_norm(model)
+    assert not any(
+        isinstance(m, torch.nn.BatchNorm1d | torch.nn.BatchNorm2d) for m in folded.modules()
+    )
+    with torch.no_grad():
+        expected, actual = model(patches), folded(patches)
+    torch.testing.assert_close(actual.normal, expected.normal, rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(actual.weights, expected.weights, rtol=1e-4, atol=1e-4)

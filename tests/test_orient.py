@@ -56,10 +56,16 @@ def test_viewpoint(rng):
 @pytest.mark.parametrize(
     "kwargs,message",
     [
-        ({"normals": np.zeros((4, 3))}, r"expected points and normals of the same shape \(N, 3\), got \(5, 3\) and \(4, 3\)"),
+        (
+            {"normals": np.zeros((4, 3))},
+            r"expected points and normals of the same shape \(N, 3\), got \(5, 3\) and \(4, 3\)",
+        ),
         ({"method": "poisson"}, r"expected method in \('viewpoint', 'mst'\), got 'poisson'"),
         ({"method": "viewpoint"}, r"the 'viewpoint' method needs viewpoint=\(x, y, z\), got None"),
-        ({"method": "viewpoint", "viewpoint": [1, 2]}, r"the 'viewpoint' method needs viewpoint=\(x, y, z\), got \[1, 2\]"),
+        (
+            {"method": "viewpoint", "viewpoint": [1, 2]},
+            r"the 'viewpoint' method needs viewpoint=\(x, y, z\), got \[1, 2\]",
+        ),
         ({"neighbors": 1}, r"expected neighbors in \[2, 5\], got 1"),
     ],
 )

@@ -9,6 +9,7 @@ channels-last Conv2d 221 ms), and they need no permute between the operators and
 Fully connected layers on (B, C) vectors are ``Linear``.
 """
 
+import copy
 from typing import Any, Literal
 
 import torch
@@ -25,6 +26,7 @@ __all__ = [
     "PointwiseConv1d",
     "PointwiseConv2d",
     "SpatialTransformer",
+    "fold_batch_norm",
     "quaternion_to_rotation",
     "shared_mlp",
 ]
@@ -279,6 +281,9 @@ class MultiScaleGraphLayer(nn.Module):
             per_neighbor, 2, idx.reshape(batch, 1, points * self.k1).expand(-1, width, -1)
         ).view(batch, width, points, self.k1)
         pre_activation = gathered + per_center[..., None]  # (B, 2C', P, k1)
+        if self.large[0][0].bias is not None:  # BatchNorm folded into the convs
+            bias = torch.cat([self.large[0][0].bias, self.small[0][0].bias])
+            pre_activation = pre_activation + bias[:, None, None]
         half = width // 2
         large = _after_first_conv(self.large, pre_activation[:, :half]).amax(-1)  # (B, C, P)
         small = _after_first_conv(self.small, pre_activation[:, half:, :, : self.k2])
@@ -287,7 +292,40 @@ class MultiScaleGraphLayer(nn.Module):
             batch, -1, points, self.k2
         )  # (B, C, P, k2)
         fused = fused + torch.matmul(fuse_weight[:, half:], large)[..., None]
+        if self.fuse[0].bias is not None:
+            fused = fused + self.fuse[0].bias[:, None, None]
         return _after_first_conv(nn.Sequential(self.fuse), fused).amax(-1)  # (B, C, P)
+
+
+def fold_batch_norm(model: nn.Module) -> nn.Module:
+    """A copy of ``model`` for inference, with every BatchNorm that directly follows a Linear or a
+    1x1 convolution in an ``nn.Sequential`` folded into that layer's weight and bias.
+
+    In eval mode BatchNorm is the affine map ``y = (x - mean) * g / sqrt(var + eps) + b``, so
+    ``BN(W x + c) = (s W) x + (s (c - mean) + b)`` with ``s = g / sqrt(var + eps)``: one pass over
+    the activations less per layer, the same function up to rounding. The copy is in eval mode
+    and must not be trained (its statistics are gone).
+    """
+    folded = copy.deepcopy(model).eval()
+    for module in folded.modules():
+        if not isinstance(module, nn.Sequential):
+            continue
+        for index in range(len(module) - 1):
+            layer, norm = module[index], module[index + 1]
+            if isinstance(norm, nn.BatchNorm1d | nn.BatchNorm2d) and isinstance(
+                layer, nn.Linear | nn.Conv1d | nn.Conv2d
+            ):
+                _fold_into(layer, norm)
+                module[index + 1] = nn.Identity()
+    return folded
+
+
+@torch.no_grad()
+def _fold_into(layer: nn.Module, norm: nn.modules.batchnorm._BatchNorm) -> None:
+    scale = norm.weight / torch.sqrt(norm.running_var + norm.eps)
+    bias = layer.bias if layer.bias is not None else torch.zeros_like(norm.running_mean)
+    layer.weight.mul_(scale.view(-1, *([1] * (layer.weight.dim() - 1))))
+    layer.bias = nn.Parameter((bias - norm.running_mean) * scale + norm.bias)
 
 
 def _after_first_conv(mlp: nn.Sequential, pre_activation: Tensor) -> Tensor:
