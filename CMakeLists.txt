@@ -8,13 +8,17 @@ set(CMAKE_CXX_STANDARD 20)
 set(CMAKE_CXX_STANDARD_REQUIRED ON)
 set(CMAKE_POSITION_INDEPENDENT_CODE ON)
 
-find_package(Python 3.10 REQUIRED COMPONENTS Interpreter Development.Module)
+find_package(Python 3.11 REQUIRED COMPONENTS Interpreter Development.Module)
 execute_process(
   COMMAND "${Python_EXECUTABLE}" -c "import torch.utils; print(torch.utils.cmake_prefix_path)"
   OUTPUT_VARIABLE GRAPHFIT_TORCH_PREFIX OUTPUT_STRIP_TRAILING_WHITESPACE COMMAND_ERROR_IS_FATAL ANY)
 find_package(Torch REQUIRED CONFIG PATHS "${GRAPHFIT_TORCH_PREFIX}" NO_DEFAULT_PATH)
 find_package(Eigen3 3.4 REQUIRED NO_MODULE)
 find_package(nanoflann 1.4 REQUIRED CONFIG)
+# The kd-tree code uses the 1.4 API (SearchParams, result sets); 1.5 renamed it.
+if(nanoflann_VERSION VERSION_GREATER_EQUAL 1.5)
+  message(FATAL_ERROR "graphfit needs nanoflann 1.4.x, found ${nanoflann_VERSION}")
+endif()
 find_package(OpenMP REQUIRED COMPONENTS CXX)
 
 Python_add_library(_C MODULE WITH_SOABI

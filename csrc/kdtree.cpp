@@ -156,6 +156,10 @@ struct TypedIndex {
         const PointIndex center = static_cast<PointIndex>(centers[q]);
         NearestNeighbors<scalar_t> result(heap.data(), k);
         tree.findNeighbors(result, cloud.xyz + 3 * static_cast<int64_t>(center), exact_search);
+        // Fewer than k candidates are kept only when squared distances overflow the dtype.
+        TORCH_CHECK(result.full(), "graphfit::", kOp, ": expected point coordinates whose squared ",
+                    "distances are finite in ", sizeof(scalar_t) == 4 ? "float32" : "float64",
+                    ", got a cloud whose distances overflow (centre index ", center, ")");
         result.sort();
         for (int64_t j = 0; j < k; ++j) neighbors[j] = heap[j].second;
         put_center_first(neighbors, center);

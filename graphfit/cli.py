@@ -111,7 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="output file with points and normals (format by extension)",
     )
     estimate.add_argument("--checkpoint", help="a GraphFit checkpoint (default: the shipped one)")
-    estimate.add_argument("--threads", type=int, help="torch threads (default: all cores)")
+    estimate.add_argument("--threads", type=int, help="torch threads (default: torch's setting)")
     estimate.add_argument("--batch-size", type=int, default=512, help="patches per pass")
     estimate.add_argument(
         "--orient",
@@ -168,7 +168,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.run(args)
-    except (ValueError, TypeError, FileNotFoundError, RuntimeError, OSError) as error:
+    except Exception as error:  # noqa: BLE001  (any failure: one line and exit code 1)
         message = str(error).strip().splitlines()[0] if str(error).strip() else repr(error)
         print(f"graphfit {args.command}: error: {message}", file=sys.stderr)
         return 1

@@ -55,14 +55,14 @@ def load_pretrained() -> GraphFit:
 def _as_points(points: ArrayLike) -> Tensor:
     """Validates the cloud and returns it as a float64 CPU tensor."""
     if isinstance(points, np.ndarray):
-        if not np.issubdtype(points.dtype, np.floating):
+        if points.dtype not in (np.float32, np.float64):
             raise TypeError(
                 "graphfit.estimate_normals: expected points of a float dtype "
                 f"(float32 or float64), got {points.dtype}"
             )
         tensor = torch.from_numpy(np.ascontiguousarray(points))
     elif isinstance(points, Tensor):
-        if not points.is_floating_point():
+        if points.dtype not in (torch.float32, torch.float64):
             raise TypeError(
                 "graphfit.estimate_normals: expected points of a float dtype "
                 f"(float32 or float64), got {points.dtype}"
@@ -173,6 +173,16 @@ def estimate_normals(
         >>> normals = estimate_normals(np.random.rand(5000, 3), progress=False)
     """
     cloud = _as_points(points)
+    if orient == "viewpoint" and (viewpoint is None or np.shape(viewpoint) != (3,)):
+        raise ValueError(
+            "graphfit.estimate_normals: orient='viewpoint' needs viewpoint=(x, y, z), got "
+            f"{viewpoint!r}"
+        )
+    if orient != "viewpoint" and viewpoint is not None:
+        raise ValueError(
+            "graphfit.estimate_normals: viewpoint is only used with orient='viewpoint', got "
+            f"orient={orient!r}"
+        )
     if orient is not None and orient not in ORIENTATIONS:
         raise ValueError(
             f"graphfit.estimate_normals: expected orient None or one of "

@@ -24,8 +24,8 @@ __all__ = ["DEFAULT_ORIENTATION_NEIGHBORS", "ORIENTATIONS", "orient_normals"]
 ORIENTATIONS = ("viewpoint", "mst")
 # Neighbours of the Riemannian graph of the "mst" rule (Hoppe et al. use about this many).
 DEFAULT_ORIENTATION_NEIGHBORS = 12
-# Added to the edge weights so that edges between parallel normals (weight 0) stay in the sparse
-# graph, which scipy would otherwise read as "no edge".
+# Added to the (clamped, non-negative) edge weights so that edges between parallel normals stay
+# in the sparse graph: scipy reads a weight of 0 as "no edge".
 _WEIGHT_FLOOR = 1e-9
 
 
@@ -88,10 +88,10 @@ def _propagated_signs(points: np.ndarray, normals: np.ndarray, neighbors: int) -
     rows = np.repeat(np.arange(count), neighbors - 1)
     columns = idx[:, 1:].reshape(-1)  # column 0 is the point itself
     alignment = np.einsum("ij,ij->i", normals[rows], normals[columns])
-    graph = coo_matrix(
-        (1.0 - np.abs(alignment) + _WEIGHT_FLOOR, (rows, columns)), shape=(count, count)
-    ).tocsr()
-    tree = minimum_spanning_tree(graph + graph.T)
+    weight = np.maximum(1.0 - np.abs(alignment), 0.0) + _WEIGHT_FLOOR
+    graph = coo_matrix((weight, (rows, columns)), shape=(count, count)).tocsr()
+    # Symmetric without summing: an edge found from both ends keeps its weight.
+    tree = minimum_spanning_tree(graph.maximum(graph.T))
     tree = tree + tree.T
     parts, labels = connected_components(tree, directed=False)
     parent = np.arange(count)
@@ -107,7 +107,8 @@ def _propagated_signs(points: np.ndarray, normals: np.ndarray, neighbors: int) -
     # round r, flip[i] holds the parity of the flips along the 2^r edges above i.
     flip = np.einsum("ij,ij->i", normals, normals[parent]) < 0
     pointer = parent.copy()
-    while not np.array_equal(pointer, pointer[pointer]) or flip[pointer].any():
+    # Invariant: flip[i] is the parity from i up to pointer[i]; only roots point to themselves.
+    while not np.array_equal(pointer, pointer[pointer]):
         flip = flip ^ flip[pointer]
         pointer = pointer[pointer]
     root_up = normals[roots, 2] >= 0

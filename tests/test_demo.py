@@ -4,8 +4,8 @@ import numpy as np
 
 from graphfit.demo import load_demo_cloud, run_demo
 
-# Bounds on the demo cloud (pinion, 0.125% noise): the shipped model's RMSE in degrees, and the
-# margin by which it must beat PCA at PCA's best k.
+# Bound on the shipped model's RMSE (degrees) on the demo cloud (pinion, 0.125% noise); it must
+# also beat PCA at PCA's best k.
 DEMO_MODEL_RMSE_DEG = 20.0
 
 

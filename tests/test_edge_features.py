@@ -205,3 +205,12 @@ def test_feature_knn_matches_edge_features_and_reference(dtype, generator):
 def test_feature_knn_errors(features, k, message):
     with pytest.raises(RuntimeError, match="graphfit::feature_knn: " + message):
         feature_knn(features, k)
+
+
+def test_double_backward_is_refused(generator):
+    features = torch.randn(2, 4, 12, generator=generator, requires_grad=True)
+    (grad,) = torch.autograd.grad(
+        edge_features(features, 3).edges.square().sum(), features, create_graph=True
+    )
+    with pytest.raises(RuntimeError, match="_edge_features_backward: double backward is not"):
+        grad.sum().backward()

@@ -226,3 +226,19 @@ def test_kdtree_errors():
         KDTree(torch.tensor([[0.0, math.nan, 0.0]]))
     with pytest.raises(RuntimeError, match=r"graphfit::extract_patches: expected k in \[1, 3\]"):
         KDTree(torch.rand(3, 3)).extract_patches(torch.tensor([0]), 4)
+
+
+def test_overflowing_distances_are_an_error():
+    points = torch.tensor([[0.0, 0.0, 0.0], [3e19, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    with pytest.raises(
+        RuntimeError,
+        match="expected point coordinates whose squared distances are finite in float32",
+    ):
+        extract_patches(points, torch.tensor([0]), 3)
+
+
+def test_points_must_be_on_the_cpu():
+    with pytest.raises(
+        RuntimeError, match="graphfit::KDTree: expected points on the CPU, got device meta"
+    ):
+        KDTree(torch.zeros(4, 3, device="meta"))

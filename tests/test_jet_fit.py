@@ -349,3 +349,13 @@ def backward_args(**overrides):
 def test_backward_errors(overrides, message):
     with pytest.raises(RuntimeError, match="graphfit::_jet_fit_backward: " + message):
         torch.ops.graphfit._jet_fit_backward(**backward_args(**overrides))
+
+
+def test_double_backward_is_refused(generator):
+    patches, weights = noisy_patches(2, 20, 3, generator)
+    patches.requires_grad_()
+    (grad,) = torch.autograd.grad(
+        jet_fit(patches, weights, 3).normal.sum(), patches, create_graph=True
+    )
+    with pytest.raises(RuntimeError, match="graphfit::_jet_fit_backward: double backward is not"):
+        grad.sum().backward()

@@ -84,3 +84,14 @@ def _backward(ctx, grad_edges, grad_idx):
 
 
 torch.library.register_autograd("graphfit::edge_features", _backward, setup_context=_setup_context)
+
+
+def _refuse_double_backward(ctx, *grads):
+    raise RuntimeError("graphfit::_edge_features_backward: double backward is not supported")
+
+
+torch.library.register_autograd(
+    "graphfit::_edge_features_backward",
+    _refuse_double_backward,
+    setup_context=lambda ctx, inputs, output: None,
+)

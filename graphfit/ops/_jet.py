@@ -93,3 +93,14 @@ def _backward(ctx, grad_beta, grad_normal, grad_neighbor_normals, grad_fitted_or
 
 
 torch.library.register_autograd("graphfit::jet_fit", _backward, setup_context=_setup_context)
+
+
+def _refuse_double_backward(ctx, *grads):
+    raise RuntimeError("graphfit::_jet_fit_backward: double backward is not supported")
+
+
+torch.library.register_autograd(
+    "graphfit::_jet_fit_backward",
+    _refuse_double_backward,
+    setup_context=lambda ctx, inputs, output: None,
+)

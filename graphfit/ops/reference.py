@@ -141,7 +141,8 @@ def jet_fit_ref(points: Tensor, weights: Tensor, order: int = 3) -> JetFit:
         normal_matrix = basis.transpose(1, 2) @ (w[..., None] * basis)
         rhs = basis.transpose(1, 2) @ (w * z)[..., None]
         with torch.no_grad():
-            factor, info = torch.linalg.cholesky_ex(normal_matrix)
+            # The order is chosen in float64, as the C++ operator does, whatever the input dtype.
+            factor, info = torch.linalg.cholesky_ex(normal_matrix.double())
             pivots = factor.diagonal(dim1=1, dim2=2).square().amin(-1)
             accept = (info == 0) & (pivots >= MIN_JET_PIVOT) & (fitted == 0) & has_weight
         identity = torch.eye(basis.shape[-1], dtype=points.dtype, device=points.device)
