@@ -80,7 +80,13 @@ def _evaluate(args: argparse.Namespace) -> int:
     from graphfit.nn import GraphFit
 
     model = GraphFit.from_checkpoint(args.checkpoint) if args.checkpoint else None
-    report = evaluate(args.data, args.list, model=model, progress=not args.quiet)
+    report = evaluate(
+        args.data,
+        args.list,
+        model=model,
+        max_eval_points=args.max_eval_points,
+        progress=not args.quiet,
+    )
     print(report.format_table())
     if args.json:
         report.to_json(args.json)
@@ -156,6 +162,11 @@ def build_parser() -> argparse.ArgumentParser:
     evaluation.add_argument("--list", required=True, help="shape list file")
     evaluation.add_argument("--checkpoint", help="model to evaluate (default: classical only)")
     evaluation.add_argument("--json", help="write the full report as JSON here")
+    evaluation.add_argument(
+        "--max-eval-points",
+        type=int,
+        help="evaluate the first N evaluation points of each shape (default: all)",
+    )
     evaluation.set_defaults(run=_evaluate)
 
     for command in (demo, estimate, prepare, train, evaluation):

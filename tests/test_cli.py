@@ -104,3 +104,32 @@ def test_module_entry_point():
         [sys.executable, "-m", "graphfit", "--help"], capture_output=True, text=True, check=False
     )
     assert completed.returncode == 0 and "estimate" in completed.stdout
+
+
+def test_evaluate_classical_only(tmp_path, generator, capsys):
+    from graphfit.data.pcpnet import write_shape, write_shape_list
+
+    points, normals = sphere_cloud(800, generator)
+    names = ["ball_clean", "ball_noise_low"]
+    noisy = points + 0.002 * torch.randn(points.shape, generator=generator, dtype=points.dtype)
+    for name, cloud in zip(names, (points, noisy), strict=True):
+        write_shape(tmp_path, name, cloud.numpy(), normals.numpy(), eval_indices=np.arange(100))
+    write_shape_list(tmp_path / "list.txt", names)
+    report = tmp_path / "report.json"
+    code = main(
+        [
+            "evaluate",
+            "--data",
+            str(tmp_path),
+            "--list",
+            str(tmp_path / "list.txt"),
+            "--max-eval-points",
+            "40",
+            "--json",
+            str(report),
+            "-q",
+        ]
+    )
+    assert code == 0 and report.is_file()
+    table = capsys.readouterr().out
+    assert "best classical" in table and "noise_low" in table
