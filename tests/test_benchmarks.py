@@ -11,7 +11,13 @@ BENCHMARKS = Path(__file__).resolve().parent.parent / "benchmarks"
 
 
 @pytest.mark.parametrize(
-    "script", ["bench_jet_fit.py", "bench_extract_patches.py", "bench_edge_features.py"]
+    "script",
+    [
+        "bench_jet_fit.py",
+        "bench_extract_patches.py",
+        "bench_edge_features.py",
+        "bench_inference.py",
+    ],
 )
 def test_quick_benchmark(script):
     completed = subprocess.run(
@@ -22,4 +28,5 @@ def test_quick_benchmark(script):
         check=False,
     )
     assert completed.returncode == 0, completed.stderr[-2000:]
-    assert "check:" in completed.stdout and " x vs " in completed.stdout
+    assert "check:" in completed.stdout
+    assert " x vs " in completed.stdout or "speed-up" in completed.stdout
