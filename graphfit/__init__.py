@@ -5,8 +5,8 @@
 
 Importing the package loads the C++ operator library (``graphfit._C``) and the Python modules;
 it does no file I/O, thread setup or device probing. ``graphfit.train`` and
-``graphfit.evaluate`` are the library functions (their modules stay importable as
-``graphfit.train`` / ``graphfit.evaluate`` with ``from ... import``).
+``graphfit.evaluate`` are the library functions of :mod:`graphfit.training` and
+:mod:`graphfit.evaluation`.
 """
 
 import torch  # noqa: F401  (libtorch must be loaded before the operator library)
@@ -18,11 +18,11 @@ from graphfit import (
     ops,
 )
 from graphfit._version import __version__
-from graphfit.evaluate import evaluate
+from graphfit.evaluation import evaluate
 from graphfit.inference import estimate_normals, load_pretrained
 from graphfit.nn import GraphFit, GraphFitConfig
 from graphfit.orient import orient_normals
-from graphfit.train import train
+from graphfit.training import train
 
 __all__ = [
     "GraphFit",

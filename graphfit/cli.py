@@ -50,7 +50,7 @@ def _estimate(args: argparse.Namespace) -> int:
 
 
 def _prepare_data(args: argparse.Namespace) -> int:
-    from graphfit.train import prepare_dataset
+    from graphfit.training import prepare_dataset
 
     summary = prepare_dataset(
         args.meshes,
@@ -68,7 +68,7 @@ def _prepare_data(args: argparse.Namespace) -> int:
 
 
 def _train(args: argparse.Namespace) -> int:
-    from graphfit.train import load_train_config, parse_overrides, train
+    from graphfit.training import load_train_config, parse_overrides, train
 
     config = load_train_config(args.config, parse_overrides(args.set))
     print(f"final checkpoint: {train(config, resume=args.resume, progress=not args.quiet)}")
@@ -76,7 +76,7 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _evaluate(args: argparse.Namespace) -> int:
-    from graphfit.evaluate import evaluate
+    from graphfit.evaluation import evaluate
     from graphfit.nn import GraphFit
 
     model = GraphFit.from_checkpoint(args.checkpoint) if args.checkpoint else None

@@ -10,7 +10,7 @@ import numpy as np
 
 from graphfit.baselines import CLASSICAL_KS, classical_normals
 from graphfit.data.meshes import NOISE_LEVELS, add_gaussian_noise, load_mesh, sample_surface
-from graphfit.evaluate import Scores
+from graphfit.evaluation import Scores
 from graphfit.inference import estimate_normals, load_pretrained
 from graphfit.io import write_point_cloud
 from graphfit.metrics import angle_errors_deg

@@ -101,7 +101,10 @@ def test_estimate_with_orientation(tmp_path, tiny_checkpoint, sphere_file):
 
 def test_module_entry_point():
     completed = subprocess.run(
-        [sys.executable, "-m", "graphfit", "--help"], capture_output=True, text=True, check=False
+        [sys.executable, "-P", "-m", "graphfit", "--help"],
+        capture_output=True,
+        text=True,
+        check=False,
     )
     assert completed.returncode == 0 and "estimate" in completed.stdout
 

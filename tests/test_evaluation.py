@@ -1,4 +1,4 @@
-"""graphfit.evaluate: the PCPNet protocol end to end on analytic shapes, the best-classical
+"""graphfit.evaluation: the PCPNet protocol end to end on analytic shapes, the best-classical
 selection on constructed numbers, the JSON round trip, the table, and every error message."""
 
 import json
@@ -8,7 +8,7 @@ import pytest
 
 from graphfit.data.meshes import SETTINGS
 from graphfit.data.pcpnet import write_shape, write_shape_list
-from graphfit.evaluate import (
+from graphfit.evaluation import (
     AVERAGE,
     MODEL_KEY,
     EvaluationReport,
