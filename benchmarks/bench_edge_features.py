@@ -4,14 +4,12 @@ gather), forward and forward+backward.
     python benchmarks/bench_edge_features.py [--quick]
 """
 
-import functools
-
 import torch
 
 from graphfit.ops import edge_features
 from graphfit.ops.reference import edge_features_ref
 
-from common import parse_args, print_environment, print_ratios, sweep
+from common import parse_args, pass_cases, print_environment, print_ratios, sweep
 
 FULL_SIZE = (256, 64, 256, 40)  # patches B, channels C, points P, neighbours k (the issue's)
 QUICK_SIZE = (16, 64, 128, 20)
@@ -45,16 +43,8 @@ def main():
     features = torch.randn(batch, channels, points, generator=torch.Generator().manual_seed(0))
     check_against_reference(features, k)
     label = f"edge_features B={batch}, C={channels}, P={points}, k={k}"
-    cases = {
-        "forward": {
-            name: functools.partial(forward, implementation, features, k)
-            for name, implementation in IMPLEMENTATIONS.items()
-        },
-        "forward+backward": {
-            name: functools.partial(forward_backward, implementation, features, k)
-            for name, implementation in IMPLEMENTATIONS.items()
-        },
-    }
+    passes = {"forward": forward, "forward+backward": forward_backward}
+    cases = pass_cases(IMPLEMENTATIONS, passes, features, k)
     rows = sweep(label, cases, dict.fromkeys(cases, batch), args.quick)
     print_ratios(label, rows, "graphfit C++", "patches")
 

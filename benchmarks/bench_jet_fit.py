@@ -7,15 +7,13 @@ Columns: the C++ operator; graphfit.ops.reference.jet_fit_ref; and a DeepFit-sty
 fastest plain-PyTorch formulation we know.
 """
 
-import functools
-
 import torch
 
 from graphfit.ops import jet_fit
 from graphfit.ops.reference import jet_fit_ref, jet_monomials
 from graphfit.synthetic import height_field_patches
 
-from common import parse_args, print_environment, print_ratios, sweep
+from common import parse_args, pass_cases, print_environment, print_ratios, sweep
 
 ORDER = 3
 FULL_SIZE = (16384, 256)  # patches, points per patch (the issue's benchmark)
@@ -121,16 +119,8 @@ def main():
     patches, weights = make_inputs(batch, points, dtype)
     check_against_reference(patches, weights)
     label = f"jet_fit order {ORDER}, B={batch}, P={points}"
-    cases = {
-        "forward": {
-            name: functools.partial(forward, implementation, patches, weights)
-            for name, implementation in IMPLEMENTATIONS.items()
-        },
-        "forward+backward": {
-            name: functools.partial(forward_backward, implementation, patches, weights)
-            for name, implementation in IMPLEMENTATIONS.items()
-        },
-    }
+    passes = {"forward": forward, "forward+backward": forward_backward}
+    cases = pass_cases(IMPLEMENTATIONS, passes, patches, weights)
     rows = sweep(label, cases, dict.fromkeys(cases, batch), args.quick)
     print_ratios(
         f"jet_fit B={batch} P={points} order {ORDER} {dtype}", rows, "graphfit C++", "patches"

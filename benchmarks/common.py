@@ -1,6 +1,7 @@
 """Shared helpers of the benchmarks: the environment header, timing, and the ratio table."""
 
 import argparse
+import functools
 import os
 import platform
 from collections.abc import Callable, Sequence
@@ -12,6 +13,7 @@ import torch.utils.benchmark as benchmark
 __all__ = [
     "Row",
     "parse_args",
+    "pass_cases",
     "print_environment",
     "print_ratios",
     "scan_like_cloud",
@@ -76,6 +78,19 @@ def time_it(
         num_threads=threads,
     )
     return timer.blocked_autorange(min_run_time=QUICK_MIN_RUN_TIME_S if quick else MIN_RUN_TIME_S)
+
+
+def pass_cases(implementations: dict[str, Callable], passes: dict[str, Callable], *inputs):
+    """Cases for :func:`sweep`: pass name -> implementation name -> a call of
+    ``passes[pass_name](implementation, *inputs)``.
+    """
+    return {
+        pass_name: {
+            name: functools.partial(run, implementation, *inputs)
+            for name, implementation in implementations.items()
+        }
+        for pass_name, run in passes.items()
+    }
 
 
 def sweep(
