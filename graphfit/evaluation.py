@@ -517,22 +517,19 @@ def _evaluate_shape(
     if len(indices) == 0:
         raise ValueError(f"shape {shape.name!r} has no evaluation points")
     gt = shape.normals[indices]
-    start = time.perf_counter()
-    tree = build_tree(shape.points)
-    tree_seconds = time.perf_counter() - start
     scores: dict[str, Scores] = {}
     seconds: dict[str, float] = {}
-    if model is not None:
+    if model is not None:  # estimate_normals builds its own (float32, centred) tree
         start = time.perf_counter()
         normals = estimate_normals(
             shape.points, indices, model, batch_size=batch_size, progress=False
         )
-        seconds[MODEL_KEY] = time.perf_counter() - start + tree_seconds
+        seconds[MODEL_KEY] = time.perf_counter() - start
         scores[MODEL_KEY] = Scores.of(normals, gt)
     if methods:
         start = time.perf_counter()
-        sweep = classical_normals(shape.points, indices, ks, methods, tree=tree)
-        seconds["classical"] = time.perf_counter() - start + tree_seconds
+        sweep = classical_normals(shape.points, indices, ks, methods, tree=build_tree(shape.points))
+        seconds["classical"] = time.perf_counter() - start
         for (method, k), normals in sweep.items():
             scores[classical_key(method, k)] = Scores.of(normals, gt)
     return ShapeResult(shape.name, setting, len(indices), scores, seconds)
