@@ -8,7 +8,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from graphfit.baselines import CLASSICAL_KS, classical_normals
+from graphfit.baselines import CLASSICAL_KS, CLASSICAL_METHODS, classical_normals
 from graphfit.data.meshes import NOISE_LEVELS, add_gaussian_noise, load_mesh, sample_surface
 from graphfit.evaluation import Scores
 from graphfit.inference import estimate_normals, load_pretrained
@@ -68,13 +68,13 @@ def run_demo(output_dir: str | Path = "graphfit-demo", *, progress: bool = True)
     start = time.perf_counter()
     sweep = classical_normals(cloud, indices, ks=CLASSICAL_KS)
     sweep_seconds = time.perf_counter() - start
-    for method in ("pca", "jet2", "jet3"):
-        best_k = min(CLASSICAL_KS, key=lambda k: Scores.of(sweep[(method, k)], truth).rmse)
-        estimate = sweep[(method, best_k)]
+    sweep_scores = {key: Scores.of(estimate, truth) for key, estimate in sweep.items()}
+    for method in CLASSICAL_METHODS:
+        best_k = min(CLASSICAL_KS, key=lambda k: sweep_scores[(method, k)].rmse)
         results[f"{method} at its best k = {best_k}"] = (
-            Scores.of(estimate, truth),
+            sweep_scores[(method, best_k)],
             sweep_seconds / len(sweep),
-            estimate,
+            sweep[(method, best_k)],
         )
 
     print(

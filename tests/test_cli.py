@@ -29,21 +29,24 @@ def sphere_file(tmp_path, generator):
     return path
 
 
-def test_estimate_writes_unit_normals(tmp_path, tiny_checkpoint, sphere_file):
-    output = tmp_path / "sphere.ply"
-    code = main(
+def run_estimate(source, output, checkpoint, *options) -> int:
+    return main(
         [
             "estimate",
-            str(sphere_file),
+            str(source),
             "-o",
             str(output),
             "--checkpoint",
-            str(tiny_checkpoint),
-            "--threads",
-            "1",
+            str(checkpoint),
+            *options,
             "-q",
         ]
     )
+
+
+def test_estimate_writes_unit_normals(tmp_path, tiny_checkpoint, sphere_file):
+    output = tmp_path / "sphere.ply"
+    code = run_estimate(sphere_file, output, tiny_checkpoint, "--threads", "1")
     assert code == 0
     cloud = read_point_cloud(output)
     assert cloud.points.shape == (400, 3)
@@ -77,22 +80,8 @@ def test_errors_are_one_line(tmp_path, sphere_file, tiny_checkpoint, capsys, arg
 
 def test_estimate_with_orientation(tmp_path, tiny_checkpoint, sphere_file):
     output = tmp_path / "sphere.npy"
-    code = main(
-        [
-            "estimate",
-            str(sphere_file),
-            "-o",
-            str(output),
-            "--checkpoint",
-            str(tiny_checkpoint),
-            "--orient",
-            "viewpoint",
-            "--viewpoint",
-            "0",
-            "0",
-            "0",
-            "-q",
-        ]
+    code = run_estimate(
+        sphere_file, output, tiny_checkpoint, "--orient", "viewpoint", "--viewpoint", "0", "0", "0"
     )
     assert code == 0
     cloud = read_point_cloud(output)
