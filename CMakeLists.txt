@@ -26,6 +26,7 @@ Python_add_library(_C MODULE WITH_SOABI
   csrc/extract_patches.cpp
   csrc/kdtree.cpp
   csrc/edge_features.cpp
+  csrc/edge_mlp.cpp
   csrc/jet_fit.cpp
   csrc/jet_fit_backward.cpp)
 target_include_directories(_C PRIVATE csrc)

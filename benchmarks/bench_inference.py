@@ -7,6 +7,16 @@ operators, and the network's achieved GFLOP/s next to this machine's float32 mat
 A full 1M-point scan is the neighbourhood; normals are timed on a fixed random subset of its
 points (the rate in points/s carries over to the whole cloud, which would take long on the
 reference path). Both paths are first checked to agree within 0.1 degree.
+
+Then the network alone, one speed-up step at a time, on the same batch of patches: the model
+as written on the reference operators; BatchNorm folded; the C++ operators with the EdgeConv
+and head decompositions (the path taken with gradients on); the fused edge kernel (what
+estimate_normals runs); then that path at other batch sizes, and bfloat16 against float32
+matrix products (the evidence for the precision default).
+
+For context, Open3D's PCA normals at k = 30 and k = 256 on the whole cloud, when Open3D is
+installed (``pip install open3d==0.20.0``; on Debian it also needs ``apt-get install
+libusb-1.0-0``), checked first against graphfit's own PCA normals. Open3D uses all cores.
 """
 
 import functools
@@ -14,23 +24,36 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
+from graphfit.baselines import pca_normals
 from graphfit.data.patches import make_patches
 from graphfit.inference import estimate_normals, load_pretrained
 from graphfit.metrics import angle_errors_deg
 from graphfit.nn import GraphFit
+from graphfit.nn.layers import fold_batch_norm
 from graphfit.ops import KDTree
 
 from common import parse_args, print_environment, scan_like_cloud, thread_counts
 
 FULL_SIZE = (1_000_000, 2048, 256)  # cloud points, timed queries (ours), timed (reference)
 QUICK_SIZE = (50_000, 256, 64)
+# The memory check: normals of a subset of a cloud this large (peak memory does not grow with the
+# number of normals asked for, beyond the (M, 3) result, as patches are made batch by batch).
+LARGE_CLOUD = (10_000_000, 2048)
+QUICK_LARGE_CLOUD = (1_000_000, 256)
 CHECK_QUERIES = 128
 AGREEMENT_DEG = 0.1
 MATMUL_SIZE = 2048
+# Emulated bfloat16 products run at a few GFLOP/s: a smaller size keeps that comparison short.
+PRECISION_MATMUL_SIZE = 512
 BATCH_SIZE = 512
+BATCH_SWEEP = (64, 128, 256, 512, 1024)
+QUICK_BATCH_SWEEP = (64, 256)
+QUICK_STEP_PATCHES = 128
+OPEN3D_KS = (30, 256)
 _STATUS = Path("/proc/self/status")
 _CLEAR_REFS = Path("/proc/self/clear_refs")
 
@@ -45,15 +68,17 @@ def peak_rss_during(fn) -> tuple[float, float]:
     return seconds, int(line.split()[1]) / 1e6
 
 
-def matmul_gflops(threads: int) -> float:
+def matmul_gflops(
+    threads: int, dtype: torch.dtype = torch.float32, size: int = MATMUL_SIZE
+) -> float:
     torch.set_num_threads(threads)
-    a = torch.randn(MATMUL_SIZE, MATMUL_SIZE)
+    a = torch.randn(size, size, dtype=dtype)
     a @ a
     repeats = 5
     start = time.perf_counter()
     for _ in range(repeats):
         a @ a
-    return 2 * MATMUL_SIZE**3 * repeats / (time.perf_counter() - start) / 1e9
+    return 2 * size**3 * repeats / (time.perf_counter() - start) / 1e9
 
 
 def network_gflop_per_patch(model: GraphFit) -> float:
@@ -63,12 +88,114 @@ def network_gflop_per_patch(model: GraphFit) -> float:
     return counter.get_total_flops() / 1e9
 
 
-def network_seconds(model: GraphFit, patches: torch.Tensor) -> float:
-    with torch.inference_mode():
+def network_seconds(model: GraphFit, patches: torch.Tensor, *, grad: bool = False) -> float:
+    """Seconds of one forward pass (after a warm-up). ``grad=True`` runs it with gradients on
+    (nothing requires them), which selects the unfused decomposed layers."""
+    context = torch.enable_grad() if grad else torch.inference_mode()
+    with context:
         model(patches)
         start = time.perf_counter()
         model(patches)
         return time.perf_counter() - start
+
+
+def frozen(model: GraphFit) -> GraphFit:
+    """``model`` with no parameter requiring grad, so that a forward with gradients on records
+    no graph."""
+    for parameter in model.parameters():
+        parameter.requires_grad_(False)
+    return model
+
+
+def print_steps(model: GraphFit, reference: GraphFit, patches: torch.Tensor, peak: float):
+    """The network's patches/s and GFLOP/s after each speed-up step, at the current threads."""
+    steps = [
+        ("as written, reference ops", reference, False),
+        ("+ BatchNorm folded", fold_batch_norm(reference), False),
+        ("+ C++ ops, decomposed layers", frozen(fold_batch_norm(model)), True),
+        ("+ fused edge kernel (ours)", fold_batch_norm(model), False),
+    ]
+    print(
+        f"\nnetwork alone, {patches.shape[0]} patches per pass, {torch.get_num_threads()} threads"
+    )
+    print(f"{'step':<30} {'GFLOP/patch':>11} {'patches/s':>10} {'GFLOP/s':>8} {'vs first':>9}")
+    first_rate = None
+    for name, network, grad in steps:
+        gflop = network_gflop_per_patch(network)
+        rate = patches.shape[0] / network_seconds(network, patches, grad=grad)
+        first_rate = first_rate or rate
+        speed_up = rate / first_rate
+        print(f"{name:<30} {gflop:>11.3f} {rate:>10,.0f} {gflop * rate:>8.1f} {speed_up:>9.2f}")
+    print(f"float32 matmul {MATMUL_SIZE}x{MATMUL_SIZE}: {peak:.1f} GFLOP/s")
+
+
+def print_batch_sizes(model: GraphFit, tree: KDTree, order: torch.Tensor, sizes: tuple[int, ...]):
+    """The fused network's patches/s at each batch size (patches per pass)."""
+    network = fold_batch_norm(model)
+    gflop = network_gflop_per_patch(network)
+    config = model.config
+    print(f"\n{'batch':>6} {'patches/s':>10} {'GFLOP/s':>8}")
+    for batch in sizes:
+        patches = make_patches(
+            tree, order[:batch], config.points_per_patch, config.neighbors_per_patch
+        ).points
+        repeats = max(1, BATCH_SIZE // batch)
+        seconds = sum(network_seconds(network, patches) for _ in range(repeats)) / repeats
+        print(f"{batch:>6} {batch / seconds:>10,.0f} {gflop * batch / seconds:>8.1f}")
+
+
+def print_precisions(threads: int):
+    """float32 against bfloat16 matrix products: reduced precision only pays where the CPU has
+    native bfloat16 arithmetic (AVX-512 BF16 / AMX); elsewhere it is emulated."""
+    rates = {
+        dtype: matmul_gflops(threads, dtype, PRECISION_MATMUL_SIZE)
+        for dtype in (torch.float32, torch.bfloat16)
+    }
+    capability = torch.backends.cpu.get_cpu_capability()
+    print(
+        f"\nmatmul {PRECISION_MATMUL_SIZE}x{PRECISION_MATMUL_SIZE}, CPU capability {capability}: "
+        + ", ".join(f"{str(d).removeprefix('torch.')} {r:.1f} GFLOP/s" for d, r in rates.items())
+        + f" (bfloat16 / float32 = {rates[torch.bfloat16] / rates[torch.float32]:.2f})"
+    )
+
+
+def print_open3d(cloud: torch.Tensor, check: torch.Tensor):
+    """Open3D's PCA normals at each k of OPEN3D_KS: points/s on the whole cloud (its kd-tree
+    included), after checking them against graphfit.baselines.pca_normals on ``check``."""
+    try:
+        import open3d
+    except ImportError as error:
+        print(f"\nOpen3D: not measured ({error})")
+        return
+    vectors = open3d.utility.Vector3dVector(cloud.double().numpy())
+    print(f"\nOpen3D {open3d.__version__} PCA normals, whole cloud of {cloud.shape[0]:,} points")
+    for k in OPEN3D_KS:
+        cloud_o3d = open3d.geometry.PointCloud(vectors)
+        start = time.perf_counter()
+        cloud_o3d.estimate_normals(open3d.geometry.KDTreeSearchParamKNN(k))
+        seconds = time.perf_counter() - start
+        theirs = torch.from_numpy(np.asarray(cloud_o3d.normals))[check]
+        worst = float(angle_errors_deg(theirs, pca_normals(cloud.double(), check, k)).max())
+        assert worst < AGREEMENT_DEG, f"Open3D and graphfit PCA at k={k} differ by {worst:.3g} deg"
+        print(f"k={k:<4} {cloud.shape[0] / seconds:>12,.0f} pts/s (agrees with graphfit PCA)")
+
+
+def print_large_cloud(size: int, queries: int, model: GraphFit, threads: int):
+    """Peak memory of estimate_normals on a cloud of ``size`` points (``queries`` normals)."""
+    cloud = scan_like_cloud(size, torch.Generator().manual_seed(1))
+    indices = torch.randperm(size, generator=torch.Generator().manual_seed(2))[:queries]
+    seconds, peak_gb = peak_rss_during(
+        functools.partial(
+            estimate_normals, cloud, indices, model, num_threads=threads, progress=False
+        )
+    )
+    # What a whole-cloud call holds in addition: the float64 (N, 3) result and the int64 indices.
+    whole_cloud_gb = size * (3 * 8 + 8) / 1e9
+    print(
+        f"\ncloud {size:,} points ({cloud.nbytes / 1e9:.2f} GB float32): {queries} normals in "
+        f"{seconds:.1f} s (kd-tree included), peak {peak_gb:.2f} GB resident; normals for the "
+        f"whole cloud add {whole_cloud_gb:.2f} GB (their result and indices)"
+    )
 
 
 def main():
@@ -127,7 +254,7 @@ def main():
             )
         )
         torch.set_num_threads(threads)
-        achieved = gflop * BATCH_SIZE / network_seconds(model, patches)
+        achieved = gflop * BATCH_SIZE / network_seconds(fold_batch_norm(model), patches)
         peak = matmul_gflops(threads)
         ours_rate, ref_rate = ours_queries / ours_s, reference_queries / ref_s
         print(
@@ -136,6 +263,14 @@ def main():
             f"{achieved / peak:>11.1%}"
         )
     print("peak GB: the process's peak resident memory during the call (cloud and model included)")
+    threads = max(thread_counts())
+    torch.set_num_threads(threads)
+    step_patches = patches[:QUICK_STEP_PATCHES] if args.quick else patches
+    print_steps(model, reference, step_patches, matmul_gflops(threads))
+    print_batch_sizes(model, tree, order, QUICK_BATCH_SWEEP if args.quick else BATCH_SWEEP)
+    print_precisions(threads)
+    print_open3d(cloud, check)
+    print_large_cloud(*(QUICK_LARGE_CLOUD if args.quick else LARGE_CLOUD), model, threads)
 
 
 if __name__ == "__main__":

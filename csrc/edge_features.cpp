@@ -48,8 +48,13 @@ void find_neighbors(const at::Tensor& features, int64_t k, at::Tensor& idx) {
       const auto closer = [&](int64_t a, int64_t c) {
         return key[a] != key[c] ? key[a] < key[c] : a < c;
       };
-      std::partial_sort(candidates.begin(), candidates.begin() + (k - 1), candidates.end() - 1,
-                        closer);
+      // Selection, then a sort of the k - 1 selected: O(P + k log k). `closer` is a strict total
+      // order, so the selected set and its order are unique.
+      if (k > 1) {
+        std::nth_element(candidates.begin(), candidates.begin() + (k - 2), candidates.end() - 1,
+                         closer);
+        std::sort(candidates.begin(), candidates.begin() + (k - 1), closer);
+      }
       int64_t* out = idx_data + row * k;
       out[0] = i;
       std::copy(candidates.begin(), candidates.begin() + (k - 1), out + 1);
@@ -120,8 +125,8 @@ void scatter_edge_gradients(const at::Tensor& grad_edges, const at::Tensor& idx,
 
 }  // namespace
 
-// Validates features and k for `op`; returns the contiguous features.
-static at::Tensor checked_features(const at::Tensor& features, int64_t k, const char* op) {
+// Validates features and k for `op`.
+static void check_features(const at::Tensor& features, int64_t k, const char* op) {
   TORCH_INTERNAL_ASSERT(features.device().is_cpu());
   detail::check_shape(features, op, "features",
                       {detail::kAnySize, detail::kAnySize, detail::kAnySize}, "(B, C, P)");
@@ -130,11 +135,13 @@ static at::Tensor checked_features(const at::Tensor& features, int64_t k, const 
   TORCH_CHECK(k >= 1 && k <= points, "graphfit::", op, ": expected k in [1, ", points,
               "] (the number of points P), got k=", k);
   detail::check_finite(features, op, "features");
-  return features.contiguous();
 }
 
 at::Tensor feature_knn_cpu(const at::Tensor& features, int64_t k) {
-  const at::Tensor f = checked_features(features, k, kKnnOp);
+  check_features(features, k, kKnnOp);
+  // Any strides: the search reads the features only through a matrix product and a reduction,
+  // so channels-last callers ((B, P, C) memory seen as (B, C, P)) pay no copy.
+  const at::Tensor& f = features;
   at::Tensor idx = at::empty({f.size(0), f.size(2), k}, f.options().dtype(at::kLong));
   if (idx.numel() == 0) return idx;
   AT_DISPATCH_FLOATING_TYPES(f.scalar_type(), "feature_knn_cpu",
@@ -143,7 +150,8 @@ at::Tensor feature_knn_cpu(const at::Tensor& features, int64_t k) {
 }
 
 std::tuple<at::Tensor, at::Tensor> edge_features_cpu(const at::Tensor& features, int64_t k) {
-  const at::Tensor f = checked_features(features, k, kOp);
+  check_features(features, k, kOp);
+  const at::Tensor f = features.contiguous();
   const int64_t batch = f.size(0);
   const int64_t channels = f.size(1);
   const int64_t points = f.size(2);

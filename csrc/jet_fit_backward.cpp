@@ -39,7 +39,7 @@ constexpr int64_t kPatchesPerTask = 16;
 // g_t of n = t / |t| for the unnormalised t = (-slope_x, -slope_y, 1); returns its x and y parts.
 inline Eigen::Vector2d normal_backward(double slope_x, double slope_y, const Eigen::Vector3d& grad) {
   const Eigen::Vector3d t(-slope_x, -slope_y, 1.0);
-  const double length = t.norm();
+  const double length = t.stableNorm();  // slopes beyond 1e154 would overflow t.norm()
   const Eigen::Vector3d n = t / length;
   const Eigen::Vector3d grad_t = (grad - n * n.dot(grad)) / length;
   return {grad_t.x(), grad_t.y()};

@@ -8,6 +8,7 @@
 
 #include <Eigen/Dense>
 
+#include <algorithm>
 #include <cmath>
 #include <vector>
 
@@ -228,12 +229,18 @@ PatchJet solve_patch(const scalar_t* points, const scalar_t* weights, int max_or
 }
 
 // Writes the unit normals normalize(-slope_x, -slope_y, 1) of `count` points, interleaved (x, y, z).
+// The length is computed on the vector divided by its largest component, so that slopes beyond
+// 1e154 (near-vertical jets) do not overflow to a zero-length normal.
 template <typename scalar_t>
 void write_graph_normals(const double* slope_x, const double* slope_y, int64_t count,
                          double* inverse_length, scalar_t* out) {
 #pragma omp simd
   for (int64_t i = 0; i < count; ++i) {
-    inverse_length[i] = 1.0 / std::sqrt(1.0 + slope_x[i] * slope_x[i] + slope_y[i] * slope_y[i]);
+    const double largest = std::max({1.0, std::abs(slope_x[i]), std::abs(slope_y[i])});
+    const double x = slope_x[i] / largest;
+    const double y = slope_y[i] / largest;
+    const double unit = 1.0 / largest;
+    inverse_length[i] = 1.0 / (largest * std::sqrt(unit * unit + x * x + y * y));
   }
   for (int64_t i = 0; i < count; ++i) {
     out[3 * i] = static_cast<scalar_t>(-slope_x[i] * inverse_length[i]);

@@ -21,6 +21,9 @@ TORCH_LIBRARY(graphfit, m) {
   m.def("edge_features(Tensor features, int k) -> (Tensor edges, Tensor idx)");
   m.def("_edge_features_backward(Tensor grad_edges, Tensor idx) -> Tensor grad_features");
   m.def("feature_knn(Tensor features, int k) -> Tensor idx");
+  // A shared MLP over kNN edges, max-pooled per point, for inference: see edge_mlp.h.
+  m.def("edge_mlp_max(Tensor per_neighbor, Tensor per_center, Tensor idx, Tensor[] weights, "
+        "Tensor[] shifts, float negative_slope) -> Tensor");
   // Weighted least-squares jets: see jet_fit.h.
   m.def("jet_fit(Tensor points, Tensor weights, int order) -> "
         "(Tensor beta, Tensor normal, Tensor neighbor_normals, Tensor fitted_order)");

@@ -13,7 +13,7 @@ from torch import Tensor
 from graphfit.data.patches import make_patches, to_world_frame
 from graphfit.nn import GraphFit
 from graphfit.nn.layers import fold_batch_norm
-from graphfit.ops import KDTree
+from graphfit.ops import KDTree, jet_curvatures
 from graphfit.orient import ORIENTATIONS, orient_normals
 
 __all__ = ["DEFAULT_BATCH_SIZE", "PRETRAINED_CHECKPOINT", "estimate_normals", "load_pretrained"]
@@ -140,7 +140,8 @@ def estimate_normals(
     orient: str | None = None,
     viewpoint: ArrayLike | None = None,
     progress: bool = True,
-) -> ArrayLike:
+    return_curvatures: bool = False,
+) -> ArrayLike | tuple[ArrayLike, ArrayLike]:
     """Estimates unit normals of a point cloud with a GraphFit model.
 
     Args:
@@ -159,10 +160,16 @@ def estimate_normals(
             indices that sample the surface densely.
         viewpoint: (3,) position for ``orient="viewpoint"``, in the units of ``points``.
         progress: show a progress bar.
+        return_curvatures: also return the principal curvatures of each point's fitted jet
+            (:func:`graphfit.ops.jet_curvatures`), in 1 / the units of ``points``.
 
     Returns:
         (N, 3) or (M, 3) unit normals of the same type (numpy or torch) and dtype as
-        ``points``. An empty cloud gives an empty result.
+        ``points``. An empty cloud gives an empty result. With ``return_curvatures``, the tuple
+        ``(normals, curvatures)``: curvatures (N, 2) or (M, 2), k1 >= k2, signed relative to
+        the returned normal (positive where the surface bends towards it: a sphere with
+        outward normals has -1/r), of the same type and dtype; zero where the jet fell back to
+        order 1.
 
     Raises:
         TypeError, ValueError: naming the argument and the value, for points that are not a
@@ -194,6 +201,7 @@ def estimate_normals(
     config = model.config
     queries = _as_indices(indices, cloud.shape[0])
     result = torch.empty(queries.shape[0], 3, dtype=torch.float64)
+    curvatures = torch.zeros(queries.shape[0] if return_curvatures else 0, 2, dtype=torch.float64)
     if queries.numel():
         neighbors = config.neighbors_per_patch
         if cloud.shape[0] < neighbors:
@@ -207,11 +215,14 @@ def estimate_normals(
         with _threads(num_threads), torch.inference_mode():
             for batch in _batches(queries.shape[0], batch_size, progress):
                 patches = make_patches(tree, queries[batch], config.points_per_patch, neighbors)
-                local = network(patches.points.to(device)).normal.cpu()
-                world = to_world_frame(local[:, None, :], patches.rotation)[:, 0]
+                output = network(patches.points.to(device))
+                world = to_world_frame(output.normal.cpu()[:, None, :], patches.rotation)[:, 0]
                 result[batch] = torch.nn.functional.normalize(world.double(), dim=-1)
+                if return_curvatures:  # patch units are world units / scale
+                    patch_curvatures = jet_curvatures(output.beta.cpu().double())
+                    curvatures[batch] = patch_curvatures / patches.scale.double()[:, None]
     if orient is not None and queries.numel():
-        result = torch.from_numpy(
+        oriented = torch.from_numpy(
             orient_normals(
                 cloud[queries].numpy(),
                 result.numpy(),
@@ -219,6 +230,17 @@ def estimate_normals(
                 viewpoint=None if viewpoint is None else np.asarray(viewpoint),
             )
         )
+        if return_curvatures:  # a flipped normal flips the curvatures' signs, and their order
+            flipped = (oriented * result).sum(-1) < 0
+            curvatures[flipped] = -curvatures[flipped].flip(-1)
+        result = oriented
+    if not return_curvatures:
+        return _like(result, points)
+    return _like(result, points), _like(curvatures, points)
+
+
+def _like(values: Tensor, points: ArrayLike) -> ArrayLike:
+    """``values`` (float64, CPU) as the type (numpy or torch), dtype and device of ``points``."""
     if isinstance(points, np.ndarray):
-        return result.numpy().astype(points.dtype, copy=False)
-    return result.to(dtype=points.dtype, device=points.device)
+        return values.numpy().astype(points.dtype, copy=False)
+    return values.to(dtype=points.dtype, device=points.device)

@@ -8,8 +8,11 @@ reconstruction (Poisson) needs them oriented. Two rules:
   are propagated over the minimum spanning tree of the k-nearest-neighbour graph whose edge
   weights are 1 - |n_i . n_j| (so propagation runs along smooth regions first); a child's normal
   is flipped when it disagrees with its parent's. Each connected part of the graph starts from
-  its highest point (largest z), whose normal is made to point up (+z): on a closed surface that
-  is outward, so a closed shape comes out with outward normals.
+  its highest point (largest z). The part's overall sign is then chosen by a vote of its six
+  extreme points (lowest and highest in x, y and z), each weighted by how much its normal points
+  away from the part along that axis: on a closed surface that is outward, so a closed shape
+  comes out with outward normals, and one noisy normal at an extreme point does not turn the
+  whole part inside out.
 """
 
 import numpy as np
@@ -27,6 +30,8 @@ DEFAULT_ORIENTATION_NEIGHBORS = 12
 # Added to the (clamped, non-negative) edge weights so that edges between parallel normals stay
 # in the sparse graph: scipy reads a weight of 0 as "no edge".
 _WEIGHT_FLOOR = 1e-9
+# Centres per kd-tree query of the neighbour graph: bounds the memory of the query's patches.
+_CENTERS_PER_QUERY = 1 << 16
 
 
 def orient_normals(
@@ -79,14 +84,27 @@ def orient_normals(
     return normals * _propagated_signs(points, normals, neighbors)[:, None]
 
 
+def _neighbor_graph(points: np.ndarray, neighbors: int) -> np.ndarray:
+    """(N, neighbors - 1) int64 indices of each point's nearest neighbours, itself left out."""
+    centered = torch.from_numpy(points - points.mean(0)).float()
+    tree = KDTree(centered)
+    chunks = [
+        tree.extract_patches(
+            torch.arange(start, min(start + _CENTERS_PER_QUERY, len(points))), neighbors
+        )
+        .idx[:, 1:]
+        .numpy()
+        for start in range(0, len(points), _CENTERS_PER_QUERY)
+    ]
+    return np.concatenate(chunks)
+
+
 def _propagated_signs(points: np.ndarray, normals: np.ndarray, neighbors: int) -> np.ndarray:
     """(N,) +-1 per point: the signs that make the normals agree along the minimum spanning tree
-    of the neighbour graph, with the highest point of each part facing +z."""
+    of the neighbour graph, each part's overall sign set by its extreme points' vote."""
     count = len(points)
-    centered = torch.from_numpy(points - points.mean(0)).float()
-    idx = KDTree(centered).extract_patches(torch.arange(count), neighbors).idx.numpy()
     rows = np.repeat(np.arange(count), neighbors - 1)
-    columns = idx[:, 1:].reshape(-1)  # column 0 is the point itself
+    columns = _neighbor_graph(points, neighbors).reshape(-1)
     alignment = np.einsum("ij,ij->i", normals[rows], normals[columns])
     weight = np.maximum(1.0 - np.abs(alignment), 0.0) + _WEIGHT_FLOOR
     graph = coo_matrix((weight, (rows, columns)), shape=(count, count)).tocsr()
@@ -94,15 +112,19 @@ def _propagated_signs(points: np.ndarray, normals: np.ndarray, neighbors: int) -
     tree = minimum_spanning_tree(graph.maximum(graph.T))
     tree = tree + tree.T
     parts, labels = connected_components(tree, directed=False)
-    parent = np.arange(count)
-    roots = np.empty(parts, dtype=np.int64)
-    for part in range(parts):
-        members = np.flatnonzero(labels == part)
-        roots[part] = members[np.argmax(points[members, 2])]
-        order, predecessors = breadth_first_order(
-            tree, roots[part], directed=False, return_predecessors=True
-        )
-        parent[order[1:]] = predecessors[order[1:]]
+    roots = _extreme_points(points[:, 2], labels, parts, highest=True)
+    # One breadth-first search from a virtual node joined to every part's root gives every
+    # point's parent at once (a search per part would cost O(N) each).
+    virtual = count
+    joined = coo_matrix(
+        (np.ones(parts), (np.full(parts, virtual), roots)), shape=(count + 1, count + 1)
+    )
+    tree.resize((count + 1, count + 1))
+    _, predecessors = breadth_first_order(
+        tree + joined, virtual, directed=False, return_predecessors=True
+    )
+    parent = predecessors[:count].copy()
+    parent[roots] = roots
     # Relative sign of each point to its parent, then to its root by pointer jumping: after
     # round r, flip[i] holds the parity of the flips along the 2^r edges above i.
     flip = np.einsum("ij,ij->i", normals, normals[parent]) < 0
@@ -111,6 +133,24 @@ def _propagated_signs(points: np.ndarray, normals: np.ndarray, neighbors: int) -
     while not np.array_equal(pointer, pointer[pointer]):
         flip = flip ^ flip[pointer]
         pointer = pointer[pointer]
-    root_up = normals[roots, 2] >= 0
-    signs = np.where(flip == root_up[labels], -1.0, 1.0)
-    return signs
+    signs = np.where(flip, -1.0, 1.0)
+    vote = _outward_vote(points, normals * signs[:, None], labels, parts)
+    return signs * np.where(vote < 0, -1.0, 1.0)[labels]
+
+
+def _extreme_points(values: np.ndarray, labels: np.ndarray, parts: int, highest: bool):
+    """(parts,) index of the point of each part with the largest (or smallest) value."""
+    order = np.lexsort((values if highest else -values, labels))  # by part, then by value
+    last_of_part = np.searchsorted(labels[order], np.arange(parts), side="right") - 1
+    return order[last_of_part]
+
+
+def _outward_vote(points: np.ndarray, normals: np.ndarray, labels: np.ndarray, parts: int):
+    """(parts,) sum over each part's six extreme points of their normal's component away from
+    the part along that axis: > 0 when the part's normals point outward."""
+    vote = np.zeros(parts)
+    for axis in range(3):
+        for highest, outward in ((True, 1.0), (False, -1.0)):
+            extreme = _extreme_points(points[:, axis], labels, parts, highest)
+            vote += outward * normals[extreme, axis]
+    return vote

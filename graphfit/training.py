@@ -310,6 +310,11 @@ class TrainConfig(SerializableConfig):
             stops after the current step, validates and checkpoints. None: no limit.
         max_steps: stop (validate, checkpoint) once this many steps are done in total, without
             changing the schedule, which still spans ``epochs``. None: run to the end.
+        init_checkpoint: a checkpoint of :func:`graphfit.nn.save_checkpoint` (e.g. the shipped
+            ``graphfit/pretrained/graphfit_small.pt``) whose weights, BatchNorm statistics
+            included, replace the random initialisation: the run fine-tunes that model with
+            this config's schedule. Its model config must equal ``model``. None: start from
+            the seeded random initialisation.
 
     Raises:
         TypeError, ValueError: at construction, naming the field and the value.
@@ -336,11 +341,14 @@ class TrainConfig(SerializableConfig):
     validation_seed: int = 0
     max_hours: float | None = None
     max_steps: int | None = None
+    init_checkpoint: str | None = None
 
     def __post_init__(self) -> None:
         set_field = object.__setattr__  # frozen: normalise values in place
         for name in ("data_root", "out_dir", "train_list", "validation_list"):
             set_field(self, name, _check_text(name, getattr(self, name)))
+        if self.init_checkpoint is not None:
+            set_field(self, "init_checkpoint", _check_text("init_checkpoint", self.init_checkpoint))
         set_field(self, "model", _model_config(self.model))
         set_field(self, "loss", _loss_config(self.loss))
         _check_int(_OWNER, "batch_size", self.batch_size, 2)
@@ -883,6 +891,20 @@ def _load_state(path: Path, config: TrainConfig) -> dict[str, Any]:
     return state
 
 
+def _initial_weights(config: TrainConfig) -> dict[str, Tensor]:
+    """The state dict of ``config.init_checkpoint``, checked to be a model of ``config.model``."""
+    path = Path(config.init_checkpoint)
+    if not path.is_file():
+        raise FileNotFoundError(f"train: init_checkpoint not found: {path}")
+    initial = GraphFit.from_checkpoint(path)
+    if initial.config != config.model:
+        raise ValueError(
+            f"train: init_checkpoint {path} holds a model of another config "
+            f"({initial.config}), expected {config.model}"
+        )
+    return initial.state_dict()
+
+
 def _git_hash() -> str | None:
     """The commit of the source tree graphfit runs from, "-dirty" if modified, else None."""
     root = Path(__file__).resolve().parent.parent
@@ -984,6 +1006,8 @@ class _Run:
         with torch.random.fork_rng(devices=[]):  # leave the caller's global RNG alone
             torch.manual_seed(_derived_seed(config.seed, _MODEL_SEED_TAG))
             self.model = GraphFit(config.model)
+        if config.init_checkpoint is not None:
+            self.model.load_state_dict(_initial_weights(config))
         self.model.to(device).train()
         self.generator = torch.Generator().manual_seed(
             _derived_seed(config.seed, _SAMPLER_SEED_TAG)

@@ -172,3 +172,37 @@ def test_pretrained_model_on_a_noisy_sphere(generator):
     indices = torch.arange(0, 20_000, 10)
     normals = estimate_normals(noisy, indices, load_pretrained(), progress=False)
     assert rmse_deg(normals, truth[indices]) < PRETRAINED_SPHERE_RMSE_DEG
+
+
+# The network was trained for normals, not curvature: its jets come out flatter than a sphere
+# (measured on this cloud: |k r| - 1 about -0.15 on average, -0.26 at worst).
+CURVATURE_MEAN_TOLERANCE = 0.2
+CURVATURE_MAX_TOLERANCE = 0.35
+
+
+def test_pretrained_curvatures_on_a_sphere(generator):
+    """Radius 3, shifted. Normals turned inward (viewpoint at the centre): both curvatures near
+    +1/3. Unoriented: each sign follows its normal (the sphere bends away from an outward one),
+    and the two results are the same up to those flips."""
+    radius, centre = 3.0, 10.0
+    points, truth = sphere_cloud(40_000, generator, radius=radius)
+    points = points + centre
+    indices = torch.arange(0, 40_000, 200)
+    inward, curvatures = estimate_normals(
+        points,
+        indices,
+        orient="viewpoint",
+        viewpoint=(centre,) * 3,
+        progress=False,
+        return_curvatures=True,
+    )
+    assert (inward * truth[indices]).sum(-1).max() < -0.9
+    assert curvatures.shape == (200, 2) and curvatures.dtype == points.dtype
+    relative_error = curvatures * radius - 1
+    assert relative_error.abs().mean() < CURVATURE_MEAN_TOLERANCE
+    assert relative_error.abs().max() < CURVATURE_MAX_TOLERANCE
+    normals, unoriented = estimate_normals(points, indices, progress=False, return_curvatures=True)
+    outward = (normals * truth[indices]).sum(-1) > 0
+    assert 0 < outward.sum() < 200  # both signs occur
+    expected = torch.where(outward[:, None], -curvatures.flip(-1), curvatures)
+    torch.testing.assert_close(unoriented, expected)

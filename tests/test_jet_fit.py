@@ -6,7 +6,7 @@ import math
 import pytest
 import torch
 
-from graphfit.ops import JetFit, jet_coefficient_count, jet_fit
+from graphfit.ops import JetFit, jet_coefficient_count, jet_curvatures, jet_fit
 from graphfit.ops.reference import jet_fit_ref
 from graphfit.synthetic import height_field_normals, height_field_patches
 
@@ -79,6 +79,55 @@ def test_sphere_cap_normals(generator):
     query_error = torch.rad2deg(torch.arccos((fit.normal * outward[:, 0]).sum(-1).clamp(max=1)))
     assert neighbor_error.max() < 0.3 and neighbor_error.mean() < 0.06
     assert query_error.max() < 0.03
+
+
+@pytest.mark.parametrize("fit", [jet_fit, jet_fit_ref])
+def test_near_vertical_plane_has_a_unit_normal(fit, generator):
+    """Slopes of 1e160 (their squares overflow float64): the normals are still unit vectors,
+    (-1, 0, 0) up to rounding, at the query and at every neighbour."""
+    xy = torch.rand(2, 50, 2, generator=generator, dtype=torch.float64) - 0.5
+    points = torch.cat([xy, 1e160 * xy[..., :1]], -1)
+    result = fit(points, torch.ones(2, 50, dtype=torch.float64), 1)
+    expected = torch.tensor([-1.0, 0.0, 0.0], dtype=torch.float64)
+    torch.testing.assert_close(result.normal, expected.expand(2, 3))
+    torch.testing.assert_close(result.neighbor_normals, expected.expand(2, 50, 3))
+
+
+def test_curvatures_of_a_tilted_sphere_cap(generator):
+    """A sphere cap of radius 2 seen in a tilted frame (the jet has non-zero slopes): both
+    principal curvatures are -1/2 relative to the outward normal, within the quartic jet's
+    truncation error."""
+    radius = 2.0
+    theta = 0.15 * torch.rand(6, 200, generator=generator, dtype=torch.float64)
+    phi = 2 * math.pi * torch.rand(6, 200, generator=generator, dtype=torch.float64)
+    theta[:, 0] = 0
+    outward = torch.stack([theta.sin() * phi.cos(), theta.sin() * phi.sin(), theta.cos()], -1)
+    points = radius * outward - torch.tensor([0.0, 0.0, radius], dtype=torch.float64)
+    tilt = 0.3
+    rotation = torch.tensor(
+        [[1, 0, 0], [0, math.cos(tilt), -math.sin(tilt)], [0, math.sin(tilt), math.cos(tilt)]],
+        dtype=torch.float64,
+    )
+    fit = jet_fit(points @ rotation.T, torch.ones(6, 200, dtype=torch.float64), 4)
+    assert fit.beta[:, 2].abs().min() > 0.2  # the slope the tilt gives
+    torch.testing.assert_close(
+        jet_curvatures(fit.beta),
+        torch.full((6, 2), -1 / radius, dtype=torch.float64),
+        atol=1e-3,
+        rtol=0,
+    )
+
+
+def test_curvatures_of_a_saddle_and_of_planes(generator):
+    """z = (x^2 - 0.3 y^2) / 2 has curvatures 1 and -0.3 at the origin, exactly; an order-1
+    jet has none."""
+    xy = torch.rand(3, 64, 2, generator=generator, dtype=torch.float64) - 0.5
+    z = 0.5 * (xy[..., :1] ** 2 - 0.3 * xy[..., 1:] ** 2)
+    fit = jet_fit(torch.cat([xy, z], -1), torch.ones(3, 64, dtype=torch.float64), 3)
+    expected = torch.tensor([[1.0, -0.3]], dtype=torch.float64).expand(3, 2)
+    torch.testing.assert_close(jet_curvatures(fit.beta), expected, atol=1e-10, rtol=0)
+    plane = jet_fit(torch.cat([xy, z], -1), torch.ones(3, 64, dtype=torch.float64), 1)
+    assert torch.equal(jet_curvatures(plane.beta), torch.zeros(3, 2, dtype=torch.float64))
 
 
 @pytest.mark.parametrize("scale", [1e-8, 1e-3, 1e3, 1e8])

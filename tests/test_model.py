@@ -22,7 +22,7 @@ from graphfit.synthetic import height_field_normals, height_field_patches
 # The released model's parameter count, read from the reference code.
 PAPER_PARAMETERS = 4_259_336
 # Parameters and forward GFLOP per patch documented in the preset docstrings.
-PRESET_SIZES = {"paper": (4_259_336, 3.45), "small": (939_528, 0.169), "tiny": (22_120, 0.00169)}
+PRESET_SIZES = {"paper": (4_259_336, 2.93), "small": (939_528, 0.136), "tiny": (22_120, 0.00157)}
 TINY = GraphFitConfig.tiny()
 
 
@@ -364,3 +364,28 @@ def test_folded_batch_norm_gives_the_same_outputs(use_reference_ops, generator):
         expected, actual = model(patches), folded(patches)
     torch.testing.assert_close(actual.normal, expected.normal, rtol=1e-4, atol=1e-4)
     torch.testing.assert_close(actual.weights, expected.weights, rtol=1e-4, atol=1e-4)
+
+
+def test_fused_inference_agrees_with_the_other_paths(generator):
+    """Eval mode, float64, non-trivial BN statistics: the fused kernel path (gradients off), the
+    decomposed layers (gradients on) and the model as written on the reference operators give
+    the same outputs, with BatchNorm as layers or folded."""
+    torch.manual_seed(0)
+    model = GraphFit(TINY).double()
+    points = tiny_patches(5, generator, torch.float64)[0]
+    with torch.no_grad():
+        for _ in range(3):
+            model(points)  # updates the running statistics
+    model.eval()
+    reference = GraphFit(dataclasses.replace(TINY, use_reference_ops=True)).double().eval()
+    reference.load_state_dict(model.state_dict())
+    with torch.no_grad():
+        expected = reference(points)
+        fused, fused_folded = model(points), fold_batch_norm(model)(points)
+    decomposed = model(points)  # gradients on: the unfused layers
+    assert decomposed.normal.requires_grad
+    for actual in (fused, fused_folded, decomposed):
+        for name in ("normal", "weights", "offsets", "beta"):
+            torch.testing.assert_close(
+                getattr(actual, name), getattr(expected, name), rtol=1e-7, atol=1e-9, msg=name
+            )

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+import graphfit.orient
 from graphfit.orient import orient_normals
 
 
@@ -44,6 +45,37 @@ def test_separate_parts_are_each_outward(rng):
     outward = np.concatenate([first_out, second_out])
     oriented = orient_normals(points, scramble(outward, rng))
     assert (np.einsum("ij,ij->i", oriented, outward) > 0).all()
+
+
+def test_a_wrong_normal_at_the_top_does_not_turn_the_shape_inside_out(rng):
+    """The highest point's normal is nearly horizontal and points slightly down (a noisy
+    estimate; its true normal is +z): the extreme points' vote still orients the shape
+    outward."""
+    points, outward = ellipsoid(rng)
+    normals = scramble(outward, rng)
+    top = np.argmax(points[:, 2])
+    normals[top] = np.array([-1.0, 0.0, -0.02]) / np.hypot(1.0, 0.02)
+    oriented = orient_normals(points, normals)
+    agreement = np.einsum("ij,ij->i", oriented, outward) > 0
+    assert agreement.mean() > 0.999
+
+
+def test_many_parts(rng):
+    """500 separate small spheres, each outward (one search for all parts, not one per part)."""
+    sphere, sphere_out = ellipsoid(rng, 40, (0.01, 0.01, 0.01))
+    centres = rng.uniform(0, 100, size=(500, 1, 3))
+    points = (sphere[None] + centres).reshape(-1, 3)
+    outward = np.broadcast_to(sphere_out, (500, 40, 3)).reshape(-1, 3)
+    oriented = orient_normals(points, scramble(outward, rng), neighbors=6)
+    assert (np.einsum("ij,ij->i", oriented, outward) > 0).mean() > 0.99
+
+
+def test_neighbor_queries_in_chunks_change_nothing(rng, monkeypatch):
+    points, outward = ellipsoid(rng, 3000)
+    normals = scramble(outward, rng, 0.1)
+    expected = orient_normals(points, normals)
+    monkeypatch.setattr(graphfit.orient, "_CENTERS_PER_QUERY", 257)
+    np.testing.assert_array_equal(orient_normals(points, normals), expected)
 
 
 def test_viewpoint(rng):

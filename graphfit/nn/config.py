@@ -134,8 +134,11 @@ class GraphFitConfig(SerializableConfig):
         use_feature_transform: predict A2 (C1 x C1) and apply it to the block-1 features.
         use_offsets: predict per-point offsets (AdaFit); off, the offsets are zero.
         weight_floor: smallest point weight: weights = weight_floor + sigmoid(logit).
-        use_reference_ops: run the pure-PyTorch twins in graphfit.ops.reference instead of the
-            C++ operators (same parameters, same results up to rounding).
+        use_reference_ops: run the model as written, on the pure-PyTorch twins in
+            graphfit.ops.reference instead of the C++ operators: EdgeConv on the (B, P, k, 2C)
+            edge tensor and the head on the concatenated features, without the per-point
+            decompositions and the fused inference kernel (same parameters, same results up to
+            rounding). The baseline of the speed benchmarks and a check of the fast path.
 
     Raises:
         TypeError, ValueError: at construction, naming the field and the value, for a wrong
@@ -224,8 +227,8 @@ class GraphFitConfig(SerializableConfig):
     def paper(cls) -> Self:
         """The released GraphFit configuration: 500 points, k1 = 40, k2 = 20, order-3 jet.
 
-        4,259,336 parameters (the reference code's count; A2 alone is 44% of it) and 3.45 GFLOP
-        per patch forward (6.22 with the EdgeConv written out; see the FLOP note in
+        4,259,336 parameters (the reference code's count; A2 alone is 44% of it) and 2.93 GFLOP
+        per patch forward (5.79 with the EdgeConv written out; see the FLOP note in
         :meth:`small`).
         """
         return cls()
@@ -234,17 +237,19 @@ class GraphFitConfig(SerializableConfig):
     def small(cls) -> Self:
         """Half the released widths and neighbourhoods at 128 points, for training on CPU cores.
 
-        k1 = 20, k2 = 10 (the graph blocks scale with k). 939,528 parameters and 0.169 GFLOP per
-        patch forward (0.255 with the EdgeConv written out). The
+        k1 = 20, k2 = 10 (the graph blocks scale with k). 939,528 parameters and 0.136 GFLOP per
+        patch forward (0.224 with the EdgeConv written out). The
         128 points are drawn from the 256 nearest neighbours (``patch_neighbors``), so that the
         patch spans the support of the paper's 256-point model at half its cost.
 
         FLOPs (all presets) are those of torch.utils.flop_counter.FlopCounterMode on one patch in
-        eval mode, 2 per multiply-add of the convolutions and matrix products, for the model as
-        it runs on the C++ operators: the first EdgeConv layers decomposed into per-point maps
-        (see MultiScaleGraphLayer). They leave out the graphfit operators (the feature kNN adds
-        2 P^2 (C1 + C2), 0.09 GFLOP for :meth:`paper`; the jet fit much less) and elementwise
-        work (BatchNorm, activations, gathers).
+        eval mode, 2 per multiply-add of the matrix products, for the model as it runs on the
+        C++ operators: the first conv of each EdgeConv and of the head split into per-point
+        (per-patch for the head's global feature) maps (see MultiScaleGraphLayer and
+        GraphFit._head), the per-edge products of ``edge_mlp_max`` counted like ``torch.mm``.
+        They leave out the kNN and jet operators (the feature kNN adds 2 P^2 (C1 + C2),
+        0.09 GFLOP for :meth:`paper`; the jet fit much less) and elementwise work (BatchNorm,
+        activations, gathers).
         """
         return cls(
             points_per_patch=128,

@@ -1,12 +1,11 @@
 """Building blocks of GraphFit: shared point MLPs, the spatial transformer, the multi-scale graph
 layer and the adaptive gate.
 
-Features are channels-first throughout: (B, C, P) per point and (B, C, P, k) per edge, the layout
-``graphfit.ops.edge_features`` returns. Shared MLPs are 1x1 ``Conv1d``/``Conv2d``: on CPU they are
-as fast as or faster than ``Linear`` on a permuted channels-last copy (conv 1x1 + BN + LeakyReLU
-on (8, 64, 128, 40) edges, forward + backward, one thread: Conv2d 167 ms, Linear 184 ms,
-channels-last Conv2d 221 ms), and they need no permute between the operators and BatchNorm.
-Fully connected layers on (B, C) vectors are ``Linear``.
+Features are channels-last throughout: (B, P, C) per point and (B, P, k, C) per edge, the layout
+of the patches themselves. A shared 1x1 layer is then one matrix product over all B * P (* k)
+rows with its bias (``addmm``), with no layout copies; BatchNorm runs on the (rows, C) view. The
+parameters are those of 1x1 ``Conv1d``/``Conv2d`` layers (GraphFit's reference code), so
+checkpoints keep their shapes. Fully connected layers on (B, C) vectors are ``Linear``.
 """
 
 import copy
@@ -16,7 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from graphfit.ops import feature_knn
+from graphfit.ops import edge_mlp_max, feature_knn
 from graphfit.ops.reference import edge_features_ref
 
 __all__ = [
@@ -25,7 +24,9 @@ __all__ = [
     "PointConv",
     "PointwiseConv1d",
     "PointwiseConv2d",
+    "RowBatchNorm",
     "SpatialTransformer",
+    "after_first_conv",
     "fold_batch_norm",
     "quaternion_to_rotation",
     "shared_mlp",
@@ -37,26 +38,28 @@ GRAPH_NEGATIVE_SLOPE = 0.2
 _IDENTITY_QUATERNION = (1.0, 0.0, 0.0, 0.0)
 
 
-class _MatmulPointwise:
-    """Mixin for 1x1 convolutions that runs them as one batched matrix product,
-    ``W (C_out, C_in) @ x (B, C_in, P[*k])``: on CPU about twice as fast as the oneDNN
-    convolution for these shapes (measured on (256, 64, 128, 20) edges, 2 threads), with the
-    same parameters (so checkpoints are those of plain Conv1d/Conv2d)."""
+class _RowwisePointwise:
+    """Mixin for 1x1 convolutions applied to channels-last rows: ``x (..., C_in) @ W^T + b``,
+    one ``addmm`` over all rows, with the parameters (shapes, initialisation) of the convolution."""
 
     def forward(self, features: Tensor) -> Tensor:
         weight = self.weight.view(self.out_channels, self.in_channels)
-        out = torch.matmul(weight, features.flatten(2))  # (B, C_out, P[*k])
-        if self.bias is not None:
-            out = out + self.bias[:, None]
-        return out.view(features.shape[0], self.out_channels, *features.shape[2:])
+        return F.linear(features, weight, self.bias)  # (..., C_out)
 
 
-class PointwiseConv1d(_MatmulPointwise, nn.Conv1d):
-    """A 1x1 Conv1d on (B, C, P), computed as a matrix product."""
+class PointwiseConv1d(_RowwisePointwise, nn.Conv1d):
+    """A 1x1 Conv1d on per-point features (B, P, C), computed row by row."""
 
 
-class PointwiseConv2d(_MatmulPointwise, nn.Conv2d):
-    """A 1x1 Conv2d on (B, C, P, k), computed as a matrix product."""
+class PointwiseConv2d(_RowwisePointwise, nn.Conv2d):
+    """A 1x1 Conv2d on per-edge features (B, P, k, C), computed row by row."""
+
+
+class RowBatchNorm(nn.BatchNorm1d):
+    """BatchNorm over the channels of channels-last features (..., C): statistics over all rows."""
+
+    def forward(self, features: Tensor) -> Tensor:
+        return super().forward(features.reshape(-1, features.shape[-1])).view(features.shape)
 
 
 class PointConv(nn.Sequential):
@@ -65,8 +68,8 @@ class PointConv(nn.Sequential):
     Args:
         in_channels: input channels C_in.
         out_channels: output channels C_out.
-        edges: False for per-point features (B, C, P) (Conv1d, BatchNorm1d); True for per-edge
-            features (B, C, P, k) (Conv2d, BatchNorm2d).
+        edges: False for per-point features (B, P, C) (Conv1d parameters); True for per-edge
+            features (B, P, k, C) (Conv2d parameters).
         bias: whether the convolution has a bias. Default True; the graph blocks use False,
             as BatchNorm's shift makes it redundant there.
         negative_slope: None for no activation, 0 for ReLU, > 0 for LeakyReLU. Default 0.
@@ -82,15 +85,16 @@ class PointConv(nn.Sequential):
         negative_slope: float | None = 0.0,
     ) -> None:
         conv = PointwiseConv2d if edges else PointwiseConv1d
-        norm = nn.BatchNorm2d if edges else nn.BatchNorm1d
         layers: list[nn.Module] = [
             conv(in_channels, out_channels, kernel_size=1, bias=bias),
-            norm(out_channels),
+            RowBatchNorm(out_channels),
         ]
+        # In place: the activation follows BatchNorm (or, folded, the product), whose output
+        # nothing else reads.
         if negative_slope == 0:
-            layers.append(nn.ReLU())
+            layers.append(nn.ReLU(inplace=True))
         elif negative_slope is not None:
-            layers.append(nn.LeakyReLU(negative_slope))
+            layers.append(nn.LeakyReLU(negative_slope, inplace=True))
         super().__init__(*layers)
 
 
@@ -110,7 +114,7 @@ def shared_mlp(
         edges, bias, negative_slope: as in :class:`PointConv`.
 
     Returns:
-        ``nn.Sequential`` mapping (B, in_channels, P[, k]) to (B, widths[-1], P[, k]).
+        ``nn.Sequential`` mapping (B, P[, k], in_channels) to (B, P[, k], widths[-1]).
     """
     channels = (in_channels, *widths)
     return nn.Sequential(
@@ -153,7 +157,7 @@ class SpatialTransformer(nn.Module):
             "matrix" for the feature transform A2 (C x C, unconstrained).
 
     Shapes:
-        forward(features (B, C, P)) -> A (B, d, d), d = 3 ("quaternion") or C ("matrix"). A acts
+        forward(features (B, P, C)) -> A (B, d, d), d = 3 ("quaternion") or C ("matrix"). A acts
         on row vectors: a patch or feature set (B, P, d) is transformed as ``patch @ A``.
 
     Raises:
@@ -200,7 +204,7 @@ class SpatialTransformer(nn.Module):
                 "(BatchNorm of the fully connected layers needs them), got 1; "
                 "call .eval() to run single patches"
             )
-        pooled = self.features(features).amax(-1)  # (B, conv_widths[-1])
+        pooled = self.features(features).amax(1)  # (B, conv_widths[-1])
         raw = self.raw(self.fc(pooled))
         if self.output == "quaternion":
             return quaternion_to_rotation(raw + raw.new_tensor(_IDENTITY_QUATERNION))
@@ -218,16 +222,28 @@ class MultiScaleGraphLayer(nn.Module):
     is repeated over the k2 neighbours and concatenated to them (2C), then a conv 2C-C (BN,
     LeakyReLU) and a max over the k2 neighbours give the output.
 
+    Three ways to compute it, with the same parameters and results (up to rounding):
+
+    - ``use_reference_ops``: as written, convolutions over the (B, P, k1, 2C) EdgeConv input of
+      ``graphfit.ops.reference.edge_features_ref``.
+    - decomposed (training, or gradients on): each branch's first conv is linear in
+      ``[f_j - f_i, f_i]``, ``W [f_j - f_i, f_i] = W1 f_j + (W2 - W1) f_i``, so both maps run once
+      per point and only their results are gathered per edge (on the C++ ``feature_knn``);
+      likewise the fuse conv of ``[small, large repeated]`` splits into a per-edge and a
+      per-point part.
+    - fused (eval mode with gradients off: ``torch.no_grad``/``torch.inference_mode``): the
+      decomposed form with BatchNorm folded into the convs and every per-edge step (gather,
+      activations, second convs, fuse conv, max-pools) in the C++ ``edge_mlp_max``: no
+      per-edge tensor is written to memory.
+
     Args:
         channels: C, channels in and out.
         k1: neighbours of the large-scale branch, k1 <= P.
         k2: neighbours of the small-scale branch, k2 <= k1.
-        use_reference_ops: run the layer as written, with convolutions over the EdgeConv input
-            of ``graphfit.ops.reference.edge_features_ref``; otherwise the decomposed form on
-            the C++ ``feature_knn`` (same parameters, same results up to rounding).
+        use_reference_ops: run the layer as written on the reference operators.
 
     Shapes:
-        forward(features (B, C, P)) -> (B, C, P).
+        forward(features (B, P, C)) -> (B, P, C).
     """
 
     def __init__(self, channels: int, k1: int, k2: int, *, use_reference_ops: bool = False):
@@ -249,52 +265,88 @@ class MultiScaleGraphLayer(nn.Module):
     def forward(self, features: Tensor) -> Tensor:
         if self.use_reference_ops:
             return self._forward_on_edges(features)
-        return self._forward_decomposed(features)
+        idx = feature_knn(features.transpose(1, 2), self.k1)  # (B, P, k1)
+        if not self.training and not torch.is_grad_enabled():
+            return self._forward_fused(features, idx)
+        return self._forward_decomposed(features, idx)
 
     def _forward_on_edges(self, features: Tensor) -> Tensor:
-        """The layer as written: convolutions over the (B, 2C, P, k1) EdgeConv input."""
-        edges = edge_features_ref(features, self.k1).edges  # (B, 2C, P, k1)
-        large = self.large(edges).amax(-1, keepdim=True)  # (B, C, P, 1)
-        small = self.small(edges[..., : self.k2])  # (B, C, P, k2)
-        both = torch.cat([small, large.expand_as(small)], dim=1)  # (B, 2C, P, k2)
-        return self.fuse(both).amax(-1)  # (B, C, P)
+        """The layer as written: convolutions over the (B, P, k1, 2C) EdgeConv input."""
+        edges = edge_features_ref(features.transpose(1, 2), self.k1).edges.permute(0, 2, 3, 1)
+        large = self.large(edges).amax(2, keepdim=True)  # (B, P, 1, C)
+        small = self.small(edges[:, :, : self.k2])  # (B, P, k2, C)
+        both = torch.cat([small, large.expand_as(small)], dim=-1)  # (B, P, k2, 2C)
+        return self.fuse(both).amax(2)  # (B, P, C)
 
-    def _forward_decomposed(self, features: Tensor) -> Tensor:
-        """The same function with the linear maps moved before the gathers.
-
-        The first conv of each branch is linear in ``[f_j - f_i, f_i]``:
-        ``W [f_j - f_i, f_i] = W1 f_j + (W2 - W1) f_i``, so both branches' maps run once per
-        point (one matrix product for the two) and only their results are gathered per edge.
-        Likewise the fuse conv of ``[small, large repeated]`` splits into a per-edge part and a
-        per-point part. Same parameters, same results up to rounding, a fraction of the FLOPs
-        and no (B, 2C, P, k1) edge tensor.
-        """
-        batch, channels, points = features.shape
-        idx = feature_knn(features, self.k1)  # (B, P, k1)
-        first = torch.cat([self.large[0][0].weight, self.small[0][0].weight])[..., 0, 0]
-        neighbor_map = first[:, :channels]  # (2C', C): W1 of both branches
-        center_map = first[:, channels:] - neighbor_map  # W2 - W1
-        per_neighbor = torch.matmul(neighbor_map, features)  # (B, 2C', P)
-        per_center = torch.matmul(center_map, features)
-        width = per_neighbor.shape[1]
-        gathered = torch.gather(
-            per_neighbor, 2, idx.reshape(batch, 1, points * self.k1).expand(-1, width, -1)
-        ).view(batch, width, points, self.k1)
-        pre_activation = gathered + per_center[..., None]  # (B, 2C', P, k1)
-        if self.large[0][0].bias is not None:  # BatchNorm folded into the convs
-            bias = torch.cat([self.large[0][0].bias, self.small[0][0].bias])
-            pre_activation = pre_activation + bias[:, None, None]
-        half = width // 2
-        large = _after_first_conv(self.large, pre_activation[:, :half]).amax(-1)  # (B, C, P)
-        small = _after_first_conv(self.small, pre_activation[:, half:, :, : self.k2])
+    def _forward_decomposed(self, features: Tensor, idx: Tensor) -> Tensor:
+        """Linear maps before the gathers; BatchNorm and activations on the edges."""
+        large = after_first_conv(self.large, _first_edge_conv(self.large, features, idx))
+        large = large.amax(2)  # (B, P, C)
+        small = _first_edge_conv(self.small, features, idx[..., : self.k2])
+        small = after_first_conv(self.small, small)  # (B, P, k2, C)
         fuse_weight = self.fuse[0].weight[..., 0, 0]  # (C, 2C): [small part | large part]
-        fused = torch.matmul(fuse_weight[:, :half], small.flatten(2)).view(
-            batch, -1, points, self.k2
-        )  # (B, C, P, k2)
-        fused = fused + torch.matmul(fuse_weight[:, half:], large)[..., None]
-        if self.fuse[0].bias is not None:
-            fused = fused + self.fuse[0].bias[:, None, None]
-        return _after_first_conv(nn.Sequential(self.fuse), fused).amax(-1)  # (B, C, P)
+        half = small.shape[-1]
+        per_point = F.linear(large, fuse_weight[:, half:], self.fuse[0].bias)  # (B, P, C)
+        fused = F.linear(small, fuse_weight[:, :half]) + per_point[:, :, None]
+        return after_first_conv(nn.Sequential(self.fuse), fused).amax(2)  # (B, P, C)
+
+    def _forward_fused(self, features: Tensor, idx: Tensor) -> Tensor:
+        """The decomposed form with BatchNorm folded, the per-edge work in ``edge_mlp_max``."""
+        batch, points, _ = features.shape
+        large_second, large_second_bias = _affine(self.large[1])
+        large = edge_mlp_max(  # (B, P, C)
+            *_edge_maps(_affine(self.large[0]), features),
+            idx,
+            [large_second],
+            [large_second_bias.expand(batch, points, -1)],
+            GRAPH_NEGATIVE_SLOPE,
+        )
+        small_second, small_second_bias = _affine(self.small[1])
+        fuse, fuse_bias = _affine(self.fuse)  # (C, 2C): [small part | large part]
+        half = large.shape[-1]
+        return edge_mlp_max(
+            *_edge_maps(_affine(self.small[0]), features),
+            idx[..., : self.k2],
+            [small_second, fuse[:, :half]],
+            [
+                small_second_bias.expand(batch, points, -1),
+                F.linear(large, fuse[:, half:], fuse_bias),
+            ],
+            GRAPH_NEGATIVE_SLOPE,
+        )
+
+
+def _edge_maps(affine: tuple[Tensor, Tensor | None], features: Tensor) -> tuple[Tensor, Tensor]:
+    """The per-point terms of an EdgeConv layer ``W [f_j - f_i, f_i] + c`` on (B, P, C) features:
+    ``W1 f_j`` (to gather along edges) and ``(W2 - W1) f_i + c``, both (B, P, C_out)."""
+    weight, bias = affine
+    channels = features.shape[-1]
+    neighbor_map = weight[:, :channels]
+    per_neighbor = F.linear(features, neighbor_map)
+    per_center = F.linear(features, weight[:, channels:] - neighbor_map, bias)
+    return per_neighbor, per_center
+
+
+def _first_edge_conv(mlp: nn.Sequential, features: Tensor, idx: Tensor) -> Tensor:
+    """The output of an EdgeConv MLP's first conv on every edge of ``idx`` (B, P, k), computed
+    from its per-point terms: (B, P, k, C_out)."""
+    conv = mlp[0][0]
+    per_neighbor, per_center = _edge_maps((conv.weight[..., 0, 0], conv.bias), features)
+    batch, points, k = idx.shape
+    rows = idx.reshape(batch, points * k, 1).expand(-1, -1, per_neighbor.shape[-1])
+    gathered = per_neighbor.gather(1, rows).view(batch, points, k, -1)
+    return gathered + per_center[:, :, None]
+
+
+def _affine(layer: "PointConv") -> tuple[Tensor, Tensor]:
+    """The eval-mode affine map of a PointConv's convolution and BatchNorm (skipped if already
+    folded, i.e. an Identity), as a (C_out, C_in) weight and a (C_out,) bias."""
+    conv, norm = layer[0], layer[1]
+    weight = conv.weight.view(conv.out_channels, conv.in_channels)
+    if isinstance(norm, nn.modules.batchnorm._BatchNorm):
+        return _folded(weight, conv.bias, norm)
+    bias = conv.bias if conv.bias is not None else weight.new_zeros(conv.out_channels)
+    return weight, bias
 
 
 def fold_batch_norm(model: nn.Module) -> nn.Module:
@@ -322,15 +374,26 @@ def fold_batch_norm(model: nn.Module) -> nn.Module:
 
 @torch.no_grad()
 def _fold_into(layer: nn.Module, norm: nn.modules.batchnorm._BatchNorm) -> None:
+    flat = layer.weight.view(layer.weight.shape[0], -1)
+    weight, bias = _folded(flat, layer.bias, norm)
+    layer.weight.copy_(weight.view_as(layer.weight))
+    layer.bias = nn.Parameter(bias)
+
+
+def _folded(
+    weight: Tensor, bias: Tensor | None, norm: nn.modules.batchnorm._BatchNorm
+) -> tuple[Tensor, Tensor]:
+    """``W x + c`` followed by an eval-mode BatchNorm as one affine map: (C_out, C_in) weight and
+    (C_out,) bias ``(s W, s (c - mean) + b)`` with ``s = g / sqrt(var + eps)``."""
     scale = norm.weight / torch.sqrt(norm.running_var + norm.eps)
-    bias = layer.bias if layer.bias is not None else torch.zeros_like(norm.running_mean)
-    layer.weight.mul_(scale.view(-1, *([1] * (layer.weight.dim() - 1))))
-    layer.bias = nn.Parameter((bias - norm.running_mean) * scale + norm.bias)
+    shift = norm.bias - norm.running_mean * scale
+    return weight * scale[:, None], shift if bias is None else bias * scale + shift
 
 
-def _after_first_conv(mlp: nn.Sequential, pre_activation: Tensor) -> Tensor:
+def after_first_conv(mlp: nn.Sequential, pre_activation: Tensor) -> Tensor:
     """Runs a shared MLP of PointConvs on the output of its first convolution (computed by the
-    caller): the first layer's BatchNorm and activation, then the remaining layers."""
+    caller, e.g. from per-point terms): the first layer's BatchNorm and activation, then the
+    remaining layers."""
     first, *rest = mlp
     for module in [*list(first)[1:], *rest]:
         pre_activation = module(pre_activation)
@@ -348,7 +411,7 @@ class AdaptiveFusion(nn.Module):
         reduction: bottleneck ratio, 1 <= reduction <= C.
 
     Shapes:
-        forward(point_features (B, C, P), graph_features (B, C, P)) -> (B, C, P).
+        forward(point_features (B, P, C), graph_features (B, P, C)) -> (B, P, C).
     """
 
     def __init__(self, channels: int, reduction: int) -> None:
@@ -367,5 +430,5 @@ class AdaptiveFusion(nn.Module):
         )
 
     def forward(self, point_features: Tensor, graph_features: Tensor) -> Tensor:
-        gate = self.gate((point_features + graph_features).mean(-1))[..., None]  # (B, C, 1)
+        gate = self.gate((point_features + graph_features).mean(1))[:, None]  # (B, 1, C)
         return gate * point_features + (1 - gate) * graph_features

@@ -5,6 +5,7 @@ import os
 from typing import Any, NamedTuple, Self
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from graphfit.nn.config import GraphFitConfig
@@ -14,6 +15,7 @@ from graphfit.nn.layers import (
     PointConv,
     PointwiseConv1d,
     SpatialTransformer,
+    after_first_conv,
     shared_mlp,
 )
 from graphfit.ops import jet_fit
@@ -129,29 +131,28 @@ class GraphFit(nn.Module):
         rotation = None
         rotated = points  # (B, P, 3), in the jet's frame below
         if self.input_transform is not None:
-            rotation = self.input_transform(points.transpose(1, 2))  # (B, 3, 3)
+            rotation = self.input_transform(points)  # (B, 3, 3)
             rotated = points @ rotation
 
-        features = self.point_mlp(rotated.transpose(1, 2))  # (B, C1, P)
+        features = self.point_mlp(rotated)  # (B, P, C1)
         features = self.fusion1(features, self.graph1(features))
         transform = None
         if self.feature_transform is not None:
             transform = self.feature_transform(features)  # (B, C1, C1)
-            features = transform.transpose(1, 2) @ features  # row vectors: f_i @ A2
+            features = features @ transform  # row vectors: f_i @ A2
         block1 = features
-        block2 = self.lift(block1)  # (B, C2, P)
+        block2 = self.lift(block1)  # (B, P, C2)
         block2 = self.fusion2(block2, self.graph2(block2))
-        block3 = self.expand(block2)  # (B, last_point_width, P)
-        skip = torch.cat([block1, block2, block3], dim=1)  # (B, C1 + C2 + last, P)
-        global_feature = self.global_feature(skip).amax(-1, keepdim=True)  # (B, global, 1)
-        per_point = torch.cat([global_feature.expand(-1, -1, skip.shape[-1]), skip], dim=1)
-        head = self.head(per_point)  # (B, head_widths[-1], P)
+        block3 = self.expand(block2)  # (B, P, last_point_width)
+        skip = torch.cat([block1, block2, block3], dim=-1)  # (B, P, C1 + C2 + last)
+        global_feature = self.global_feature(skip).amax(1)  # (B, global)
+        head = self._head(global_feature, skip)  # (B, P, head_widths[-1])
 
-        weights = c.weight_floor + torch.sigmoid(self.weight_logit(head)[:, 0])  # (B, P)
+        weights = c.weight_floor + torch.sigmoid(self.weight_logit(head)[..., 0])  # (B, P)
         if self.offset is None:
             offsets = torch.zeros_like(rotated)
         else:
-            raw = self.offset(head).transpose(1, 2)  # (B, P, 3)
+            raw = self.offset(head)  # (B, P, 3)
             # The query point defines the origin of the jet: it does not move.
             offsets = torch.cat([torch.zeros_like(raw[:, :1]), raw[:, 1:]], dim=1)
         fit = self._jet_fit(rotated + offsets, weights, c.jet_order)
@@ -172,6 +173,25 @@ class GraphFit(nn.Module):
             input_transform=rotation,
             feature_transform=transform,
         )
+
+    def _head(self, global_feature: Tensor, skip: Tensor) -> Tensor:
+        """The head MLP on ``[global feature, skip features]`` of every point.
+
+        Its first conv is linear in the two parts, and the global part is the same for all points
+        of a patch, so it runs once per patch: ``W [g, s_i] + c = (W_g g) + (W_s s_i + c)``
+        (with ``use_reference_ops``, the head runs on the concatenation, as written).
+
+        Shapes: global_feature (B, G), skip (B, P, S) -> (B, P, head_widths[-1]).
+        """
+        if self.config.use_reference_ops:
+            repeated = global_feature[:, None].expand(-1, skip.shape[1], -1)
+            return self.head(torch.cat([repeated, skip], dim=-1))
+        conv = self.head[0][0]
+        weight = conv.weight[..., 0]  # (head_widths[0], G + S)
+        width = global_feature.shape[-1]
+        per_patch = F.linear(global_feature, weight[:, :width])  # (B, head_widths[0])
+        first = F.linear(skip, weight[:, width:], conv.bias) + per_patch[:, None]
+        return after_first_conv(self.head, first)
 
     def _check_points(self, points: Tensor) -> None:
         expected = self.config.points_per_patch

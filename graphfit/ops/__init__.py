@@ -1,11 +1,13 @@
-"""The graphfit operators: patch extraction, feature-space edge features and jet fitting.
+"""The graphfit operators: patch extraction, feature-space edge features (and the fused edge MLP
+of inference) and jet fitting.
 
 Each is a C++ torch operator (namespace ``graphfit``) with a pure-PyTorch twin in
 :mod:`graphfit.ops.reference`.
 """
 
+from graphfit.ops._edge_mlp import edge_mlp_max
 from graphfit.ops._edges import EdgeFeatures, edge_features, feature_knn
-from graphfit.ops._jet import JetFit, jet_coefficient_count, jet_fit
+from graphfit.ops._jet import JetFit, jet_coefficient_count, jet_curvatures, jet_fit
 from graphfit.ops._patches import KDTree, Patches, extract_patches
 
 __all__ = [
@@ -14,8 +16,10 @@ __all__ = [
     "KDTree",
     "Patches",
     "edge_features",
+    "edge_mlp_max",
     "extract_patches",
     "feature_knn",
     "jet_coefficient_count",
+    "jet_curvatures",
     "jet_fit",
 ]

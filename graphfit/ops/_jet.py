@@ -5,7 +5,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-__all__ = ["JetFit", "jet_coefficient_count", "jet_fit"]
+__all__ = ["JetFit", "jet_coefficient_count", "jet_curvatures", "jet_fit"]
 
 
 class JetFit(NamedTuple):
@@ -58,6 +58,35 @@ def jet_fit(points: Tensor, weights: Tensor, order: int = 3) -> JetFit:
         [0.3..., -0.2...]
     """
     return JetFit(*torch.ops.graphfit.jet_fit(points, weights, int(order)))
+
+
+def jet_curvatures(beta: Tensor) -> Tensor:
+    """Principal curvatures at the origin of jets ``z = f(x, y)`` (the query point of a patch).
+
+    The eigenvalues of the shape operator ``I^-1 II`` of the graph at (0, 0), from the first and
+    second derivatives ``f_x = beta_1``, ``f_y = beta_2``, ``f_xx = 2 beta_3``, ``f_xy = beta_4``,
+    ``f_yy = 2 beta_5`` (Cazals and Pouget 2005). Signed relative to the jet's normal
+    ``(-f_x, -f_y, 1) / |.|`` (:attr:`JetFit.normal`): positive where the surface bends towards
+    it, so a sphere with outward normals has -1/r. In the units of the patch (1 / length).
+
+    Args:
+        beta: (B, (n+1)(n+2)/2) jet coefficients as :func:`jet_fit` returns them, any order n;
+            an order-1 jet (or one fitted at order 1) has zero curvatures.
+
+    Returns:
+        (B, 2) curvatures k1 >= k2, in the dtype of ``beta``.
+    """
+    if beta.shape[-1] < jet_coefficient_count(2):
+        return beta.new_zeros(beta.shape[0], 2)
+    fx, fy, fxx, fxy, fyy = beta[:, 1], beta[:, 2], 2 * beta[:, 3], beta[:, 4], 2 * beta[:, 5]
+    length = torch.sqrt(1 + fx**2 + fy**2)
+    first = torch.stack([1 + fx**2, fx * fy, fx * fy, 1 + fy**2], -1).view(-1, 2, 2)
+    second = (torch.stack([fxx, fxy, fxy, fyy], -1) / length[:, None]).view(-1, 2, 2)
+    # I^-1 II has the eigenvalues of the symmetric L^-1 II L^-T, with I = L L^T.
+    lower = torch.linalg.cholesky(first)
+    half = torch.linalg.solve_triangular(lower, second, upper=False)
+    symmetric = torch.linalg.solve_triangular(lower, half.transpose(1, 2), upper=False)
+    return torch.linalg.eigvalsh(symmetric).flip(-1)
 
 
 @torch.library.register_fake("graphfit::jet_fit")

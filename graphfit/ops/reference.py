@@ -6,6 +6,7 @@ differentiable by autograd where the C++ operator is.
 """
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
 from graphfit.ops._edges import EdgeFeatures
@@ -15,6 +16,7 @@ from graphfit.ops._patches import Patches
 __all__ = [
     "MIN_JET_PIVOT",
     "edge_features_ref",
+    "edge_mlp_max_ref",
     "extract_patches_ref",
     "feature_knn_ref",
     "jet_fit_ref",
@@ -94,6 +96,25 @@ def edge_features_ref(features: Tensor, k: int) -> EdgeFeatures:
     return EdgeFeatures(idx, edges.contiguous())
 
 
+def edge_mlp_max_ref(
+    per_neighbor: Tensor,
+    per_center: Tensor,
+    idx: Tensor,
+    weights: list[Tensor],
+    shifts: list[Tensor],
+    negative_slope: float,
+) -> Tensor:
+    """Twin of :func:`graphfit.ops.edge_mlp_max`, with the (B, P, k, C) edge activations written
+    out (differentiable by autograd)."""
+    batch, points, k = idx.shape
+    flat = idx.reshape(batch, points * k, 1).expand(-1, -1, per_neighbor.shape[2])
+    gathered = per_neighbor.gather(1, flat).view(batch, points, k, -1)  # (B, P, k, C_0)
+    hidden = F.leaky_relu(gathered + per_center[:, :, None], negative_slope)
+    for weight, shift in zip(weights, shifts, strict=True):
+        hidden = F.leaky_relu(hidden @ weight.T + shift[:, :, None], negative_slope)
+    return hidden.amax(2)
+
+
 def jet_monomials(order: int) -> list[tuple[int, int]]:
     """Powers (a, b) of the monomials x^a y^b of a jet, in coefficient order 1, x, y, x^2, ..."""
     return [(degree - b, b) for degree in range(order + 1) for b in range(degree + 1)]
@@ -157,13 +178,14 @@ def jet_fit_ref(points: Tensor, weights: Tensor, order: int = 3) -> JetFit:
 
     degrees = torch.tensor([a + b for a, b in jet_monomials(order)], device=points.device)
     beta = gamma / h[:, None] ** degrees
-    ones = torch.ones_like(beta[:, 1])
-    normal = torch.nn.functional.normalize(
-        torch.stack([-beta[:, 1], -beta[:, 2], ones], -1), dim=-1
-    )
+    normal = _graph_normals(beta[:, 1], beta[:, 2])
     slope_x = _evaluate(gamma, u, v, order, "u") / h[:, None]
     slope_y = _evaluate(gamma, u, v, order, "v") / h[:, None]
-    neighbor_normals = torch.nn.functional.normalize(
-        torch.stack([-slope_x, -slope_y, torch.ones_like(slope_x)], -1), dim=-1
-    )
-    return JetFit(beta, normal, neighbor_normals, fitted)
+    return JetFit(beta, normal, _graph_normals(slope_x, slope_y), fitted)
+
+
+def _graph_normals(slope_x: Tensor, slope_y: Tensor) -> Tensor:
+    """Unit normals ``normalize(-slope_x, -slope_y, 1)`` (..., 3), computed on the vector divided
+    by its largest component so that near-vertical slopes (beyond 1e154) do not overflow."""
+    vector = torch.stack([-slope_x, -slope_y, torch.ones_like(slope_x)], -1)
+    return F.normalize(vector / vector.abs().amax(-1, keepdim=True), dim=-1)

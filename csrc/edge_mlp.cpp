@@ -1,0 +1,205 @@
+// CPU kernel of graphfit::edge_mlp_max. See edge_mlp.h for the contract.
+#include "edge_mlp.h"
+
+#include <ATen/Parallel.h>
+#include <torch/library.h>
+
+#include <Eigen/Core>
+#include <algorithm>
+#include <cmath>
+#include <string>
+
+#include "checks.h"
+
+namespace graphfit {
+namespace {
+
+constexpr const char* kOp = "edge_mlp_max";
+// Points per matrix product: their edges are the rows of one (points * k, C) product, enough rows
+// for Eigen's blocked kernel to run near its peak while the activations of the block (a few
+// hundred KB at C = 128) stay in L2.
+constexpr int64_t kPointsPerBlock = 8;
+// Points per parallel task: a few blocks, so tasks are tens of microseconds of work.
+constexpr int64_t kPointsPerTask = 4 * kPointsPerBlock;
+
+template <typename scalar_t>
+using RowMatrix = Eigen::Matrix<scalar_t, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
+
+template <typename scalar_t>
+using RowVector = Eigen::Matrix<scalar_t, 1, Eigen::Dynamic>;
+
+// The leaky ReLU, written without a branch so that it vectorises.
+template <typename Expression, typename scalar_t>
+auto activate(const Expression& value, scalar_t negative_slope) {
+  return value.cwiseMax(scalar_t(0)) + negative_slope * value.cwiseMin(scalar_t(0));
+}
+
+// A (B, P, C) tensor read through its first two strides, the channels contiguous: shifts may be
+// expanded biases (strides 0) and are never copied.
+template <typename scalar_t>
+struct PointRows {
+  const scalar_t* data;
+  int64_t batch_stride;
+  int64_t point_stride;
+
+  const scalar_t* row(int64_t b, int64_t i) const {
+    return data + b * batch_stride + i * point_stride;
+  }
+};
+
+template <typename scalar_t>
+PointRows<scalar_t> point_rows(const at::Tensor& tensor) {
+  return {tensor.data_ptr<scalar_t>(), tensor.stride(0), tensor.stride(1)};
+}
+
+// Channels contiguous (stride 1), leaving the other strides as they are.
+at::Tensor with_contiguous_channels(const at::Tensor& tensor) {
+  return tensor.stride(2) == 1 || tensor.size(2) == 1 ? tensor : tensor.contiguous();
+}
+
+template <typename scalar_t>
+void run(const at::Tensor& per_neighbor, const at::Tensor& per_center, const at::Tensor& idx,
+         const std::vector<at::Tensor>& weights, const std::vector<at::Tensor>& shifts,
+         scalar_t negative_slope, at::Tensor& out) {
+  const int64_t batch = idx.size(0);
+  const int64_t points = idx.size(1);
+  const int64_t k = idx.size(2);
+  const int64_t layers = static_cast<int64_t>(weights.size());
+  std::vector<int64_t> widths = {per_neighbor.size(2)};
+  int64_t widest = widths[0];
+  for (const at::Tensor& weight : weights) {
+    widths.push_back(weight.size(0));
+    widest = std::max(widest, weight.size(0));
+  }
+  const PointRows<scalar_t> neighbor = point_rows<scalar_t>(per_neighbor);
+  const PointRows<scalar_t> center = point_rows<scalar_t>(per_center);
+  std::vector<PointRows<scalar_t>> shift_rows;
+  for (const at::Tensor& shift : shifts) shift_rows.push_back(point_rows<scalar_t>(shift));
+  const int64_t* idx_data = idx.data_ptr<int64_t>();
+  scalar_t* out_data = out.data_ptr<scalar_t>();
+  const int64_t out_width = widths.back();
+
+  at::parallel_for(0, batch * points, kPointsPerTask, [&](int64_t begin, int64_t end) {
+    // Two (block points * k, widest) activation buffers, swapped layer by layer.
+    RowMatrix<scalar_t> current(kPointsPerBlock * k, widest);
+    RowMatrix<scalar_t> next(kPointsPerBlock * k, widest);
+    for (int64_t first = begin; first < end; first += kPointsPerBlock) {
+      const int64_t count = std::min(kPointsPerBlock, end - first);
+      const int64_t rows = count * k;
+      const auto activations = [&](RowMatrix<scalar_t>& buffer, int64_t width) {
+        return Eigen::Map<RowMatrix<scalar_t>, 0, Eigen::OuterStride<>>(
+            buffer.data(), rows, width, Eigen::OuterStride<>(widest));
+      };
+      const auto point_row = [&](const PointRows<scalar_t>& tensor, int64_t point,
+                                 int64_t width) {
+        return Eigen::Map<const RowVector<scalar_t>>(
+            tensor.row((first + point) / points, (first + point) % points), width);
+      };
+      auto input = activations(current, widths[0]);
+      for (int64_t p = 0; p < count; ++p) {
+        const auto c = point_row(center, p, widths[0]);
+        const int64_t b = (first + p) / points;
+        const int64_t* neighbors = idx_data + (first + p) * k;
+        for (int64_t n = 0; n < k; ++n) {
+          const Eigen::Map<const RowVector<scalar_t>> f(neighbor.row(b, neighbors[n]), widths[0]);
+          input.row(p * k + n) = activate(f + c, negative_slope);
+        }
+      }
+      for (int64_t l = 0; l < layers; ++l) {
+        const Eigen::Map<const RowMatrix<scalar_t>> weight(weights[l].data_ptr<scalar_t>(),
+                                                           widths[l + 1], widths[l]);
+        auto output = activations(next, widths[l + 1]);
+        output.noalias() = activations(current, widths[l]) * weight.transpose();
+        for (int64_t p = 0; p < count; ++p) {
+          auto edges = output.middleRows(p * k, k);
+          edges.rowwise() += point_row(shift_rows[l], p, widths[l + 1]);
+          edges = activate(edges, negative_slope);
+        }
+        current.swap(next);
+      }
+      const auto last = activations(current, out_width);
+      for (int64_t p = 0; p < count; ++p) {
+        Eigen::Map<RowVector<scalar_t>>(out_data + (first + p) * out_width, out_width) =
+            last.middleRows(p * k, k).colwise().maxCoeff();
+      }
+    }
+  });
+}
+
+void check_inputs(const at::Tensor& per_neighbor, const at::Tensor& per_center,
+                  const at::Tensor& idx, at::TensorList weights, at::TensorList shifts,
+                  double negative_slope) {
+  using detail::kAnySize;
+  detail::check_floating(per_neighbor, kOp, "per_neighbor");
+  detail::check_shape(per_neighbor, kOp, "per_neighbor", {kAnySize, kAnySize, kAnySize},
+                      "(B, P, C)");
+  const int64_t batch = per_neighbor.size(0);
+  const int64_t points = per_neighbor.size(1);
+  const int64_t channels = per_neighbor.size(2);
+  TORCH_CHECK(channels >= 1, "graphfit::", kOp, ": expected per_neighbor with C >= 1 channels, got ",
+              per_neighbor.sizes());
+  detail::check_same_dtype(per_center, per_neighbor, kOp, "per_center", "per_neighbor");
+  detail::check_shape(per_center, kOp, "per_center", {batch, points, channels},
+                      "(B, P, C) of per_neighbor");
+  detail::check_dtype(idx, at::kLong, kOp, "idx");
+  detail::check_shape(idx, kOp, "idx", {batch, points, kAnySize}, "(B, P, k)");
+  TORCH_CHECK(idx.size(2) >= 1, "graphfit::", kOp, ": expected idx with k >= 1 neighbours, got ",
+              idx.sizes());
+  if (idx.numel() > 0) {
+    const auto [lowest, highest] = at::aminmax(idx);
+    const int64_t low = lowest.item<int64_t>();
+    const int64_t high = highest.item<int64_t>();
+    TORCH_CHECK(low >= 0 && high < points, "graphfit::", kOp, ": expected idx in [0, ", points,
+                "), got values in [", low, ", ", high, "]");
+  }
+  TORCH_CHECK(weights.size() == shifts.size(), "graphfit::", kOp,
+              ": expected as many shifts as weights (", weights.size(), "), got ", shifts.size());
+  int64_t width = channels;
+  for (size_t l = 0; l < weights.size(); ++l) {
+    const std::string weight_name = "weights[" + std::to_string(l) + "]";
+    const std::string shift_name = "shifts[" + std::to_string(l) + "]";
+    detail::check_same_dtype(weights[l], per_neighbor, kOp, weight_name.c_str(), "per_neighbor");
+    const std::string weight_shape = "(C_out, " + std::to_string(width) + ")";
+    detail::check_shape(weights[l], kOp, weight_name.c_str(), {kAnySize, width},
+                        weight_shape.c_str());
+    TORCH_CHECK(weights[l].size(0) >= 1, "graphfit::", kOp, ": expected ", weight_name,
+                " with C_out >= 1, got ", weights[l].sizes());
+    width = weights[l].size(0);
+    detail::check_same_dtype(shifts[l], per_neighbor, kOp, shift_name.c_str(), "per_neighbor");
+    const std::string shift_shape = "(" + std::to_string(batch) + ", " + std::to_string(points) +
+                                    ", " + std::to_string(width) + ")";
+    detail::check_shape(shifts[l], kOp, shift_name.c_str(), {batch, points, width},
+                        shift_shape.c_str());
+  }
+  TORCH_CHECK(std::isfinite(negative_slope), "graphfit::", kOp,
+              ": expected a finite negative_slope, got ", negative_slope);
+}
+
+}  // namespace
+
+at::Tensor edge_mlp_max_cpu(const at::Tensor& per_neighbor, const at::Tensor& per_center,
+                            const at::Tensor& idx, at::TensorList weights, at::TensorList shifts,
+                            double negative_slope) {
+  check_inputs(per_neighbor, per_center, idx, weights, shifts, negative_slope);
+  const int64_t out_width = weights.empty() ? per_neighbor.size(2) : weights.back().size(0);
+  at::Tensor out = per_neighbor.new_empty({idx.size(0), idx.size(1), out_width});
+  if (out.numel() == 0) return out;
+  const at::Tensor neighbor = with_contiguous_channels(per_neighbor);
+  const at::Tensor center = with_contiguous_channels(per_center);
+  const at::Tensor neighbors = idx.contiguous();
+  std::vector<at::Tensor> weight_list;
+  std::vector<at::Tensor> shift_list;
+  for (size_t l = 0; l < weights.size(); ++l) {
+    weight_list.push_back(weights[l].contiguous());
+    shift_list.push_back(with_contiguous_channels(shifts[l]));
+  }
+  AT_DISPATCH_FLOATING_TYPES(per_neighbor.scalar_type(), kOp, [&] {
+    run<scalar_t>(neighbor, center, neighbors, weight_list, shift_list,
+                  static_cast<scalar_t>(negative_slope), out);
+  });
+  return out;
+}
+
+TORCH_LIBRARY_IMPL(graphfit, CPU, m) { m.impl("edge_mlp_max", &edge_mlp_max_cpu); }
+
+}  // namespace graphfit

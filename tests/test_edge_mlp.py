@@ -1,0 +1,169 @@
+"""graphfit::edge_mlp_max against its pure-PyTorch twin: values (float32, float64, any depth,
+expanded and strided inputs), thread-count independence, opcheck, the refusal of gradients and
+every error message."""
+
+import re
+
+import pytest
+import torch
+
+from graphfit.ops import edge_mlp_max, feature_knn
+from graphfit.ops.reference import edge_mlp_max_ref
+
+SLOPE = 0.2
+
+
+def make_inputs(generator, dtype=torch.float64, batch=3, points=40, widths=(12, 16, 8), k=7):
+    """Inputs of an MLP with len(widths) - 1 layers over a feature kNN graph."""
+    features = torch.randn(batch, points, widths[0], generator=generator, dtype=dtype)
+    idx = feature_knn(features.transpose(1, 2), k)
+    per_neighbor = torch.randn(batch, points, widths[0], generator=generator, dtype=dtype)
+    weights = [
+        torch.randn(c_out, c_in, generator=generator, dtype=dtype) / c_in**0.5
+        for c_in, c_out in zip(widths[:-1], widths[1:], strict=True)
+    ]
+    shifts = [torch.randn(batch, points, c, generator=generator, dtype=dtype) for c in widths[1:]]
+    return per_neighbor, features, idx, weights, shifts
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("widths", [(12,), (12, 16), (12, 16, 8), (5, 33, 3, 9)])
+def test_matches_reference(dtype, widths, generator):
+    args = make_inputs(generator, dtype, widths=widths)
+    actual = edge_mlp_max(*args, SLOPE)
+    expected = edge_mlp_max_ref(*args, SLOPE)
+    assert actual.shape == (3, 40, widths[-1])
+    tolerance = {"rtol": 1e-5, "atol": 1e-5} if dtype == torch.float32 else {}
+    torch.testing.assert_close(actual, expected, **tolerance)
+
+
+def test_relu_slope_and_strided_inputs(generator):
+    """Slope 0 (ReLU); per_neighbor as a transposed view, shifts as expanded biases, idx as a
+    k2 slice of a k1 graph: read through their strides, no difference in the result."""
+    per_neighbor, per_center, idx, weights, _ = make_inputs(generator, k=9)
+    strided = per_neighbor.transpose(1, 2).contiguous().transpose(1, 2)
+    biases = [torch.randn(w.shape[0], generator=generator, dtype=w.dtype) for w in weights]
+    shifts = [b.expand(3, 40, -1) for b in biases]
+    actual = edge_mlp_max(strided, per_center, idx[..., :4], weights, shifts, 0.0)
+    expected = edge_mlp_max_ref(
+        per_neighbor,
+        per_center,
+        idx[..., :4].contiguous(),
+        weights,
+        [s.contiguous() for s in shifts],
+        0.0,
+    )
+    torch.testing.assert_close(actual, expected)
+
+
+def test_one_neighbor_is_the_point_itself(generator):
+    """k = 1 with idx[i] = i and no layers: the activation of per_neighbor + per_center."""
+    per_neighbor, per_center, _, _, _ = make_inputs(generator)
+    idx = torch.arange(40).expand(3, 40)[..., None]
+    expected = torch.nn.functional.leaky_relu(per_neighbor + per_center, SLOPE)
+    torch.testing.assert_close(edge_mlp_max(per_neighbor, per_center, idx, [], [], SLOPE), expected)
+
+
+def test_independent_of_thread_count(generator):
+    args = make_inputs(generator, torch.float32, batch=9, points=64, widths=(32, 32, 32), k=10)
+    previous = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        single = edge_mlp_max(*args, SLOPE)
+        torch.set_num_threads(2)
+        double = edge_mlp_max(*args, SLOPE)
+    finally:
+        torch.set_num_threads(previous)
+    assert torch.equal(single, double)
+
+
+def test_empty_batch(generator):
+    per_neighbor, per_center, idx, weights, shifts = make_inputs(generator, batch=0)
+    out = edge_mlp_max(per_neighbor, per_center, idx, weights, shifts, SLOPE)
+    assert out.shape == (0, 40, 8)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_opcheck(dtype, generator):
+    per_neighbor, per_center, idx, weights, shifts = make_inputs(generator, dtype)
+    torch.library.opcheck(
+        torch.ops.graphfit.edge_mlp_max.default,
+        (per_neighbor, per_center, idx, weights, shifts, SLOPE),
+    )
+
+
+def test_refuses_inputs_that_require_grad(generator):
+    per_neighbor, per_center, idx, weights, shifts = make_inputs(generator)
+    weights[1].requires_grad_(True)
+    message = "graphfit::edge_mlp_max: expected inputs that do not require grad"
+    with pytest.raises(RuntimeError, match=re.escape(message) + r".*\['weights\[1\]'\]"):
+        edge_mlp_max(per_neighbor, per_center, idx, weights, shifts, SLOPE)
+    with torch.no_grad():  # without autograd there is nothing to refuse
+        edge_mlp_max(per_neighbor, per_center, idx, weights, shifts, SLOPE)
+
+
+def _replace(args, position, value):
+    args = list(args)
+    args[position] = value
+    return args
+
+
+ERRORS = [
+    (
+        lambda a: _replace(a, 0, a[0].int()),
+        "expected per_neighbor of dtype float32 or float64, got Int",
+    ),
+    (
+        lambda a: _replace(a, 0, a[0][0]),
+        r"expected per_neighbor of shape \(B, P, C\), got \[40, 12\]",
+    ),
+    (
+        lambda a: _replace(a, 0, a[0][..., :0]),
+        r"expected per_neighbor with C >= 1 channels, got \[3, 40, 0\]",
+    ),
+    (
+        lambda a: _replace(a, 1, a[1].float()),
+        r"expected per_center of the same dtype as per_neighbor \(Double\), got Float",
+    ),
+    (
+        lambda a: _replace(a, 1, a[1][:, :5]),
+        r"expected per_center of shape \(B, P, C\) of per_neighbor, got \[3, 5, 12\]",
+    ),
+    (lambda a: _replace(a, 2, a[2].int()), "expected idx of dtype Long, got Int"),
+    (lambda a: _replace(a, 2, a[2][:2]), r"expected idx of shape \(B, P, k\), got \[2, 40, 7\]"),
+    (
+        lambda a: _replace(a, 2, a[2][..., :0]),
+        r"expected idx with k >= 1 neighbours, got \[3, 40, 0\]",
+    ),
+    (lambda a: _replace(a, 2, a[2] + 5), r"expected idx in \[0, 40\), got values in \[5, 44\]"),
+    (lambda a: _replace(a, 2, a[2] - 1), r"expected idx in \[0, 40\), got values in \[-1, 38\]"),
+    (lambda a: _replace(a, 4, a[4][:1]), r"expected as many shifts as weights \(2\), got 1"),
+    (
+        lambda a: _replace(a, 3, [a[3][0].float(), a[3][1]]),
+        r"expected weights\[0\] of the same dtype as per_neighbor \(Double\), got Float",
+    ),
+    (
+        lambda a: _replace(a, 3, [a[3][0][:, :5], a[3][1]]),
+        r"expected weights\[0\] of shape \(C_out, 12\), got \[16, 5\]",
+    ),
+    (
+        lambda a: _replace(a, 3, [a[3][0], a[3][1][:0, :]]),
+        r"expected weights\[1\] with C_out >= 1, got \[0, 16\]",
+    ),
+    (
+        lambda a: _replace(a, 4, [a[4][0].float(), a[4][1]]),
+        r"expected shifts\[0\] of the same dtype as per_neighbor \(Double\), got Float",
+    ),
+    (
+        lambda a: _replace(a, 4, [a[4][0], a[4][1][..., :3]]),
+        r"expected shifts\[1\] of shape \(3, 40, 8\), got \[3, 40, 3\]",
+    ),
+    (lambda a: _replace(a, 5, float("nan")), "expected a finite negative_slope, got nan"),
+]
+
+
+@pytest.mark.parametrize("corrupt, message", ERRORS)
+def test_errors(corrupt, message, generator):
+    args = corrupt([*make_inputs(generator), SLOPE])
+    with pytest.raises(RuntimeError, match=r"graphfit::edge_mlp_max: " + message):
+        torch.ops.graphfit.edge_mlp_max(*args)
