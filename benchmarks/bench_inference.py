@@ -144,9 +144,11 @@ def print_batch_sizes(model: GraphFit, tree: KDTree, order: torch.Tensor, sizes:
         print(f"{batch:>6} {batch / seconds:>10,.0f} {gflop * batch / seconds:>8.1f}")
 
 
-def print_precisions(threads: int):
-    """float32 against bfloat16 matrix products: reduced precision only pays where the CPU has
-    native bfloat16 arithmetic (AVX-512 BF16 / AMX); elsewhere it is emulated."""
+def print_precisions(threads: int, model: GraphFit, patches: torch.Tensor):
+    """float32 against bfloat16: the matrix products alone, then the network under CPU autocast
+    (estimate_normals' ``precision="bfloat16"``) on the same patches, with the angle between its
+    normals and the float32 ones. Reduced precision only pays where the CPU has native bfloat16
+    arithmetic (AVX-512 BF16 / AMX); elsewhere it is emulated."""
     rates = {
         dtype: matmul_gflops(threads, dtype, PRECISION_MATMUL_SIZE)
         for dtype in (torch.float32, torch.bfloat16)
@@ -156,6 +158,24 @@ def print_precisions(threads: int):
         f"\nmatmul {PRECISION_MATMUL_SIZE}x{PRECISION_MATMUL_SIZE}, CPU capability {capability}: "
         + ", ".join(f"{str(d).removeprefix('torch.')} {r:.1f} GFLOP/s" for d, r in rates.items())
         + f" (bfloat16 / float32 = {rates[torch.bfloat16] / rates[torch.float32]:.2f})"
+    )
+    network = fold_batch_norm(model)
+    with torch.inference_mode():
+        exact = network(patches).normal
+        start = time.perf_counter()
+        network(patches)
+        exact_seconds = time.perf_counter() - start
+        with torch.autocast("cpu", torch.bfloat16):
+            network(patches[:1])
+            start = time.perf_counter()
+            reduced = network(patches).normal
+            reduced_seconds = time.perf_counter() - start
+    angles = angle_errors_deg(reduced, exact)
+    print(
+        f"network, {patches.shape[0]} patches: float32 {patches.shape[0] / exact_seconds:,.0f} "
+        f"patches/s, bfloat16 autocast {patches.shape[0] / reduced_seconds:,.0f} patches/s "
+        f"({exact_seconds / reduced_seconds:.2f}x); bfloat16 normals differ by "
+        f"{angles.mean():.3f} deg on average, {angles.max():.3f} at most"
     )
 
 
@@ -268,7 +288,7 @@ def main():
     step_patches = patches[:QUICK_STEP_PATCHES] if args.quick else patches
     print_steps(model, reference, step_patches, matmul_gflops(threads))
     print_batch_sizes(model, tree, order, QUICK_BATCH_SWEEP if args.quick else BATCH_SWEEP)
-    print_precisions(threads)
+    print_precisions(threads, model, step_patches)
     print_open3d(cloud, check)
     print_large_cloud(*(QUICK_LARGE_CLOUD if args.quick else LARGE_CLOUD), model, threads)
 

@@ -16,9 +16,10 @@ namespace {
 
 constexpr const char* kOp = "edge_mlp_max";
 // Points per matrix product: their edges are the rows of one (points * k, C) product, enough rows
-// for Eigen's blocked kernel to run near its peak while the activations of the block (a few
-// hundred KB at C = 128) stay in L2.
-constexpr int64_t kPointsPerBlock = 8;
+// for Eigen's blocked kernel to run near its peak while the activations of the block (160 KB at
+// k = 20, C = 64) stay in L2. Measured on the small preset's layers (2 threads): 16 points ran
+// 5-30% faster than 8 and 30% faster than 32.
+constexpr int64_t kPointsPerBlock = 16;
 // Points per parallel task: a few blocks, so tasks are tens of microseconds of work.
 constexpr int64_t kPointsPerTask = 4 * kPointsPerBlock;
 

@@ -37,7 +37,7 @@ def _estimate(args: argparse.Namespace) -> int:
     normals = estimate_normals(
         cloud.points,
         model=_load_model(args.checkpoint),
-        batch_size=args.batch_size,
+        **({} if args.batch_size is None else {"batch_size": args.batch_size}),
         num_threads=args.threads,
         orient=args.orient,
         viewpoint=args.viewpoint,
@@ -118,7 +118,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     estimate.add_argument("--checkpoint", help="a GraphFit checkpoint (default: the shipped one)")
     estimate.add_argument("--threads", type=int, help="torch threads (default: torch's setting)")
-    estimate.add_argument("--batch-size", type=int, default=512, help="patches per pass")
+    estimate.add_argument(
+        "--batch-size", type=int, help="patches per pass (default: estimate_normals' default)"
+    )
     estimate.add_argument(
         "--orient",
         choices=["mst", "viewpoint"],

@@ -16,11 +16,20 @@ from graphfit.nn.layers import fold_batch_norm
 from graphfit.ops import KDTree, jet_curvatures
 from graphfit.orient import ORIENTATIONS, orient_normals
 
-__all__ = ["DEFAULT_BATCH_SIZE", "PRETRAINED_CHECKPOINT", "estimate_normals", "load_pretrained"]
+__all__ = [
+    "DEFAULT_BATCH_SIZE",
+    "PRECISIONS",
+    "PRETRAINED_CHECKPOINT",
+    "estimate_normals",
+    "load_pretrained",
+]
 
-# Patches per network pass: large enough to keep the matrix products efficient, small enough
-# that the activations of one batch stay within a few hundred MB.
-DEFAULT_BATCH_SIZE = 512
+# Patches per network pass. The small preset's network ran at the same rate (within noise) from
+# 64 to 256 patches per pass and 10-20% slower at 512 (benchmarks/bench_inference.py); 256 keeps
+# the largest activation (B x P x 512 floats) at 64 MB.
+DEFAULT_BATCH_SIZE = 256
+# Arithmetic of the network's matrix products (see estimate_normals).
+PRECISIONS = ("float32", "bfloat16")
 # The checkpoint shipped inside the package (see graphfit/pretrained/README.md).
 PRETRAINED_CHECKPOINT = "graphfit_small.pt"
 
@@ -141,6 +150,7 @@ def estimate_normals(
     viewpoint: ArrayLike | None = None,
     progress: bool = True,
     return_curvatures: bool = False,
+    precision: str = "float32",
 ) -> ArrayLike | tuple[ArrayLike, ArrayLike]:
     """Estimates unit normals of a point cloud with a GraphFit model.
 
@@ -162,6 +172,11 @@ def estimate_normals(
         progress: show a progress bar.
         return_curvatures: also return the principal curvatures of each point's fitted jet
             (:func:`graphfit.ops.jet_curvatures`), in 1 / the units of ``points``.
+        precision: "float32" (default) or "bfloat16": the network's matrix products under CPU
+            autocast in bfloat16 (the kNN, the fused edge kernel and the jet stay in float32).
+            It pays only on CPUs with native bfloat16 (AVX-512 BF16, AMX); on AVX2 it is several
+            times slower. Measured cost: normals within 0.03 degrees of float32 on average
+            (0.11 at worst) on a scan-like cloud (benchmarks/bench_inference.py).
 
     Returns:
         (N, 3) or (M, 3) unit normals of the same type (numpy or torch) and dtype as
@@ -195,6 +210,10 @@ def estimate_normals(
             f"graphfit.estimate_normals: expected orient None or one of "
             f"{ORIENTATIONS}, got {orient!r}"
         )
+    if precision not in PRECISIONS:
+        raise ValueError(
+            f"graphfit.estimate_normals: expected precision in {PRECISIONS}, got {precision!r}"
+        )
     if batch_size < 1:
         raise ValueError(f"graphfit.estimate_normals: expected batch_size >= 1, got {batch_size}")
     model = load_pretrained() if model is None else model
@@ -215,7 +234,8 @@ def estimate_normals(
         with _threads(num_threads), torch.inference_mode():
             for batch in _batches(queries.shape[0], batch_size, progress):
                 patches = make_patches(tree, queries[batch], config.points_per_patch, neighbors)
-                output = network(patches.points.to(device))
+                with torch.autocast("cpu", torch.bfloat16, enabled=precision == "bfloat16"):
+                    output = network(patches.points.to(device))
                 world = to_world_frame(output.normal.cpu()[:, None, :], patches.rotation)[:, 0]
                 result[batch] = torch.nn.functional.normalize(world.double(), dim=-1)
                 if return_curvatures:  # patch units are world units / scale

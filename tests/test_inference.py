@@ -148,6 +148,12 @@ def test_empty_cloud(tiny_model):
             r"expected indices in \[0, 50\), got -1",
         ),
         (np.zeros((50, 3)), {"batch_size": 0}, ValueError, "expected batch_size >= 1, got 0"),
+        (
+            np.zeros((50, 3)),
+            {"precision": "float16"},
+            ValueError,
+            r"expected precision in \('float32', 'bfloat16'\), got 'float16'",
+        ),
         (np.zeros((50, 3)), {"num_threads": 0}, ValueError, "expected num_threads >= 1, got 0"),
         (
             np.zeros((50, 3)),
@@ -206,3 +212,17 @@ def test_pretrained_curvatures_on_a_sphere(generator):
     assert 0 < outward.sum() < 200  # both signs occur
     expected = torch.where(outward[:, None], -curvatures.flip(-1), curvatures)
     torch.testing.assert_close(unoriented, expected)
+
+
+# bfloat16 products in the network: measured 0.03 degrees mean, 0.11 max on a scan-like cloud.
+BFLOAT16_MAX_DEG = 0.5
+
+
+def test_bfloat16_precision_stays_close_to_float32(generator):
+    points, _ = sphere_cloud(20_000, generator)
+    indices = torch.arange(0, 20_000, 100)
+    exact = estimate_normals(points, indices, progress=False)
+    reduced = estimate_normals(points, indices, progress=False, precision="bfloat16")
+    assert reduced.dtype == points.dtype
+    difference = angle_errors_deg(reduced, exact)
+    assert 0 < difference.max() < BFLOAT16_MAX_DEG  # different arithmetic, nearly the same normals

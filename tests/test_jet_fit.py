@@ -63,15 +63,21 @@ def test_recovers_exact_cubic(order, generator):
     torch.testing.assert_close(fit.normal, fit.neighbor_normals[:, 0], rtol=0, atol=1e-12)
 
 
+def sphere_cap(batch, points, max_polar_angle, radius, generator):
+    """Patches on a sphere's cap about its top, the query (polar angle 0) first and at the
+    origin: (points (B, P, 3), outward normals (B, P, 3)), float64."""
+    theta = max_polar_angle * torch.rand(batch, points, generator=generator, dtype=torch.float64)
+    phi = 2 * math.pi * torch.rand(batch, points, generator=generator, dtype=torch.float64)
+    theta[:, 0] = 0
+    outward = torch.stack([theta.sin() * phi.cos(), theta.sin() * phi.sin(), theta.cos()], -1)
+    top = torch.tensor([0.0, 0.0, radius], dtype=torch.float64)
+    return radius * outward - top, outward
+
+
 def test_sphere_cap_normals(generator):
     """A cubic jet of a noiseless sphere cap (polar angle < 0.2 rad) has normals within a fraction
     of a degree of the sphere's, at the query and at every neighbour."""
-    radius = 2.0
-    theta = 0.2 * torch.rand(8, 128, generator=generator, dtype=torch.float64)
-    phi = 2 * math.pi * torch.rand(8, 128, generator=generator, dtype=torch.float64)
-    theta[:, 0] = 0
-    outward = torch.stack([theta.sin() * phi.cos(), theta.sin() * phi.sin(), theta.cos()], -1)
-    points = radius * outward - torch.tensor([0.0, 0.0, radius], dtype=torch.float64)
+    points, outward = sphere_cap(8, 128, 0.2, 2.0, generator)
     fit = jet_fit(points, torch.ones(8, 128, dtype=torch.float64), 3)
     neighbor_error = torch.rad2deg(
         torch.arccos((fit.neighbor_normals * outward).sum(-1).clamp(max=1))
@@ -98,11 +104,7 @@ def test_curvatures_of_a_tilted_sphere_cap(generator):
     principal curvatures are -1/2 relative to the outward normal, within the quartic jet's
     truncation error."""
     radius = 2.0
-    theta = 0.15 * torch.rand(6, 200, generator=generator, dtype=torch.float64)
-    phi = 2 * math.pi * torch.rand(6, 200, generator=generator, dtype=torch.float64)
-    theta[:, 0] = 0
-    outward = torch.stack([theta.sin() * phi.cos(), theta.sin() * phi.sin(), theta.cos()], -1)
-    points = radius * outward - torch.tensor([0.0, 0.0, radius], dtype=torch.float64)
+    points, _ = sphere_cap(6, 200, 0.15, radius, generator)
     tilt = 0.3
     rotation = torch.tensor(
         [[1, 0, 0], [0, math.cos(tilt), -math.sin(tilt)], [0, math.sin(tilt), math.cos(tilt)]],

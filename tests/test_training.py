@@ -557,6 +557,28 @@ def test_resume_rejects_another_config(dataset, tmp_path):
         train(other, resume=tmp_path / "nowhere.pt", progress=False)
 
 
+def test_init_checkpoint_starts_from_its_weights(dataset, tmp_path):
+    """A fine-tuning run starts from the given weights (BatchNorm statistics included), not from
+    the seeded initialisation; a checkpoint of another model config or a missing file is an
+    error."""
+    first = train(_config(dataset, tmp_path / "first", max_steps=2), progress=False)
+    tuned = _config(dataset, tmp_path / "tuned", init_checkpoint=str(first), learning_rate=1e-12)
+    path = train(tuned, progress=False)
+    # At a learning rate of 1e-12 the parameters stay those of the first run's checkpoint (the
+    # BatchNorm statistics move with the batches, so compare the parameters only).
+    start = dict(GraphFit.from_checkpoint(first).named_parameters())
+    fresh = dict(GraphFit(tuned.model).named_parameters())
+    for name, value in GraphFit.from_checkpoint(path).named_parameters():
+        torch.testing.assert_close(value, start[name], rtol=0, atol=1e-9, msg=name)
+        assert value.numel() < 4 or not torch.equal(value, fresh[name]), name
+    other = _config(dataset, tmp_path / "other", init_checkpoint=str(first), model="small")
+    with pytest.raises(ValueError, match=r"init_checkpoint .* holds a model of another config"):
+        train(other, progress=False)
+    missing = _config(dataset, tmp_path / "missing", init_checkpoint=str(tmp_path / "none.pt"))
+    with pytest.raises(FileNotFoundError, match=r"train: init_checkpoint not found: .*none\.pt"):
+        train(missing, progress=False)
+
+
 def test_max_hours_stops_after_the_first_step(dataset, tmp_path):
     path = train(_config(dataset, tmp_path / "run", max_hours=1e-9), progress=False)
     meta = torch.load(path, weights_only=True)["metadata"]

@@ -205,7 +205,8 @@ class SpatialTransformer(nn.Module):
                 "call .eval() to run single patches"
             )
         pooled = self.features(features).amax(1)  # (B, conv_widths[-1])
-        raw = self.raw(self.fc(pooled))
+        # In the input's dtype even under autocast, so that A1 is a rotation to float precision.
+        raw = self.raw(self.fc(pooled)).to(features.dtype)
         if self.output == "quaternion":
             return quaternion_to_rotation(raw + raw.new_tensor(_IDENTITY_QUATERNION))
         identity = torch.eye(self.size, dtype=raw.dtype, device=raw.device)

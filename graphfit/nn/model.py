@@ -128,11 +128,15 @@ class GraphFit(nn.Module):
         """Predicts the normal of each patch; see the class docstring for shapes and frames."""
         self._check_points(points)
         c = self.config
+        # Under autocast (reduced precision) only the network's products run in bfloat16: the
+        # geometry (the frame A1, the jet, the normals' way back) stays in the patches' dtype.
+        exact = torch.autocast(points.device.type, enabled=False)
         rotation = None
         rotated = points  # (B, P, 3), in the jet's frame below
         if self.input_transform is not None:
-            rotation = self.input_transform(points)  # (B, 3, 3)
-            rotated = points @ rotation
+            rotation = self.input_transform(points).to(points.dtype)  # (B, 3, 3)
+            with exact:
+                rotated = points @ rotation
 
         features = self.point_mlp(rotated)  # (B, P, C1)
         features = self.fusion1(features, self.graph1(features))
@@ -155,14 +159,15 @@ class GraphFit(nn.Module):
             raw = self.offset(head)  # (B, P, 3)
             # The query point defines the origin of the jet: it does not move.
             offsets = torch.cat([torch.zeros_like(raw[:, :1]), raw[:, 1:]], dim=1)
-        fit = self._jet_fit(rotated + offsets, weights, c.jet_order)
-
-        normal, neighbor_normals = fit.normal, fit.neighbor_normals
-        if rotation is not None:  # back to the patch frame: v_patch = v_jet @ A1^T
-            back = rotation.transpose(1, 2)
-            normal = (normal[:, None, :] @ back)[:, 0]
-            neighbor_normals = neighbor_normals @ back
-            offsets = offsets @ back
+        weights, offsets = weights.to(points.dtype), offsets.to(points.dtype)
+        with exact:
+            fit = self._jet_fit(rotated + offsets, weights, c.jet_order)
+            normal, neighbor_normals = fit.normal, fit.neighbor_normals
+            if rotation is not None:  # back to the patch frame: v_patch = v_jet @ A1^T
+                back = rotation.transpose(1, 2)
+                normal = (normal[:, None, :] @ back)[:, 0]
+                neighbor_normals = neighbor_normals @ back
+                offsets = offsets @ back
         return GraphFitOutput(
             normal=normal,
             weights=weights,

@@ -61,6 +61,10 @@ def _(per_neighbor, per_center, idx, weights, shifts, negative_slope):
     return per_neighbor.new_empty((idx.shape[0], idx.shape[1], width))
 
 
+# Under CPU autocast (bfloat16 products elsewhere) the kernel runs in float32 on cast inputs.
+torch.library.register_autocast("graphfit::edge_mlp_max", "cpu", torch.float32)
+
+
 def _refuse_gradients(ctx, inputs, output):
     per_neighbor, per_center, _, weights, shifts, _ = inputs
     named = {"per_neighbor": per_neighbor, "per_center": per_center}

@@ -58,6 +58,10 @@ def _(features: Tensor, k: int):
     return features.new_empty((batch, points, k), dtype=torch.long)
 
 
+# Under CPU autocast the feature kNN ranks float32 distances (bfloat16 ones would tie often).
+torch.library.register_autocast("graphfit::feature_knn", "cpu", torch.float32)
+
+
 @torch.library.register_fake("graphfit::edge_features")
 def _(features: Tensor, k: int):
     batch, channels, points = features.shape
