@@ -14,6 +14,10 @@ and head decompositions (the path taken with gradients on); the fused edge kerne
 estimate_normals runs); then that path at other batch sizes, and bfloat16 against float32
 matrix products (the evidence for the precision default).
 
+Last, the speed/accuracy trade-off of ``points_per_pass`` (one network pass serving several
+nearby points through the centre's jet) on the demo cloud (the pinion mesh, sharp gear teeth,
+0.125% noise): angle RMSE against the triangles' normals at each number of points per pass.
+
 For context, Open3D's PCA normals at k = 30 and k = 256 on the whole cloud, when Open3D is
 installed (``pip install open3d==0.20.0``; on Debian it also needs ``apt-get install
 libusb-1.0-0``), checked first against graphfit's own PCA normals. Open3D uses all cores.
@@ -30,8 +34,9 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from graphfit.baselines import pca_normals
 from graphfit.data.patches import make_patches
+from graphfit.demo import load_demo_cloud
 from graphfit.inference import estimate_normals, load_pretrained
-from graphfit.metrics import angle_errors_deg
+from graphfit.metrics import angle_errors_deg, rmse_deg
 from graphfit.nn import GraphFit
 from graphfit.nn.layers import fold_batch_norm
 from graphfit.ops import KDTree
@@ -54,6 +59,10 @@ BATCH_SWEEP = (64, 128, 256, 512, 1024)
 QUICK_BATCH_SWEEP = (64, 256)
 QUICK_STEP_PATCHES = 128
 OPEN3D_KS = (30, 256)
+SHARING = (1, 4, 8, 16)  # points_per_pass values of the trade-off
+QUICK_SHARING = (1, 8)
+SHARING_CLOUD = 8000  # normals asked for in the demo cloud
+QUICK_SHARING_CLOUD = 800
 _STATUS = Path("/proc/self/status")
 _CLEAR_REFS = Path("/proc/self/clear_refs")
 
@@ -200,6 +209,31 @@ def print_open3d(cloud: torch.Tensor, check: torch.Tensor):
         print(f"k={k:<4} {cloud.shape[0] / seconds:>12,.0f} pts/s (agrees with graphfit PCA)")
 
 
+def print_sharing(model: GraphFit, threads: int, size: int, sharing: tuple[int, ...]):
+    """Points/s and angle RMSE of estimate_normals on the demo cloud at each points_per_pass:
+    normals of the ``size`` points of largest x (one side of the gear, its teeth included;
+    requested points must be dense for a pass to serve several), the whole cloud as their
+    neighbourhood."""
+    demo = load_demo_cloud()
+    region = torch.from_numpy(np.argsort(demo.points[:, 0])[-size:].copy())
+    truth = torch.from_numpy(demo.normals)[region]
+    print(
+        f"\npoints_per_pass: demo cloud ({len(demo.points):,} points on the pinion mesh, 0.125% "
+        f"noise), normals of its {size:,} points of largest x"
+    )
+    print(f"{'per pass':>8} {'pts/s':>8} {'speed-up':>9} {'RMSE deg':>9}")
+    first_rate = None
+    for count in sharing:
+        start = time.perf_counter()
+        normals = estimate_normals(
+            demo.points, region, model, num_threads=threads, progress=False, points_per_pass=count
+        )
+        rate = size / (time.perf_counter() - start)
+        first_rate = first_rate or rate
+        error = rmse_deg(torch.from_numpy(normals), truth)
+        print(f"{count:>8} {rate:>8,.0f} {rate / first_rate:>9.2f} {error:>9.2f}")
+
+
 def print_large_cloud(size: int, queries: int, model: GraphFit, threads: int):
     """Peak memory of estimate_normals on a cloud of ``size`` points (``queries`` normals)."""
     cloud = scan_like_cloud(size, torch.Generator().manual_seed(1))
@@ -291,6 +325,10 @@ def main():
     print_precisions(threads, model, step_patches)
     print_open3d(cloud, check)
     print_large_cloud(*(QUICK_LARGE_CLOUD if args.quick else LARGE_CLOUD), model, threads)
+    if args.quick:
+        print_sharing(model, threads, QUICK_SHARING_CLOUD, QUICK_SHARING)
+    else:
+        print_sharing(model, threads, SHARING_CLOUD, SHARING)
 
 
 if __name__ == "__main__":

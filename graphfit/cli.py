@@ -42,6 +42,7 @@ def _estimate(args: argparse.Namespace) -> int:
         orient=args.orient,
         viewpoint=args.viewpoint,
         progress=not args.quiet,
+        precision=args.precision,
     )
     write_point_cloud(args.output, cloud.points, normals)
     if not args.quiet:
@@ -120,6 +121,13 @@ def build_parser() -> argparse.ArgumentParser:
     estimate.add_argument("--threads", type=int, help="torch threads (default: torch's setting)")
     estimate.add_argument(
         "--batch-size", type=int, help="patches per pass (default: estimate_normals' default)"
+    )
+    estimate.add_argument(
+        "--precision",
+        choices=["float32", "bfloat16"],
+        default="float32",
+        help="arithmetic of the network's products; bfloat16 pays only on CPUs with native "
+        "bfloat16 (AVX-512 BF16, AMX); default float32",
     )
     estimate.add_argument(
         "--orient",

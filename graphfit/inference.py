@@ -10,10 +10,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from graphfit.data.patches import make_patches, to_world_frame
+from graphfit.data.patches import make_patches, to_patch_frame, to_world_frame
 from graphfit.nn import GraphFit
 from graphfit.nn.layers import fold_batch_norm
-from graphfit.ops import KDTree, jet_curvatures
+from graphfit.ops import KDTree, jet_curvatures, jet_normals_at
 from graphfit.orient import ORIENTATIONS, orient_normals
 
 __all__ = [
@@ -28,6 +28,10 @@ __all__ = [
 # 64 to 256 patches per pass and 10-20% slower at 512 (benchmarks/bench_inference.py); 256 keeps
 # the largest activation (B x P x 512 floats) at 64 MB.
 DEFAULT_BATCH_SIZE = 256
+# Queries per kd-tree call when choosing the centres of points_per_pass > 1 (bounds memory).
+_COVER_CHUNK = 1 << 16
+# Seed of the fixed random order in which those centres are chosen (results are reproducible).
+_COVER_SEED = 0
 # Arithmetic of the network's matrix products (see estimate_normals).
 PRECISIONS = ("float32", "bfloat16")
 # The checkpoint shipped inside the package (see graphfit/pretrained/README.md).
@@ -151,6 +155,7 @@ def estimate_normals(
     progress: bool = True,
     return_curvatures: bool = False,
     precision: str = "float32",
+    points_per_pass: int = 1,
 ) -> ArrayLike | tuple[ArrayLike, ArrayLike]:
     """Estimates unit normals of a point cloud with a GraphFit model.
 
@@ -177,6 +182,13 @@ def estimate_normals(
             It pays only on CPUs with native bfloat16 (AVX-512 BF16, AMX); on AVX2 it is several
             times slower. Measured cost: normals within 0.03 degrees of float32 on average
             (0.11 at worst) on a scan-like cloud (benchmarks/bench_inference.py).
+        points_per_pass: how many of the requested points one network pass serves. 1 (the
+            method as published): every point is the centre of its own patch. m > 1: centres
+            are chosen greedily (in a fixed random order) so that each requested point is
+            among the m nearest neighbours of one centre, and takes the normal (and
+            curvatures) of that centre's fitted jet at its own position: up to m times fewer
+            passes, for some accuracy (measured in benchmarks/bench_inference.py).
+            1 <= m <= the model's patch size.
 
     Returns:
         (N, 3) or (M, 3) unit normals of the same type (numpy or torch) and dtype as
@@ -218,6 +230,11 @@ def estimate_normals(
         raise ValueError(f"graphfit.estimate_normals: expected batch_size >= 1, got {batch_size}")
     model = load_pretrained() if model is None else model
     config = model.config
+    if not 1 <= points_per_pass <= config.neighbors_per_patch:
+        raise ValueError(
+            "graphfit.estimate_normals: expected points_per_pass in "
+            f"[1, {config.neighbors_per_patch}] (the model's patch), got {points_per_pass}"
+        )
     queries = _as_indices(indices, cloud.shape[0])
     result = torch.empty(queries.shape[0], 3, dtype=torch.float64)
     curvatures = torch.zeros(queries.shape[0] if return_curvatures else 0, 2, dtype=torch.float64)
@@ -228,19 +245,19 @@ def estimate_normals(
                 f"graphfit.estimate_normals: expected at least {neighbors} points (the patch "
                 f"size of the model), got {cloud.shape[0]}"
             )
-        tree = KDTree((cloud - cloud.mean(0)).float())
-        device = next(model.parameters()).device
+        centred = cloud - cloud.mean(0)
+        tree = KDTree(centred.float())
+        served = _cover(tree, cloud.shape[0], queries, points_per_pass)
         network = fold_batch_norm(model)  # an eval-mode copy: the caller's model is untouched
         with _threads(num_threads), torch.inference_mode():
-            for batch in _batches(queries.shape[0], batch_size, progress):
-                patches = make_patches(tree, queries[batch], config.points_per_patch, neighbors)
-                with torch.autocast("cpu", torch.bfloat16, enabled=precision == "bfloat16"):
-                    output = network(patches.points.to(device))
-                world = to_world_frame(output.normal.cpu()[:, None, :], patches.rotation)[:, 0]
-                result[batch] = torch.nn.functional.normalize(world.double(), dim=-1)
-                if return_curvatures:  # patch units are world units / scale
-                    patch_curvatures = jet_curvatures(output.beta.cpu().double())
-                    curvatures[batch] = patch_curvatures / patches.scale.double()[:, None]
+            for batch in _batches(served.shape[0], batch_size, progress):
+                normals, batch_curvatures = _jet_estimates(
+                    network, tree, centred, queries, served[batch], precision, return_curvatures
+                )
+                valid = served[batch] >= 0
+                result[served[batch][valid]] = normals[valid]
+                if return_curvatures:
+                    curvatures[served[batch][valid]] = batch_curvatures[valid]
     if orient is not None and queries.numel():
         oriented = torch.from_numpy(
             orient_normals(
@@ -257,6 +274,78 @@ def estimate_normals(
     if not return_curvatures:
         return _like(result, points)
     return _like(result, points), _like(curvatures, points)
+
+
+def _cover(tree: KDTree, cloud_size: int, queries: Tensor, points_per_pass: int) -> Tensor:
+    """Which requested points each network pass serves: (C, points_per_pass) int64 positions
+    into ``queries``, a row per pass, its centre first, -1 where a row has fewer points.
+
+    Greedy, in a fixed random order of the queries: an unserved query becomes a centre and
+    serves the unserved queries among its ``points_per_pass`` nearest neighbours (itself
+    included). With 1, every query is its own centre.
+    """
+    count = queries.shape[0]
+    if points_per_pass == 1:
+        return torch.arange(count)[:, None]
+    position = np.full(cloud_size, -1)
+    position[queries.numpy()] = np.arange(count)
+    nearest = np.concatenate(
+        [
+            position[
+                tree.extract_patches(
+                    queries[start : start + _COVER_CHUNK], points_per_pass
+                ).idx.numpy()
+            ]
+            for start in range(0, count, _COVER_CHUNK)
+        ]
+    )  # (M, points_per_pass) query positions, -1 for points that were not requested
+    served = np.zeros(count, dtype=bool)
+    rows = np.full((count, points_per_pass), -1)
+    passes = 0
+    for query in np.random.default_rng(_COVER_SEED).permutation(count):
+        if served[query]:
+            continue
+        members = nearest[query]
+        members = members[members >= 0]
+        members = members[~served[members]]  # the query itself is its own nearest neighbour
+        served[members] = True
+        rows[passes, : len(members)] = members
+        passes += 1
+    return torch.from_numpy(rows[:passes])
+
+
+def _jet_estimates(
+    network: GraphFit,
+    tree: KDTree,
+    centred: Tensor,
+    queries: Tensor,
+    served: Tensor,
+    precision: str,
+    return_curvatures: bool,
+) -> tuple[Tensor, Tensor | None]:
+    """Normals (C, m, 3) and, if asked, curvatures (C, m, 2) (float64, world frame) of the
+    points ``served`` (C, m) (positions into ``queries``, the centre first, -1 for none) from
+    one network pass over the C centres' patches: each point gets its centre's jet at its own
+    position (the centre at the origin). ``precision`` applies to the network alone."""
+    config = network.config
+    members = queries[served.clamp(min=0)]  # (C, m) cloud indices; empty slots: the centre's
+    members = torch.where(served >= 0, members, members[:, :1])
+    patches = make_patches(tree, members[:, 0], config.points_per_patch, config.neighbors_per_patch)
+    with torch.autocast("cpu", torch.bfloat16, enabled=precision == "bfloat16"):
+        output = network(patches.points.to(next(network.parameters()).device))
+    rotation, scale = patches.rotation.double(), patches.scale.double()[:, None, None]
+    offsets = centred[members] - centred[members[:, :1]]  # (C, m, 3), world units
+    local = to_patch_frame(offsets, rotation) / scale  # the patch frame
+    jet_frame = output.input_transform
+    jet_frame = torch.eye(3).expand(len(members), 3, 3) if jet_frame is None else jet_frame
+    jet_frame = jet_frame.cpu().double()
+    beta = output.beta.cpu().double()
+    xy = (local @ jet_frame)[..., :2]
+    normals = jet_normals_at(beta, xy) @ jet_frame.transpose(1, 2)  # jet frame -> patch frame
+    world = torch.nn.functional.normalize(to_world_frame(normals, rotation), dim=-1)
+    if not return_curvatures:
+        return world, None
+    return world, jet_curvatures(beta, xy) / scale  # patch units are world units / scale
 
 
 def _like(values: Tensor, points: ArrayLike) -> ArrayLike:

@@ -88,6 +88,16 @@ def test_estimate_with_orientation(tmp_path, tiny_checkpoint, sphere_file):
     assert (np.einsum("ij,ij->i", cloud.normals, cloud.points) <= 0).all()
 
 
+def test_estimate_in_bfloat16_is_close_to_float32(tmp_path, tiny_checkpoint, sphere_file):
+    normals = []
+    for precision in ("float32", "bfloat16"):
+        output = tmp_path / f"{precision}.npy"
+        assert run_estimate(sphere_file, output, tiny_checkpoint, "--precision", precision) == 0
+        normals.append(read_point_cloud(output).normals)
+    alignment = np.abs(np.einsum("ij,ij->i", *normals))
+    assert alignment.min() > np.cos(np.radians(1.0))  # within a degree
+
+
 def test_module_entry_point():
     completed = subprocess.run(
         [sys.executable, "-P", "-m", "graphfit", "--help"],

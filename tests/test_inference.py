@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from graphfit.inference import estimate_normals, load_pretrained
+from graphfit.inference import _cover, estimate_normals, load_pretrained
 from graphfit.metrics import angle_errors_deg, rmse_deg
 from graphfit.nn import GraphFit, GraphFitConfig
+from graphfit.ops import KDTree
 from graphfit.synthetic import sphere_cloud
 
 
@@ -150,6 +151,18 @@ def test_empty_cloud(tiny_model):
         (np.zeros((50, 3)), {"batch_size": 0}, ValueError, "expected batch_size >= 1, got 0"),
         (
             np.zeros((50, 3)),
+            {"points_per_pass": 0},
+            ValueError,
+            r"expected points_per_pass in \[1, 32\] \(the model's patch\), got 0",
+        ),
+        (
+            np.zeros((50, 3)),
+            {"points_per_pass": 33},
+            ValueError,
+            r"expected points_per_pass in \[1, 32\] \(the model's patch\), got 33",
+        ),
+        (
+            np.zeros((50, 3)),
             {"precision": "float16"},
             ValueError,
             r"expected precision in \('float32', 'bfloat16'\), got 'float16'",
@@ -226,3 +239,47 @@ def test_bfloat16_precision_stays_close_to_float32(generator):
     assert reduced.dtype == points.dtype
     difference = angle_errors_deg(reduced, exact)
     assert 0 < difference.max() < BFLOAT16_MAX_DEG  # different arithmetic, nearly the same normals
+
+
+@pytest.mark.parametrize("indices", [None, np.arange(0, 600, 3)])
+def test_cover_serves_every_query_once_from_a_near_centre(cloud, indices):
+    """Each requested point is in exactly one pass, among the 6 nearest neighbours of that
+    pass's centre (itself first), and there are far fewer passes than points."""
+    queries = torch.arange(600) if indices is None else torch.from_numpy(indices)
+    tree = KDTree(torch.from_numpy(cloud).float())
+    rows = _cover(tree, 600, queries, 6)
+    served = rows[rows >= 0]
+    assert torch.equal(served.sort().values, torch.arange(len(queries)))
+    nearest = tree.extract_patches(queries[rows[:, 0]], 6).idx
+    for row, neighbours in zip(rows, nearest, strict=True):
+        members = queries[row[row >= 0]]
+        assert members[0] == neighbours[0] and set(members.tolist()) <= set(neighbours.tolist())
+    assert len(rows) < (0.5 if indices is None else 0.9) * len(queries)
+
+
+def test_points_per_pass_keeps_the_centres_and_batch_independence(tiny_model, cloud):
+    """The centres' normals are those of one pass per point; the others come from their
+    centre's jet (unit vectors, close to the sphere's); the batch size changes nothing."""
+    single = estimate_normals(cloud, model=tiny_model, progress=False)
+    shared = estimate_normals(cloud, model=tiny_model, progress=False, points_per_pass=4)
+    in_batches = estimate_normals(
+        cloud, model=tiny_model, progress=False, points_per_pass=4, batch_size=7
+    )
+    np.testing.assert_allclose(shared, in_batches, atol=1e-6)
+    np.testing.assert_allclose(np.linalg.norm(shared, axis=1), 1, atol=1e-5)
+    tree = KDTree(torch.from_numpy(cloud - cloud.mean(0)).float())
+    centres = _cover(tree, 600, torch.arange(600), 4)[:, 0].numpy()
+    alignment = np.abs(np.einsum("ij,ij->i", single[centres], shared[centres]))
+    assert alignment.min() > np.cos(np.radians(0.01))
+
+
+# One pass per 8 points on the shipped model: measured 0.77 deg RMSE against 0.71 for one pass
+# per point on this noisy sphere (2.5-3.5x fewer passes).
+SHARED_PASS_RMSE_DEG = 1.5
+
+
+def test_pretrained_points_per_pass_on_a_noisy_sphere(generator):
+    points, truth = sphere_cloud(4000, generator)
+    noisy = points + 0.003 * torch.randn(points.shape, generator=generator, dtype=points.dtype)
+    normals = estimate_normals(noisy, progress=False, points_per_pass=8)
+    assert rmse_deg(normals, truth) < SHARED_PASS_RMSE_DEG

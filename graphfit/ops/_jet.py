@@ -1,11 +1,23 @@
 """Weighted least-squares n-jet fitting: ``graphfit::jet_fit`` and its hand-written backward."""
 
+import math
 from typing import NamedTuple
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
-__all__ = ["JetFit", "jet_coefficient_count", "jet_curvatures", "jet_fit"]
+__all__ = [
+    "MAX_JET_ORDER",
+    "JetFit",
+    "jet_coefficient_count",
+    "jet_curvatures",
+    "jet_fit",
+    "jet_normals_at",
+]
+
+#: The highest jet order graphfit::jet_fit solves.
+MAX_JET_ORDER = 4
 
 
 class JetFit(NamedTuple):
@@ -60,33 +72,82 @@ def jet_fit(points: Tensor, weights: Tensor, order: int = 3) -> JetFit:
     return JetFit(*torch.ops.graphfit.jet_fit(points, weights, int(order)))
 
 
-def jet_curvatures(beta: Tensor) -> Tensor:
-    """Principal curvatures at the origin of jets ``z = f(x, y)`` (the query point of a patch).
+def _jet_order(beta: Tensor) -> int:
+    for order in range(MAX_JET_ORDER + 1):
+        if jet_coefficient_count(order) == beta.shape[-1]:
+            return order
+    raise ValueError(
+        f"jet coefficients: expected beta with (n+1)(n+2)/2 columns for an order n in "
+        f"[0, {MAX_JET_ORDER}], got shape {tuple(beta.shape)}"
+    )
 
-    The eigenvalues of the shape operator ``I^-1 II`` of the graph at (0, 0), from the first and
-    second derivatives ``f_x = beta_1``, ``f_y = beta_2``, ``f_xx = 2 beta_3``, ``f_xy = beta_4``,
-    ``f_yy = 2 beta_5`` (Cazals and Pouget 2005). Signed relative to the jet's normal
-    ``(-f_x, -f_y, 1) / |.|`` (:attr:`JetFit.normal`): positive where the surface bends towards
-    it, so a sphere with outward normals has -1/r. In the units of the patch (1 / length).
+
+def _jet_derivatives(beta: Tensor, x: Tensor, y: Tensor) -> tuple[Tensor, ...]:
+    """(f_x, f_y, f_xx, f_xy, f_yy) of the jets ``beta`` (B, n_coef) at points (B, Q)."""
+    zero = torch.zeros_like(x)
+    derivatives = [zero, zero, zero, zero, zero]
+    powers = [(degree - b, b) for degree in range(_jet_order(beta) + 1) for b in range(degree + 1)]
+    for k, (a, b) in enumerate(powers):
+        coefficient = beta[:, k, None]
+        # d/dx^i dy^j of x^a y^b, for (i, j) = (1, 0), (0, 1), (2, 0), (1, 1), (0, 2)
+        for slot, (i, j) in enumerate(((1, 0), (0, 1), (2, 0), (1, 1), (0, 2))):
+            if a < i or b < j:
+                continue
+            factor = math.perm(a, i) * math.perm(b, j)
+            term = factor * x ** (a - i) * y ** (b - j)
+            derivatives[slot] = derivatives[slot] + coefficient * term
+    return tuple(derivatives)
+
+
+def jet_normals_at(beta: Tensor, xy: Tensor) -> Tensor:
+    """Unit normals ``normalize(-f_x, -f_y, 1)`` of jets at given (x, y), as :attr:`JetFit.normal`
+    is at the origin and :attr:`JetFit.neighbor_normals` at the patch points.
+
+    Args:
+        beta: (B, (n+1)(n+2)/2) jet coefficients as :func:`jet_fit` returns them.
+        xy: (B, Q, 2) positions in the jet's frame.
+
+    Returns:
+        (B, Q, 3) unit normals, in the dtype of ``beta``.
+    """
+    fx, fy, *_ = _jet_derivatives(beta, xy[..., 0], xy[..., 1])
+    vector = torch.stack([-fx, -fy, torch.ones_like(fx)], -1)
+    # Divided by its largest component first, so that near-vertical slopes do not overflow.
+    return F.normalize(vector / vector.abs().amax(-1, keepdim=True), dim=-1)
+
+
+def jet_curvatures(beta: Tensor, xy: Tensor | None = None) -> Tensor:
+    """Principal curvatures of jets ``z = f(x, y)``, at the origin (the query point of a patch)
+    or at given (x, y).
+
+    The eigenvalues of the shape operator ``I^-1 II`` of the graph, from its first and second
+    derivatives (Cazals and Pouget 2005; at the origin ``f_x = beta_1``, ``f_y = beta_2``,
+    ``f_xx = 2 beta_3``, ``f_xy = beta_4``, ``f_yy = 2 beta_5``). Signed relative to the jet's
+    normal ``(-f_x, -f_y, 1) / |.|`` (:attr:`JetFit.normal`): positive where the surface bends
+    towards it, so a sphere with outward normals has -1/r. In the units of the patch
+    (1 / length).
 
     Args:
         beta: (B, (n+1)(n+2)/2) jet coefficients as :func:`jet_fit` returns them, any order n;
             an order-1 jet (or one fitted at order 1) has zero curvatures.
+        xy: optional (B, Q, 2) positions in the jet's frame; default the origin.
 
     Returns:
-        (B, 2) curvatures k1 >= k2, in the dtype of ``beta``.
+        (B, 2) curvatures k1 >= k2 at the origin, or (B, Q, 2) at ``xy``; dtype of ``beta``.
     """
-    if beta.shape[-1] < jet_coefficient_count(2):
-        return beta.new_zeros(beta.shape[0], 2)
-    fx, fy, fxx, fxy, fyy = beta[:, 1], beta[:, 2], 2 * beta[:, 3], beta[:, 4], 2 * beta[:, 5]
+    at_origin = xy is None
+    if at_origin:
+        xy = beta.new_zeros(beta.shape[0], 1, 2)
+    fx, fy, fxx, fxy, fyy = _jet_derivatives(beta, xy[..., 0], xy[..., 1])
     length = torch.sqrt(1 + fx**2 + fy**2)
-    first = torch.stack([1 + fx**2, fx * fy, fx * fy, 1 + fy**2], -1).view(-1, 2, 2)
-    second = (torch.stack([fxx, fxy, fxy, fyy], -1) / length[:, None]).view(-1, 2, 2)
+    first = torch.stack([1 + fx**2, fx * fy, fx * fy, 1 + fy**2], -1).unflatten(-1, (2, 2))
+    second = (torch.stack([fxx, fxy, fxy, fyy], -1) / length[..., None]).unflatten(-1, (2, 2))
     # I^-1 II has the eigenvalues of the symmetric L^-1 II L^-T, with I = L L^T.
     lower = torch.linalg.cholesky(first)
     half = torch.linalg.solve_triangular(lower, second, upper=False)
-    symmetric = torch.linalg.solve_triangular(lower, half.transpose(1, 2), upper=False)
-    return torch.linalg.eigvalsh(symmetric).flip(-1)
+    symmetric = torch.linalg.solve_triangular(lower, half.transpose(-1, -2), upper=False)
+    curvatures = torch.linalg.eigvalsh(symmetric).flip(-1)
+    return curvatures[:, 0] if at_origin else curvatures
 
 
 @torch.library.register_fake("graphfit::jet_fit")
