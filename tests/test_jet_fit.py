@@ -6,7 +6,7 @@ import math
 import pytest
 import torch
 
-from graphfit.ops import JetFit, jet_coefficient_count, jet_curvatures, jet_fit
+from graphfit.ops import JetFit, jet_coefficient_count, jet_curvatures, jet_fit, jet_normals_at
 from graphfit.ops.reference import jet_fit_ref
 from graphfit.synthetic import height_field_normals, height_field_patches
 
@@ -130,6 +130,27 @@ def test_curvatures_of_a_saddle_and_of_planes(generator):
     torch.testing.assert_close(jet_curvatures(fit.beta), expected, atol=1e-10, rtol=0)
     plane = jet_fit(torch.cat([xy, z], -1), torch.ones(3, 64, dtype=torch.float64), 1)
     assert torch.equal(jet_curvatures(plane.beta), torch.zeros(3, 2, dtype=torch.float64))
+
+
+def test_jet_normals_at_match_the_neighbor_normals(generator):
+    """Evaluated at the patch points, jet_normals_at gives the op's neighbour normals; at the
+    origin, its normal."""
+    points = height_field_patches(
+        torch.randn(4, 10, generator=generator, dtype=torch.float64), 40, generator, noise=0.01
+    )
+    fit = jet_fit(points, torch.ones(4, 40, dtype=torch.float64), 3)
+    torch.testing.assert_close(jet_normals_at(fit.beta, points[..., :2]), fit.neighbor_normals)
+    origin = torch.zeros(4, 1, 2, dtype=torch.float64)
+    torch.testing.assert_close(jet_normals_at(fit.beta, origin)[:, 0], fit.normal)
+
+
+def test_jet_coefficient_count_errors():
+    with pytest.raises(
+        ValueError,
+        match=r"expected beta with \(n\+1\)\(n\+2\)/2 columns for an "
+        r"order n in \[0, 4\], got shape \(2, 7\)",
+    ):
+        jet_curvatures(torch.zeros(2, 7))
 
 
 @pytest.mark.parametrize("scale", [1e-8, 1e-3, 1e3, 1e8])
