@@ -43,6 +43,7 @@ def _estimate(args: argparse.Namespace) -> int:
         viewpoint=args.viewpoint,
         progress=not args.quiet,
         precision=args.precision,
+        points_per_pass=args.points_per_pass,
     )
     write_point_cloud(args.output, cloud.points, normals)
     if not args.quiet:
@@ -121,6 +122,13 @@ def build_parser() -> argparse.ArgumentParser:
     estimate.add_argument("--threads", type=int, help="torch threads (default: torch's setting)")
     estimate.add_argument(
         "--batch-size", type=int, help="patches per pass (default: estimate_normals' default)"
+    )
+    estimate.add_argument(
+        "--points-per-pass",
+        type=int,
+        default=1,
+        help="points one network pass serves through its fitted jet (faster, a little less "
+        "accurate); default 1",
     )
     estimate.add_argument(
         "--precision",

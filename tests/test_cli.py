@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from graphfit.cli import main
+from graphfit.inference import estimate_normals
 from graphfit.io import read_point_cloud, write_point_cloud
 from graphfit.nn import GraphFit, GraphFitConfig, save_checkpoint
 from graphfit.synthetic import sphere_cloud
@@ -66,6 +67,10 @@ def test_estimate_writes_unit_normals(tmp_path, tiny_checkpoint, sphere_file):
             ["estimate", "{sphere}", "-o", "{tmp}/out.ply", "--batch-size", "0"],
             "expected batch_size >= 1, got 0",
         ),
+        (
+            ["estimate", "{sphere}", "-o", "{tmp}/out.ply", "--points-per-pass", "0"],
+            "expected points_per_pass in [1, 32] (the model's patch), got 0",
+        ),
     ],
 )
 def test_errors_are_one_line(tmp_path, sphere_file, tiny_checkpoint, capsys, arguments, message):
@@ -86,6 +91,19 @@ def test_estimate_with_orientation(tmp_path, tiny_checkpoint, sphere_file):
     assert code == 0
     cloud = read_point_cloud(output)
     assert (np.einsum("ij,ij->i", cloud.normals, cloud.points) <= 0).all()
+
+
+def test_estimate_with_several_points_per_pass(tmp_path, tiny_checkpoint, sphere_file):
+    """The flag reaches estimate_normals: the file holds its points_per_pass=4 normals, which
+    differ from one pass per point."""
+    output = tmp_path / "shared.npy"
+    assert run_estimate(sphere_file, output, tiny_checkpoint, "--points-per-pass", "4") == 0
+    written = read_point_cloud(output)
+    model = GraphFit.from_checkpoint(tiny_checkpoint)
+    shared = estimate_normals(written.points, model=model, progress=False, points_per_pass=4)
+    single = estimate_normals(written.points, model=model, progress=False)
+    np.testing.assert_allclose(written.normals, shared, atol=1e-5)
+    assert np.abs(np.einsum("ij,ij->i", written.normals, single)).min() < 0.999
 
 
 def test_estimate_in_bfloat16_is_close_to_float32(tmp_path, tiny_checkpoint, sphere_file):
