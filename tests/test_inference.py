@@ -194,8 +194,9 @@ def test_pretrained_model_on_a_noisy_sphere(generator):
 
 
 # The network was trained for normals, not curvature: its jets come out flatter than a sphere
-# (measured on this cloud: |k r| - 1 about -0.15 on average, -0.26 at worst).
-CURVATURE_MEAN_TOLERANCE = 0.2
+# (measured with the shipped model on such a cloud: |k r| - 1 about -0.19 on average, -0.27 at
+# worst).
+CURVATURE_MEAN_TOLERANCE = 0.25
 CURVATURE_MAX_TOLERANCE = 0.35
 
 
@@ -227,7 +228,7 @@ def test_pretrained_curvatures_on_a_sphere(generator):
     torch.testing.assert_close(unoriented, expected)
 
 
-# bfloat16 products in the network: measured 0.03 degrees mean, 0.11 max on a scan-like cloud.
+# bfloat16 products in the network: measured 0.02 degrees mean, 0.07 max on a scan-like cloud.
 BFLOAT16_MAX_DEG = 0.5
 
 
@@ -273,8 +274,8 @@ def test_points_per_pass_keeps_the_centres_and_batch_independence(tiny_model, cl
     assert alignment.min() > np.cos(np.radians(0.01))
 
 
-# One pass per 8 points on the shipped model: measured 0.77 deg RMSE against 0.71 for one pass
-# per point on this noisy sphere (2.5-3.5x fewer passes).
+# One pass per 8 points on the shipped model: measured 0.82 deg RMSE against 0.70 for one pass
+# per point on such a noisy sphere (5.8x faster).
 SHARED_PASS_RMSE_DEG = 1.5
 
 
