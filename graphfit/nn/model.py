@@ -1,6 +1,7 @@
 """The GraphFit network (Li et al., "GraphFit: Learning Multi-scale Graph-Convolutional
 Representation for Point Cloud Normal Estimation", ECCV 2022) and its checkpoints."""
 
+import contextlib
 import os
 from typing import Any, NamedTuple, Self
 
@@ -130,12 +131,11 @@ class GraphFit(nn.Module):
         c = self.config
         # Under autocast (reduced precision) only the network's products run in bfloat16: the
         # geometry (the frame A1, the jet, the normals' way back) stays in the patches' dtype.
-        exact = torch.autocast(points.device.type, enabled=False)
         rotation = None
         rotated = points  # (B, P, 3), in the jet's frame below
         if self.input_transform is not None:
             rotation = self.input_transform(points).to(points.dtype)  # (B, 3, 3)
-            with exact:
+            with _without_autocast(points.device):
                 rotated = points @ rotation
 
         features = self.point_mlp(rotated)  # (B, P, C1)
@@ -160,7 +160,7 @@ class GraphFit(nn.Module):
             # The query point defines the origin of the jet: it does not move.
             offsets = torch.cat([torch.zeros_like(raw[:, :1]), raw[:, 1:]], dim=1)
         weights, offsets = weights.to(points.dtype), offsets.to(points.dtype)
-        with exact:
+        with _without_autocast(points.device):
             fit = self._jet_fit(rotated + offsets, weights, c.jet_order)
             normal, neighbor_normals = fit.normal, fit.neighbor_normals
             if rotation is not None:  # back to the patch frame: v_patch = v_jet @ A1^T
@@ -244,6 +244,13 @@ class GraphFit(nn.Module):
         model = cls(GraphFitConfig.from_dict(checkpoint["config"]))
         model.load_state_dict(checkpoint["state_dict"])
         return model.eval()
+
+
+def _without_autocast(device: torch.device) -> contextlib.AbstractContextManager:
+    """Autocast switched off on ``device`` (a no-op where autocast does not exist, e.g. meta)."""
+    if torch.amp.is_autocast_available(device.type):
+        return torch.autocast(device.type, enabled=False)
+    return contextlib.nullcontext()
 
 
 def save_checkpoint(
