@@ -9,8 +9,8 @@ fastest plain-PyTorch formulation we know.
 
 import torch
 
-from graphfit.ops import jet_fit
-from graphfit.ops.reference import jet_fit_ref, jet_monomials
+from graphfit.ops import jet_fit, jet_monomials
+from graphfit.ops.reference import jet_fit_ref
 from graphfit.synthetic import height_field_patches
 
 from common import parse_args, pass_cases, print_environment, print_ratios, sweep

@@ -8,8 +8,7 @@ import math
 import torch
 from torch import Tensor
 
-from graphfit.ops._jet import jet_coefficient_count
-from graphfit.ops.reference import jet_monomials
+from graphfit.ops._jet import jet_monomials, jet_order_of
 
 __all__ = [
     "evaluate_height_field",
@@ -17,6 +16,9 @@ __all__ = [
     "height_field_patches",
     "sphere_cloud",
 ]
+
+# Highest order of the height fields (beyond the jet fit's 4, for data of higher degree).
+_MAX_ORDER = 7
 
 
 def evaluate_height_field(coefficients: Tensor, x: Tensor, y: Tensor) -> Tensor:
@@ -72,9 +74,9 @@ def sphere_cloud(
 
 
 def _order_of(coefficient_count: int) -> int:
-    for order in range(8):
-        if jet_coefficient_count(order) == coefficient_count:
-            return order
-    raise ValueError(
-        f"expected a jet coefficient count (1, 3, 6, 10, ...), got {coefficient_count}"
-    )
+    order = jet_order_of(coefficient_count, _MAX_ORDER)
+    if order is None:
+        raise ValueError(
+            f"expected a jet coefficient count (1, 3, 6, 10, ...), got {coefficient_count}"
+        )
+    return order

@@ -7,7 +7,14 @@ Each is a C++ torch operator (namespace ``graphfit``) with a pure-PyTorch twin i
 
 from graphfit.ops._edge_mlp import edge_mlp_max
 from graphfit.ops._edges import EdgeFeatures, edge_features, feature_knn
-from graphfit.ops._jet import JetFit, jet_coefficient_count, jet_curvatures, jet_fit, jet_normals_at
+from graphfit.ops._jet import (
+    JetFit,
+    jet_coefficient_count,
+    jet_curvatures,
+    jet_fit,
+    jet_monomials,
+    jet_normals_at,
+)
 from graphfit.ops._patches import KDTree, Patches, extract_patches
 
 __all__ = [
@@ -22,5 +29,6 @@ __all__ = [
     "jet_coefficient_count",
     "jet_curvatures",
     "jet_fit",
+    "jet_monomials",
     "jet_normals_at",
 ]

@@ -13,7 +13,9 @@ __all__ = [
     "jet_coefficient_count",
     "jet_curvatures",
     "jet_fit",
+    "jet_monomials",
     "jet_normals_at",
+    "jet_order_of",
 ]
 
 #: The highest jet order graphfit::jet_fit solves.
@@ -37,6 +39,20 @@ class JetFit(NamedTuple):
 def jet_coefficient_count(order: int) -> int:
     """Number of coefficients (n + 1)(n + 2) / 2 of a jet of order n."""
     return (order + 1) * (order + 2) // 2
+
+
+def jet_order_of(coefficient_count: int, max_order: int = MAX_JET_ORDER) -> int | None:
+    """The order n <= ``max_order`` of a jet with ``coefficient_count`` coefficients, or None
+    if that count is no jet's of such an order."""
+    for order in range(max_order + 1):
+        if jet_coefficient_count(order) == coefficient_count:
+            return order
+    return None
+
+
+def jet_monomials(order: int) -> list[tuple[int, int]]:
+    """Powers (a, b) of the monomials x^a y^b of a jet, in coefficient order 1, x, y, x^2, ..."""
+    return [(degree - b, b) for degree in range(order + 1) for b in range(degree + 1)]
 
 
 def jet_fit(points: Tensor, weights: Tensor, order: int = 3) -> JetFit:
@@ -73,21 +89,20 @@ def jet_fit(points: Tensor, weights: Tensor, order: int = 3) -> JetFit:
 
 
 def _jet_order(beta: Tensor) -> int:
-    for order in range(MAX_JET_ORDER + 1):
-        if jet_coefficient_count(order) == beta.shape[-1]:
-            return order
-    raise ValueError(
-        f"jet coefficients: expected beta with (n+1)(n+2)/2 columns for an order n in "
-        f"[0, {MAX_JET_ORDER}], got shape {tuple(beta.shape)}"
-    )
+    order = jet_order_of(beta.shape[-1])
+    if order is None:
+        raise ValueError(
+            f"jet coefficients: expected beta with (n+1)(n+2)/2 columns for an order n in "
+            f"[0, {MAX_JET_ORDER}], got shape {tuple(beta.shape)}"
+        )
+    return order
 
 
 def _jet_derivatives(beta: Tensor, x: Tensor, y: Tensor) -> tuple[Tensor, ...]:
     """(f_x, f_y, f_xx, f_xy, f_yy) of the jets ``beta`` (B, n_coef) at points (B, Q)."""
     zero = torch.zeros_like(x)
     derivatives = [zero, zero, zero, zero, zero]
-    powers = [(degree - b, b) for degree in range(_jet_order(beta) + 1) for b in range(degree + 1)]
-    for k, (a, b) in enumerate(powers):
+    for k, (a, b) in enumerate(jet_monomials(_jet_order(beta))):
         coefficient = beta[:, k, None]
         # d/dx^i dy^j of x^a y^b, for (i, j) = (1, 0), (0, 1), (2, 0), (1, 1), (0, 2)
         for slot, (i, j) in enumerate(((1, 0), (0, 1), (2, 0), (1, 1), (0, 2))):

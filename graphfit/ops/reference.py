@@ -10,7 +10,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from graphfit.ops._edges import EdgeFeatures
-from graphfit.ops._jet import JetFit, jet_coefficient_count
+from graphfit.ops._jet import JetFit, jet_coefficient_count, jet_monomials
 from graphfit.ops._patches import Patches
 
 __all__ = [
@@ -20,7 +20,6 @@ __all__ = [
     "extract_patches_ref",
     "feature_knn_ref",
     "jet_fit_ref",
-    "jet_monomials",
 ]
 
 # Smallest squared Cholesky pivot of the normalised normal equations at which a jet order is
@@ -113,11 +112,6 @@ def edge_mlp_max_ref(
     for weight, shift in zip(weights, shifts, strict=True):
         hidden = F.leaky_relu(hidden @ weight.T + shift[:, :, None], negative_slope)
     return hidden.amax(2)
-
-
-def jet_monomials(order: int) -> list[tuple[int, int]]:
-    """Powers (a, b) of the monomials x^a y^b of a jet, in coefficient order 1, x, y, x^2, ..."""
-    return [(degree - b, b) for degree in range(order + 1) for b in range(degree + 1)]
 
 
 def _evaluate(gamma: Tensor, u: Tensor, v: Tensor, order: int, derivative: str = "") -> Tensor:
