@@ -5,6 +5,8 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
+from graphfit.ops._autograd import refuse_double_backward
+
 __all__ = ["EdgeFeatures", "edge_features", "feature_knn"]
 
 
@@ -90,12 +92,4 @@ def _backward(ctx, grad_edges, grad_idx):
 torch.library.register_autograd("graphfit::edge_features", _backward, setup_context=_setup_context)
 
 
-def _refuse_double_backward(ctx, *grads):
-    raise RuntimeError("graphfit::_edge_features_backward: double backward is not supported")
-
-
-torch.library.register_autograd(
-    "graphfit::_edge_features_backward",
-    _refuse_double_backward,
-    setup_context=lambda ctx, inputs, output: None,
-)
+refuse_double_backward("graphfit::_edge_features_backward")

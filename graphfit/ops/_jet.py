@@ -7,6 +7,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from graphfit.ops._autograd import refuse_double_backward
+
 __all__ = [
     "MAX_JET_ORDER",
     "JetFit",
@@ -200,12 +202,4 @@ def _backward(ctx, grad_beta, grad_normal, grad_neighbor_normals, grad_fitted_or
 torch.library.register_autograd("graphfit::jet_fit", _backward, setup_context=_setup_context)
 
 
-def _refuse_double_backward(ctx, *grads):
-    raise RuntimeError("graphfit::_jet_fit_backward: double backward is not supported")
-
-
-torch.library.register_autograd(
-    "graphfit::_jet_fit_backward",
-    _refuse_double_backward,
-    setup_context=lambda ctx, inputs, output: None,
-)
+refuse_double_backward("graphfit::_jet_fit_backward")
