@@ -28,8 +28,6 @@ __all__ = [
 # 64 to 256 patches per pass and 10-20% slower at 512 (benchmarks/bench_inference.py); 256 keeps
 # the largest activation (B x P x 512 floats) at 64 MB.
 DEFAULT_BATCH_SIZE = 256
-# Queries per kd-tree call when choosing the centres of points_per_pass > 1 (bounds memory).
-_COVER_CHUNK = 1 << 16
 # Seed of the fixed random order in which those centres are chosen (results are reproducible).
 _COVER_SEED = 0
 # Arithmetic of the network's matrix products (see estimate_normals).
@@ -289,16 +287,8 @@ def _cover(tree: KDTree, cloud_size: int, queries: Tensor, points_per_pass: int)
         return torch.arange(count)[:, None]
     position = np.full(cloud_size, -1)
     position[queries.numpy()] = np.arange(count)
-    nearest = np.concatenate(
-        [
-            position[
-                tree.extract_patches(
-                    queries[start : start + _COVER_CHUNK], points_per_pass
-                ).idx.numpy()
-            ]
-            for start in range(0, count, _COVER_CHUNK)
-        ]
-    )  # (M, points_per_pass) query positions, -1 for points that were not requested
+    # (M, points_per_pass) query positions, -1 for points that were not requested
+    nearest = position[tree.nearest(queries, points_per_pass).numpy()]
     served = np.zeros(count, dtype=bool)
     rows = np.full((count, points_per_pass), -1)
     passes = 0

@@ -30,8 +30,6 @@ DEFAULT_ORIENTATION_NEIGHBORS = 12
 # Added to the (clamped, non-negative) edge weights so that edges between parallel normals stay
 # in the sparse graph: scipy reads a weight of 0 as "no edge".
 _WEIGHT_FLOOR = 1e-9
-# Centres per kd-tree query of the neighbour graph: bounds the memory of the query's patches.
-_CENTERS_PER_QUERY = 1 << 16
 
 
 def orient_normals(
@@ -86,17 +84,8 @@ def orient_normals(
 
 def _neighbor_graph(points: np.ndarray, neighbors: int) -> np.ndarray:
     """(N, neighbors - 1) int64 indices of each point's nearest neighbours, itself left out."""
-    centered = torch.from_numpy(points - points.mean(0)).float()
-    tree = KDTree(centered)
-    chunks = [
-        tree.extract_patches(
-            torch.arange(start, min(start + _CENTERS_PER_QUERY, len(points))), neighbors
-        )
-        .idx[:, 1:]
-        .numpy()
-        for start in range(0, len(points), _CENTERS_PER_QUERY)
-    ]
-    return np.concatenate(chunks)
+    tree = KDTree(torch.from_numpy(points - points.mean(0)).float())
+    return tree.nearest(torch.arange(len(points)), neighbors)[:, 1:].numpy()
 
 
 def _propagated_signs(points: np.ndarray, normals: np.ndarray, neighbors: int) -> np.ndarray:

@@ -8,6 +8,7 @@ import pytest
 import torch
 from scipy.spatial import cKDTree
 
+import graphfit.ops._patches
 from graphfit.ops import KDTree, extract_patches
 from graphfit.ops.reference import extract_patches_ref
 
@@ -96,6 +97,18 @@ def test_kdtree_reuse_matches_free_function(generator):
             tree.extract_patches(centers, 12), extract_patches(points, centers, 12), strict=False
         ):
             assert torch.equal(ours, expected)
+
+
+def test_nearest_is_the_patch_indices_in_chunks(generator, monkeypatch):
+    """KDTree.nearest gives extract_patches' idx, whatever the chunk size, and handles no
+    centres."""
+    points = torch.rand(500, 3, generator=generator)
+    tree = KDTree(points)
+    centers = torch.randperm(500, generator=generator)[:300]
+    expected = tree.extract_patches(centers, 9).idx
+    monkeypatch.setattr(graphfit.ops._patches, "_CENTERS_PER_QUERY", 64)
+    assert torch.equal(tree.nearest(centers, 9), expected)
+    assert tree.nearest(centers[:0], 9).shape == (0, 9)
 
 
 def test_thread_count_invariance(generator, thread_counts):

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-import graphfit.orient
+import graphfit.ops._patches
 from graphfit.orient import orient_normals
 
 
@@ -74,7 +74,7 @@ def test_neighbor_queries_in_chunks_change_nothing(rng, monkeypatch):
     points, outward = ellipsoid(rng, 3000)
     normals = scramble(outward, rng, 0.1)
     expected = orient_normals(points, normals)
-    monkeypatch.setattr(graphfit.orient, "_CENTERS_PER_QUERY", 257)
+    monkeypatch.setattr(graphfit.ops._patches, "_CENTERS_PER_QUERY", 257)
     np.testing.assert_array_equal(orient_normals(points, normals), expected)
 
 

@@ -7,6 +7,9 @@ from torch import Tensor
 
 __all__ = ["KDTree", "Patches", "extract_patches"]
 
+# Centres per query of KDTree.nearest: bounds the memory of the patches each query also makes.
+_CENTERS_PER_QUERY = 1 << 16
+
 
 class Patches(NamedTuple):
     """k-nearest-neighbour patches in their local frames.
@@ -69,6 +72,16 @@ class KDTree:
         return Patches(*self._tree.extract_patches(center_idx, int(k)))
 
     extract_patches.__doc__ = "Extracts the kNN patch of every centre.\n" + _PATCH_DOC
+
+    def nearest(self, center_idx: Tensor, k: int) -> Tensor:
+        """The ``idx`` of :meth:`extract_patches` alone: (Q, k) int64 neighbour indices, by
+        increasing distance (ties by index), the centre first. Queried in chunks of centres,
+        so that the patches and frames a query also makes never exist for all Q at once."""
+        chunks = [
+            self.extract_patches(center_idx[start : start + _CENTERS_PER_QUERY], k).idx
+            for start in range(0, center_idx.shape[0], _CENTERS_PER_QUERY)
+        ]
+        return torch.cat(chunks) if chunks else center_idx.new_empty((0, k))
 
 
 def extract_patches(points: Tensor, center_idx: Tensor, k: int) -> Patches:
