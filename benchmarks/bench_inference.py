@@ -37,7 +37,7 @@ from graphfit.data.patches import make_patches
 from graphfit.demo import load_demo_cloud
 from graphfit.inference import estimate_normals, load_pretrained
 from graphfit.metrics import angle_errors_deg, rmse_deg
-from graphfit.nn import GraphFit
+from graphfit.nn import GraphFit, GraphFitOutput
 from graphfit.nn.layers import fold_batch_norm
 from graphfit.ops import KDTree
 
@@ -97,15 +97,18 @@ def network_gflop_per_patch(model: GraphFit) -> float:
     return counter.get_total_flops() / 1e9
 
 
-def network_seconds(model: GraphFit, patches: torch.Tensor, *, grad: bool = False) -> float:
-    """Seconds of one forward pass (after a warm-up). ``grad=True`` runs it with gradients on
-    (nothing requires them), which selects the unfused decomposed layers."""
+def timed_forward(
+    model: GraphFit, patches: torch.Tensor, *, grad: bool = False, bfloat16: bool = False
+) -> tuple[float, GraphFitOutput]:
+    """Seconds and output of one forward pass, after a warm-up pass. ``grad=True`` runs it with
+    gradients on (nothing requires them), which selects the unfused decomposed layers;
+    ``bfloat16=True`` under CPU autocast, as estimate_normals' ``precision="bfloat16"``."""
     context = torch.enable_grad() if grad else torch.inference_mode()
-    with context:
+    with context, torch.autocast("cpu", torch.bfloat16, enabled=bfloat16):
         model(patches)
         start = time.perf_counter()
-        model(patches)
-        return time.perf_counter() - start
+        output = model(patches)
+        return time.perf_counter() - start, output
 
 
 def frozen(model: GraphFit) -> GraphFit:
@@ -131,7 +134,7 @@ def print_steps(model: GraphFit, reference: GraphFit, patches: torch.Tensor, pea
     first_rate = None
     for name, network, grad in steps:
         gflop = network_gflop_per_patch(network)
-        rate = patches.shape[0] / network_seconds(network, patches, grad=grad)
+        rate = patches.shape[0] / timed_forward(network, patches, grad=grad)[0]
         first_rate = first_rate or rate
         speed_up = rate / first_rate
         print(f"{name:<30} {gflop:>11.3f} {rate:>10,.0f} {gflop * rate:>8.1f} {speed_up:>9.2f}")
@@ -149,7 +152,7 @@ def print_batch_sizes(model: GraphFit, tree: KDTree, order: torch.Tensor, sizes:
             tree, order[:batch], config.points_per_patch, config.neighbors_per_patch
         ).points
         repeats = max(1, BATCH_SIZE // batch)
-        seconds = sum(network_seconds(network, patches) for _ in range(repeats)) / repeats
+        seconds = sum(timed_forward(network, patches)[0] for _ in range(repeats)) / repeats
         print(f"{batch:>6} {batch / seconds:>10,.0f} {gflop * batch / seconds:>8.1f}")
 
 
@@ -169,17 +172,9 @@ def print_precisions(threads: int, model: GraphFit, patches: torch.Tensor):
         + f" (bfloat16 / float32 = {rates[torch.bfloat16] / rates[torch.float32]:.2f})"
     )
     network = fold_batch_norm(model)
-    with torch.inference_mode():
-        exact = network(patches).normal
-        start = time.perf_counter()
-        network(patches)
-        exact_seconds = time.perf_counter() - start
-        with torch.autocast("cpu", torch.bfloat16):
-            network(patches[:1])
-            start = time.perf_counter()
-            reduced = network(patches).normal
-            reduced_seconds = time.perf_counter() - start
-    angles = angle_errors_deg(reduced, exact)
+    exact_seconds, exact = timed_forward(network, patches)
+    reduced_seconds, reduced = timed_forward(network, patches, bfloat16=True)
+    angles = angle_errors_deg(reduced.normal, exact.normal)
     print(
         f"network, {patches.shape[0]} patches: float32 {patches.shape[0] / exact_seconds:,.0f} "
         f"patches/s, bfloat16 autocast {patches.shape[0] / reduced_seconds:,.0f} patches/s "
@@ -308,7 +303,7 @@ def main():
             )
         )
         torch.set_num_threads(threads)
-        achieved = gflop * BATCH_SIZE / network_seconds(fold_batch_norm(model), patches)
+        achieved = gflop * BATCH_SIZE / timed_forward(fold_batch_norm(model), patches)[0]
         peak = matmul_gflops(threads)
         ours_rate, ref_rate = ours_queries / ours_s, reference_queries / ref_s
         print(
