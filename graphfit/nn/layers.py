@@ -42,9 +42,13 @@ class _RowwisePointwise:
     """Mixin for 1x1 convolutions applied to channels-last rows: ``x (..., C_in) @ W^T + b``,
     one ``addmm`` over all rows, with the parameters (shapes, initialisation) of the convolution."""
 
+    @property
+    def matrix(self) -> Tensor:
+        """The weight as a (C_out, C_in) matrix (a view)."""
+        return self.weight.view(self.out_channels, self.in_channels)
+
     def forward(self, features: Tensor) -> Tensor:
-        weight = self.weight.view(self.out_channels, self.in_channels)
-        return F.linear(features, weight, self.bias)  # (..., C_out)
+        return F.linear(features, self.matrix, self.bias)  # (..., C_out)
 
 
 class PointwiseConv1d(_RowwisePointwise, nn.Conv1d):
@@ -285,7 +289,7 @@ class MultiScaleGraphLayer(nn.Module):
         large = large.amax(2)  # (B, P, C)
         small = _first_edge_conv(self.small, features, idx[..., : self.k2])
         small = after_first_conv(self.small, small)  # (B, P, k2, C)
-        fuse_weight = self.fuse[0].weight[..., 0, 0]  # (C, 2C): [small part | large part]
+        fuse_weight = self.fuse[0].matrix  # (C, 2C): [small part | large part]
         half = small.shape[-1]
         per_point = F.linear(large, fuse_weight[:, half:], self.fuse[0].bias)  # (B, P, C)
         fused = F.linear(small, fuse_weight[:, :half]) + per_point[:, :, None]
@@ -332,7 +336,7 @@ def _first_edge_conv(mlp: nn.Sequential, features: Tensor, idx: Tensor) -> Tenso
     """The output of an EdgeConv MLP's first conv on every edge of ``idx`` (B, P, k), computed
     from its per-point terms: (B, P, k, C_out)."""
     conv = mlp[0][0]
-    per_neighbor, per_center = _edge_maps((conv.weight[..., 0, 0], conv.bias), features)
+    per_neighbor, per_center = _edge_maps((conv.matrix, conv.bias), features)
     batch, points, k = idx.shape
     rows = idx.reshape(batch, points * k, 1).expand(-1, -1, per_neighbor.shape[-1])
     gathered = per_neighbor.gather(1, rows).view(batch, points, k, -1)
@@ -343,11 +347,10 @@ def _affine(layer: "PointConv") -> tuple[Tensor, Tensor]:
     """The eval-mode affine map of a PointConv's convolution and BatchNorm (skipped if already
     folded, i.e. an Identity), as a (C_out, C_in) weight and a (C_out,) bias."""
     conv, norm = layer[0], layer[1]
-    weight = conv.weight.view(conv.out_channels, conv.in_channels)
     if isinstance(norm, nn.modules.batchnorm._BatchNorm):
-        return _folded(weight, conv.bias, norm)
-    bias = conv.bias if conv.bias is not None else weight.new_zeros(conv.out_channels)
-    return weight, bias
+        return _folded(conv.matrix, conv.bias, norm)
+    bias = conv.bias if conv.bias is not None else conv.matrix.new_zeros(conv.out_channels)
+    return conv.matrix, bias
 
 
 def fold_batch_norm(model: nn.Module) -> nn.Module:

@@ -192,7 +192,7 @@ class GraphFit(nn.Module):
             repeated = global_feature[:, None].expand(-1, skip.shape[1], -1)
             return self.head(torch.cat([repeated, skip], dim=-1))
         conv = self.head[0][0]
-        weight = conv.weight[..., 0]  # (head_widths[0], G + S)
+        weight = conv.matrix  # (head_widths[0], G + S)
         width = global_feature.shape[-1]
         per_patch = F.linear(global_feature, weight[:, :width])  # (B, head_widths[0])
         first = F.linear(skip, weight[:, width:], conv.bias) + per_patch[:, None]
