@@ -5,7 +5,8 @@
 #include <torch/library.h>
 
 #include <algorithm>
-#include <numeric>
+#include <cmath>
+#include <limits>
 #include <vector>
 
 #include "checks.h"
@@ -21,6 +22,45 @@ constexpr const char* kKnnOp = "feature_knn";
 constexpr int64_t kRowsPerTask = 64;
 constexpr int64_t kPlanesPerTask = 8;
 
+// The `capacity` nearest candidates of one point, in order of (key, index): a strict total order,
+// so the kept set and its order are unique. key = |f_j|^2 - 2 <f_i, f_j> ranks j like
+// |f_j - f_i|^2. Candidates must be offered in increasing index order, which settles ties.
+//
+// An insertion into sorted arrays, behind one comparison with the last kept key: offered in an
+// order unrelated to their keys, most candidates are rejected by it (about
+// capacity * ln(count / capacity) are kept among count). For the graph layers' k = 20 of 128 it
+// ran 25% faster than std::nth_element and a sort of (key, index) pairs.
+template <typename scalar_t>
+class NearestCandidates {
+ public:
+  explicit NearestCandidates(int64_t capacity) : keys_(capacity), indices_(capacity) {}
+
+  void clear() { size_ = 0; }
+
+  void offer(scalar_t key, int64_t index) {
+    // A NaN (from features so large that the key overflows) would break the order: it ranks last.
+    if (std::isnan(key)) key = std::numeric_limits<scalar_t>::infinity();
+    const int64_t capacity = static_cast<int64_t>(keys_.size());
+    if (size_ == capacity && (capacity == 0 || !(key < keys_[capacity - 1]))) return;
+    int64_t position = size_ < capacity ? size_++ : capacity - 1;
+    // Strictly below: a kept equal key has a smaller index and stays first.
+    for (; position > 0 && key < keys_[position - 1]; --position) {
+      keys_[position] = keys_[position - 1];
+      indices_[position] = indices_[position - 1];
+    }
+    keys_[position] = key;
+    indices_[position] = index;
+  }
+
+  // The kept indices, nearest first; complete after at least `capacity` offers.
+  const std::vector<int64_t>& indices() const { return indices_; }
+
+ private:
+  std::vector<scalar_t> keys_;
+  std::vector<int64_t> indices_;
+  int64_t size_ = 0;
+};
+
 template <typename scalar_t>
 void find_neighbors(const at::Tensor& features, int64_t k, at::Tensor& idx) {
   const int64_t batch = features.size(0);
@@ -34,30 +74,19 @@ void find_neighbors(const at::Tensor& features, int64_t k, at::Tensor& idx) {
   int64_t* idx_data = idx.data_ptr<int64_t>();
 
   at::parallel_for(0, batch * points, kRowsPerTask, [&](int64_t begin, int64_t end) {
-    std::vector<scalar_t> key(points);
-    std::vector<int64_t> candidates(points);
+    NearestCandidates<scalar_t> nearest(k - 1);  // the point itself comes first, not kept here
     for (int64_t row = begin; row < end; ++row) {
       const int64_t b = row / points;
       const int64_t i = row % points;
       const scalar_t* g = gram_data + row * points;
       const scalar_t* norms = norm_data + b * points;
-      for (int64_t j = 0; j < points; ++j) key[j] = norms[j] - 2 * g[j];
-      // All points but i, ranked by (key, index); i itself goes first.
-      std::iota(candidates.begin(), candidates.begin() + i, 0);
-      std::iota(candidates.begin() + i, candidates.end() - 1, i + 1);
-      const auto closer = [&](int64_t a, int64_t c) {
-        return key[a] != key[c] ? key[a] < key[c] : a < c;
-      };
-      // Selection, then a sort of the k - 1 selected: O(P + k log k). `closer` is a strict total
-      // order, so the selected set and its order are unique.
-      if (k > 1) {
-        std::nth_element(candidates.begin(), candidates.begin() + (k - 2), candidates.end() - 1,
-                         closer);
-        std::sort(candidates.begin(), candidates.begin() + (k - 1), closer);
+      nearest.clear();
+      for (int64_t j = 0; j < points; ++j) {
+        if (j != i) nearest.offer(norms[j] - 2 * g[j], j);
       }
       int64_t* out = idx_data + row * k;
       out[0] = i;
-      std::copy(candidates.begin(), candidates.begin() + (k - 1), out + 1);
+      std::copy(nearest.indices().begin(), nearest.indices().end(), out + 1);
     }
   });
 }

@@ -106,6 +106,16 @@ def test_empty_batch():
     assert out.idx.shape == (0, 10, 3) and out.edges.shape == (0, 8, 10, 3)
 
 
+def test_feature_knn_overflowing_distances_rank_last():
+    """Finite float32 features whose distances overflow must not break the selection: points 3
+    and 4 (at 1e30 and 2e30) have squared norms and a cross product of inf, so each one's key
+    for the other is inf - inf = NaN, which ranks after every other point."""
+    features = torch.tensor([[[0.0, 1.0, 3.0, 1e30, 2e30]]])
+    idx = feature_knn(features, 5)[0].tolist()
+    assert idx[:3] == [[0, 1, 2, 3, 4], [1, 0, 2, 3, 4], [2, 1, 0, 3, 4]]
+    assert idx[3:] == [[3, 2, 1, 0, 4], [4, 2, 1, 0, 3]]
+
+
 @pytest.mark.parametrize(
     "features,k,message",
     [

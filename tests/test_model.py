@@ -10,10 +10,11 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from graphfit.losses import LossConfig, graphfit_loss, sine_loss
-from graphfit.nn import GraphFit, GraphFitConfig, GraphFitOutput, save_checkpoint
+from graphfit.nn import GraphFit, GraphFitConfig, GraphFitOutput, layers, save_checkpoint
 from graphfit.nn.layers import (
     AdaptiveFusion,
     MultiScaleGraphLayer,
+    PointConv,
     SpatialTransformer,
     fold_batch_norm,
 )
@@ -389,3 +390,27 @@ def test_fused_inference_agrees_with_the_other_paths(generator):
             torch.testing.assert_close(
                 getattr(actual, name), getattr(expected, name), rtol=1e-7, atol=1e-9, msg=name
             )
+
+
+@pytest.mark.parametrize("negative_slope", [None, 0.0, 0.2])
+@pytest.mark.parametrize("folded", [False, True])
+def test_max_over_points_is_the_pooled_layer(negative_slope, folded, generator, monkeypatch):
+    """The inference path of PointConv.max_over_points (bias after the max, chunked products)
+    equals pooling the layer's output, with BatchNorm scales of both signs, folded or not, over
+    several chunks and a partial last one (7 patches of 10 points, 30 rows per chunk)."""
+    monkeypatch.setattr(layers, "_POOLING_ROWS", 30)
+    layer = PointConv(5, 6, negative_slope=negative_slope).double().eval()
+    with torch.no_grad():
+        norm = layer[1]
+        norm.weight.copy_(torch.randn(6, generator=generator, dtype=torch.float64))
+        norm.bias.copy_(torch.randn(6, generator=generator, dtype=torch.float64))
+        norm.running_mean.copy_(torch.randn(6, generator=generator, dtype=torch.float64))
+        norm.running_var.uniform_(0.5, 2.0, generator=generator)
+    assert (norm.weight < 0).any() and (norm.weight > 0).any()
+    features = torch.randn(7, 10, 5, generator=generator, dtype=torch.float64)
+    expected = layer(features).amax(1)
+    layer = fold_batch_norm(layer) if folded else layer
+    with torch.no_grad():
+        pooled = layer.max_over_points(features)
+    torch.testing.assert_close(pooled, expected, rtol=1e-12, atol=1e-12)
+    assert layer.max_over_points(features).requires_grad  # gradients on: the layer as written

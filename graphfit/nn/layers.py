@@ -36,6 +36,10 @@ __all__ = [
 GRAPH_NEGATIVE_SLOPE = 0.2
 # The identity quaternion (w, x, y, z), added to the input transformer's raw output.
 _IDENTITY_QUATERNION = (1.0, 0.0, 0.0, 0.0)
+# Rows (points) per matrix product of PointConv.max_over_points at inference: the product's
+# output (2048 x 512 floats, 4 MB) is reused chunk after chunk while it is still in cache,
+# instead of a fresh (B * P, C_out) tensor (64 MB at B = 256) written once and read once.
+_POOLING_ROWS = 2048
 
 
 class _RowwisePointwise:
@@ -101,6 +105,38 @@ class PointConv(nn.Sequential):
             layers.append(nn.LeakyReLU(negative_slope, inplace=True))
         super().__init__(*layers)
 
+    def max_over_points(self, features: Tensor) -> Tensor:
+        """The layer's output max-pooled over the points: (B, P, C_in) -> (B, C_out).
+
+        In eval mode with gradients off (and no autocast) it never holds the (B, P, C_out)
+        output: the BatchNorm is folded into the product and the bias is added after the max
+        (``max_p (W x_p) + c``), and the activation, non-decreasing, commutes with the max. The
+        product runs a few patches at a time into one reused buffer (``_POOLING_ROWS``).
+        Otherwise it is ``self(features).amax(1)``.
+        """
+        if (
+            self.training
+            or torch.is_grad_enabled()
+            or torch.is_autocast_enabled(features.device.type)
+        ):
+            return self(features).amax(1)
+        weight, bias = _affine(self)
+        batch, points, channels = features.shape
+        per_chunk = max(1, _POOLING_ROWS // points)
+        products = features.new_empty(min(batch, per_chunk) * points, weight.shape[0])
+        pooled = features.new_empty(batch, weight.shape[0])
+        for start in range(0, batch, per_chunk):
+            chunk = features[start : start + per_chunk]
+            rows = products[: chunk.shape[0] * points]
+            torch.mm(chunk.reshape(-1, channels), weight.t(), out=rows)
+            torch.amax(
+                rows.view(chunk.shape[0], points, -1), 1, out=pooled[start : start + len(chunk)]
+            )
+        pooled += bias
+        for activation in list(self)[2:]:
+            pooled = activation(pooled)
+        return pooled
+
 
 def shared_mlp(
     in_channels: int,
@@ -159,6 +195,8 @@ class SpatialTransformer(nn.Module):
         fc_widths: widths of the fully connected layers (may be empty).
         output: "quaternion" for the input transform A1 (3 x 3, orthonormal by construction) or
             "matrix" for the feature transform A2 (C x C, unconstrained).
+        use_reference_ops: pool the shared MLP's output as written, instead of
+            :meth:`PointConv.max_over_points`.
 
     Shapes:
         forward(features (B, P, C)) -> A (B, d, d), d = 3 ("quaternion") or C ("matrix"). A acts
@@ -176,8 +214,11 @@ class SpatialTransformer(nn.Module):
         conv_widths: tuple[int, ...],
         fc_widths: tuple[int, ...],
         output: Literal["quaternion", "matrix"],
+        *,
+        use_reference_ops: bool = False,
     ) -> None:
         super().__init__()
+        self.use_reference_ops = use_reference_ops
         if output not in ("quaternion", "matrix"):
             raise ValueError(
                 f"SpatialTransformer: expected output 'quaternion' or 'matrix', got {output!r}"
@@ -208,7 +249,13 @@ class SpatialTransformer(nn.Module):
                 "(BatchNorm of the fully connected layers needs them), got 1; "
                 "call .eval() to run single patches"
             )
-        pooled = self.features(features).amax(1)  # (B, conv_widths[-1])
+        if self.use_reference_ops:
+            pooled = self.features(features).amax(1)  # (B, conv_widths[-1])
+        else:
+            *first, last = self.features
+            for layer in first:
+                features = layer(features)
+            pooled = last.max_over_points(features)
         # In the input's dtype even under autocast, so that A1 is a rotation to float precision.
         raw = self.raw(self.fc(pooled)).to(features.dtype)
         if self.output == "quaternion":

@@ -97,10 +97,11 @@ class GraphFit(nn.Module):
         c = config
         block1_width = c.point_widths[-1]
         skip_width = block1_width + c.block2_width + c.last_point_width
-        graph = {"k1": c.k1, "k2": c.k2, "use_reference_ops": c.use_reference_ops}
+        reference = {"use_reference_ops": c.use_reference_ops}
+        graph = {"k1": c.k1, "k2": c.k2, **reference}
 
         self.input_transform = (
-            SpatialTransformer(3, c.stn_conv_widths, c.stn_fc_widths, "quaternion")
+            SpatialTransformer(3, c.stn_conv_widths, c.stn_fc_widths, "quaternion", **reference)
             if c.use_input_transform
             else None
         )
@@ -108,7 +109,9 @@ class GraphFit(nn.Module):
         self.graph1 = MultiScaleGraphLayer(block1_width, **graph)
         self.fusion1 = AdaptiveFusion(block1_width, c.gate_reduction)
         self.feature_transform = (
-            SpatialTransformer(block1_width, c.stn_conv_widths, c.stn_fc_widths, "matrix")
+            SpatialTransformer(
+                block1_width, c.stn_conv_widths, c.stn_fc_widths, "matrix", **reference
+            )
             if c.use_feature_transform
             else None
         )
@@ -149,7 +152,10 @@ class GraphFit(nn.Module):
         block2 = self.fusion2(block2, self.graph2(block2))
         block3 = self.expand(block2)  # (B, P, last_point_width)
         skip = torch.cat([block1, block2, block3], dim=-1)  # (B, P, C1 + C2 + last)
-        global_feature = self.global_feature(skip).amax(1)  # (B, global)
+        if c.use_reference_ops:
+            global_feature = self.global_feature(skip).amax(1)  # (B, global)
+        else:
+            global_feature = self.global_feature.max_over_points(skip)
         head = self._head(global_feature, skip)  # (B, P, head_widths[-1])
 
         weights = c.weight_floor + torch.sigmoid(self.weight_logit(head)[..., 0])  # (B, P)
@@ -194,8 +200,9 @@ class GraphFit(nn.Module):
         conv = self.head[0][0]
         weight = conv.matrix  # (head_widths[0], G + S)
         width = global_feature.shape[-1]
-        per_patch = F.linear(global_feature, weight[:, :width])  # (B, head_widths[0])
-        first = F.linear(skip, weight[:, width:], conv.bias) + per_patch[:, None]
+        per_patch = F.linear(global_feature, weight[:, :width], conv.bias)  # (B, head_widths[0])
+        first = F.linear(skip, weight[:, width:])
+        first += per_patch[:, None]  # in place: the product's output is not saved for backward
         return after_first_conv(self.head, first)
 
     def _check_points(self, points: Tensor) -> None:
