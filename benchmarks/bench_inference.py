@@ -4,15 +4,18 @@ operators, and the network's achieved GFLOP/s next to this machine's float32 mat
 
     python benchmarks/bench_inference.py [--quick]
 
-A full 1M-point scan is the neighbourhood; normals are timed on a fixed random subset of its
-points (the rate in points/s carries over to the whole cloud, which would take long on the
-reference path). Both paths are first checked to agree within 0.1 degree.
+A full 1M-point scan is the neighbourhood; normals are timed on the same fixed random subset
+of its points for both paths (the whole cloud would take hours on the reference path), kd-tree
+build included. Both paths are first checked to agree within 0.1 degree. What a call for all
+the scan's normals would reach is projected from the same runs: the kd-tree, timed on its own,
+is built once per call, and the rest of each call's time counts as per-point work.
 
 Then the network alone, one speed-up step at a time, on the same batch of patches: the model
 as written on the reference operators; BatchNorm folded; the C++ operators with the EdgeConv
-and head decompositions (the path taken with gradients on); the fused edge kernel (what
-estimate_normals runs); then that path at other batch sizes, and bfloat16 against float32
-matrix products (the evidence for the precision default).
+and head decompositions (the path taken with gradients on); the fused edge kernel, with the
+max-pooled layers run chunk by chunk and their bias added after the max (what estimate_normals
+runs); then that path at other batch sizes, and bfloat16 against float32 matrix products (the
+evidence for the precision default).
 
 Last, the speed/accuracy trade-off of ``points_per_pass`` (one network pass serving several
 nearby points through the centre's jet) on the demo cloud (the pinion mesh, sharp gear teeth,
@@ -43,8 +46,8 @@ from graphfit.ops import KDTree
 
 from common import parse_args, print_environment, scan_like_cloud, thread_counts
 
-FULL_SIZE = (1_000_000, 2048, 256)  # cloud points, timed queries (ours), timed (reference)
-QUICK_SIZE = (50_000, 256, 64)
+FULL_SIZE = (1_000_000, 2048)  # cloud points, timed queries (both paths)
+QUICK_SIZE = (50_000, 128)
 # The memory check: normals of a subset of a cloud this large (peak memory does not grow with the
 # number of normals asked for, beyond the (M, 3) result, as patches are made batch by batch).
 LARGE_CLOUD = (10_000_000, 2048)
@@ -125,19 +128,19 @@ def print_steps(model: GraphFit, reference: GraphFit, patches: torch.Tensor, pea
         ("as written, reference ops", reference, False),
         ("+ BatchNorm folded", fold_batch_norm(reference), False),
         ("+ C++ ops, decomposed layers", frozen(fold_batch_norm(model)), True),
-        ("+ fused edge kernel (ours)", fold_batch_norm(model), False),
+        ("+ fused edge kernel, pooling (ours)", fold_batch_norm(model), False),
     ]
     print(
         f"\nnetwork alone, {patches.shape[0]} patches per pass, {torch.get_num_threads()} threads"
     )
-    print(f"{'step':<30} {'GFLOP/patch':>11} {'patches/s':>10} {'GFLOP/s':>8} {'vs first':>9}")
+    print(f"{'step':<35} {'GFLOP/patch':>11} {'patches/s':>10} {'GFLOP/s':>8} {'vs first':>9}")
     first_rate = None
     for name, network, grad in steps:
         gflop = network_gflop_per_patch(network)
         rate = patches.shape[0] / timed_forward(network, patches, grad=grad)[0]
         first_rate = first_rate or rate
         speed_up = rate / first_rate
-        print(f"{name:<30} {gflop:>11.3f} {rate:>10,.0f} {gflop * rate:>8.1f} {speed_up:>9.2f}")
+        print(f"{name:<35} {gflop:>11.3f} {rate:>10,.0f} {gflop * rate:>8.1f} {speed_up:>9.2f}")
     print(f"float32 matmul {MATMUL_SIZE}x{MATMUL_SIZE}: {peak:.1f} GFLOP/s")
 
 
@@ -249,7 +252,7 @@ def print_large_cloud(size: int, queries: int, model: GraphFit, threads: int):
 
 def main():
     args = parse_args(__doc__)
-    cloud_size, ours_queries, reference_queries = QUICK_SIZE if args.quick else FULL_SIZE
+    cloud_size, queries = QUICK_SIZE if args.quick else FULL_SIZE
     print_environment(torch.float32)
     generator = torch.Generator().manual_seed(0)
     cloud = scan_like_cloud(cloud_size, generator)
@@ -272,8 +275,9 @@ def main():
         tree, order[:BATCH_SIZE], config.points_per_patch, config.neighbors_per_patch
     ).points
     print(
-        f"\ncloud {cloud_size:,} points; model {config.points_per_patch} points per patch from "
-        f"{config.neighbors_per_patch} neighbours, {gflop:.3f} GFLOP per patch (network)"
+        f"\ncloud {cloud_size:,} points; {queries:,} normals per call; model "
+        f"{config.points_per_patch} points per patch from {config.neighbors_per_patch} "
+        f"neighbours, {gflop:.3f} GFLOP per patch (network)"
     )
     header = (
         f"{'threads':>7} {'graphfit pts/s':>15} {'reference pts/s':>16} {'speed-up':>9} "
@@ -281,37 +285,40 @@ def main():
         f"{'matmul GFLOP/s':>15} {'net/matmul':>11}"
     )
     print(header)
+    projections = []
     for threads in thread_counts():
-        ours_s, ours_gb = peak_rss_during(
-            functools.partial(
-                estimate_normals,
-                cloud,
-                order[:ours_queries],
-                model,
-                num_threads=threads,
+        seconds, peaks = [], []
+        for network in (model, reference):
+            call = functools.partial(
+                estimate_normals, cloud, order[:queries], network, num_threads=threads,
                 progress=False,
-            )
-        )
-        ref_s, ref_gb = peak_rss_during(
-            functools.partial(
-                estimate_normals,
-                cloud,
-                order[:reference_queries],
-                reference,
-                num_threads=threads,
-                progress=False,
-            )
-        )
+            )  # fmt: skip
+            call_seconds, peak_gb = peak_rss_during(call)
+            seconds.append(call_seconds)
+            peaks.append(peak_gb)
         torch.set_num_threads(threads)
+        build_start = time.perf_counter()
+        KDTree(cloud)
+        build = time.perf_counter() - build_start
+        whole = [cloud_size / (build + cloud_size * (s - build) / queries) for s in seconds]
+        projections.append((threads, build, *whole))
         achieved = gflop * BATCH_SIZE / timed_forward(fold_batch_norm(model), patches)[0]
         peak = matmul_gflops(threads)
-        ours_rate, ref_rate = ours_queries / ours_s, reference_queries / ref_s
+        ours_rate, ref_rate = queries / seconds[0], queries / seconds[1]
         print(
             f"{threads:>7} {ours_rate:>15,.0f} {ref_rate:>16,.0f} {ours_rate / ref_rate:>9.2f} "
-            f"{ours_gb:>15.2f} {ref_gb:>14.2f} {achieved:>12.1f} {peak:>15.1f} "
+            f"{peaks[0]:>15.2f} {peaks[1]:>14.2f} {achieved:>12.1f} {peak:>15.1f} "
             f"{achieved / peak:>11.1%}"
         )
     print("peak GB: the process's peak resident memory during the call (cloud and model included)")
+    print(f"\nprojected for one call on all {cloud_size:,} normals (kd-tree built once)")
+    print(f"{'threads':>7} {'kd-tree s':>10} {'graphfit pts/s':>15} {'reference pts/s':>16} "
+          f"{'speed-up':>9}")  # fmt: skip
+    for threads, build, ours_whole, ref_whole in projections:
+        print(
+            f"{threads:>7} {build:>10.2f} {ours_whole:>15,.0f} {ref_whole:>16,.0f} "
+            f"{ours_whole / ref_whole:>9.2f}"
+        )
     threads = max(thread_counts())
     torch.set_num_threads(threads)
     step_patches = patches[:QUICK_STEP_PATCHES] if args.quick else patches

@@ -106,11 +106,24 @@ void run(const at::Tensor& per_neighbor, const at::Tensor& per_center, const at:
           input.row(p * k + n) = activate(f + c, negative_slope);
         }
       }
+      // The activation does not decrease when its slope is >= 0, and the last shift is the same
+      // for all of a point's edges, so max_n act(o_n + s) = act(max_n o_n + s): the last layer
+      // is pooled straight after its product and shifted and activated once per point.
+      const bool pool_last_product = layers > 0 && negative_slope >= 0;
       for (int64_t l = 0; l < layers; ++l) {
         const Eigen::Map<const RowMatrix<scalar_t>> weight(weights[l].data_ptr<scalar_t>(),
                                                            widths[l + 1], widths[l]);
         auto output = activations(next, widths[l + 1]);
         output.noalias() = activations(current, widths[l]) * weight.transpose();
+        if (pool_last_product && l == layers - 1) {
+          for (int64_t p = 0; p < count; ++p) {
+            Eigen::Map<RowVector<scalar_t>> pooled(out_data + (first + p) * out_width, out_width);
+            pooled = output.middleRows(p * k, k).colwise().maxCoeff() +
+                     point_row(shift_rows[l], p, out_width);
+            pooled = activate(pooled, negative_slope);
+          }
+          break;
+        }
         for (int64_t p = 0; p < count; ++p) {
           auto edges = output.middleRows(p * k, k);
           edges.rowwise() += point_row(shift_rows[l], p, widths[l + 1]);
@@ -118,6 +131,7 @@ void run(const at::Tensor& per_neighbor, const at::Tensor& per_center, const at:
         }
         current.swap(next);
       }
+      if (pool_last_product) continue;
       const auto last = activations(current, out_width);
       for (int64_t p = 0; p < count; ++p) {
         Eigen::Map<RowVector<scalar_t>>(out_data + (first + p) * out_width, out_width) =

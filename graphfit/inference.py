@@ -2,6 +2,7 @@
 
 import contextlib
 import functools
+import weakref
 from collections.abc import Iterator
 from importlib import resources
 from pathlib import Path
@@ -246,7 +247,7 @@ def estimate_normals(
         centred = cloud - cloud.mean(0)
         tree = KDTree(centred.float())
         served = _cover(tree, cloud.shape[0], queries, points_per_pass)
-        network = fold_batch_norm(model)  # an eval-mode copy: the caller's model is untouched
+        network = _inference_network(model)
         with _threads(num_threads), torch.inference_mode():
             for batch in _batches(served.shape[0], batch_size, progress):
                 normals, batch_curvatures = _jet_estimates(
@@ -272,6 +273,31 @@ def estimate_normals(
     if not return_curvatures:
         return _like(result, points)
     return _like(result, points), _like(curvatures, points)
+
+
+# The folded inference copy of each model estimate_normals has seen, with the state it was made
+# from (see _inference_network). Weak keys: a copy lives no longer than its model.
+_INFERENCE_NETWORKS: "weakref.WeakKeyDictionary[GraphFit, tuple[tuple, GraphFit]]" = (
+    weakref.WeakKeyDictionary()
+)
+
+
+def _inference_network(model: GraphFit) -> GraphFit:
+    """An eval-mode copy of ``model`` with BatchNorm folded (the caller's model is untouched),
+    made once and reused while the model's state is unchanged: the copy costs about 70 ms, as
+    much as a few hundred normals. The state is told by every parameter's and buffer's storage,
+    version counter (bumped by any in-place change, e.g. an optimizer step or
+    ``load_state_dict``) and device, and the model's dtype and device follow from them."""
+    tensors = (*model.parameters(), *model.buffers())
+    if any(tensor.is_inference() for tensor in tensors):  # no version counter: never reused
+        return fold_batch_norm(model)
+    state = tuple((t.data_ptr(), t._version, t.dtype, t.device) for t in tensors)
+    cached = _INFERENCE_NETWORKS.get(model)
+    if cached is not None and cached[0] == state:
+        return cached[1]
+    network = fold_batch_norm(model)
+    _INFERENCE_NETWORKS[model] = (state, network)
+    return network
 
 
 def _cover(tree: KDTree, cloud_size: int, queries: Tensor, points_per_pass: int) -> Tensor:

@@ -28,10 +28,13 @@ def make_inputs(generator, dtype=torch.float64, batch=3, points=40, widths=(12, 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("widths", [(12,), (12, 16), (12, 16, 8), (5, 33, 3, 9)])
-def test_matches_reference(dtype, widths, generator):
+# Slopes >= 0 pool the last product before its shift and activation (exact for a
+# non-decreasing activation); a negative slope takes the general path.
+@pytest.mark.parametrize("slope", [SLOPE, -0.5])
+def test_matches_reference(dtype, widths, slope, generator):
     args = make_inputs(generator, dtype, widths=widths)
-    actual = edge_mlp_max(*args, SLOPE)
-    expected = edge_mlp_max_ref(*args, SLOPE)
+    actual = edge_mlp_max(*args, slope)
+    expected = edge_mlp_max_ref(*args, slope)
     assert actual.shape == (3, 40, widths[-1])
     tolerance = {"rtol": 1e-5, "atol": 1e-5} if dtype == torch.float32 else {}
     torch.testing.assert_close(actual, expected, **tolerance)

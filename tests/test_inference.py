@@ -55,6 +55,26 @@ def test_invariant_to_position_and_units(tiny_model, cloud):
     assert angle_errors_deg(moved, base).max() < 0.05
 
 
+def test_model_changes_between_calls_are_seen(cloud):
+    """The folded inference copy is reused across calls, and remade after any change to the
+    model: an in-place weight update (as an optimizer step makes), then a new state dict."""
+    torch.manual_seed(0)
+    model = GraphFit(GraphFitConfig.tiny()).eval()
+    first = estimate_normals(cloud, model=model, progress=False)
+    assert np.array_equal(estimate_normals(cloud, model=model, progress=False), first)
+    with torch.no_grad():
+        model.head[0][0].weight.mul_(-3.0)
+    changed = estimate_normals(cloud, model=model, progress=False)
+    fresh = GraphFit(model.config).eval()
+    fresh.load_state_dict(model.state_dict())
+    assert angle_errors_deg(changed, first).max() > 1.0
+    assert np.array_equal(changed, estimate_normals(cloud, model=fresh, progress=False))
+    torch.manual_seed(1)
+    model.load_state_dict(GraphFit(model.config).state_dict())
+    reloaded = estimate_normals(cloud, model=model, progress=False)
+    assert angle_errors_deg(reloaded, changed).max() > 1.0
+
+
 def test_invariant_to_batch_size_and_threads(tiny_model, cloud, thread_counts):
     reference = estimate_normals(cloud, model=tiny_model, batch_size=512, progress=False)
     small_batches = estimate_normals(cloud, model=tiny_model, batch_size=7, progress=False)
