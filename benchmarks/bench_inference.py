@@ -10,12 +10,12 @@ build included. Both paths are first checked to agree within 0.1 degree. What a 
 the scan's normals would reach is projected from the same runs: the kd-tree, timed on its own,
 is built once per call, and the rest of each call's time counts as per-point work.
 
-Then the network alone, one speed-up step at a time, on the same batch of patches: the model
-as written on the reference operators; BatchNorm folded; the C++ operators with the EdgeConv
-and head decompositions (the path taken with gradients on); the fused edge kernel, with the
-max-pooled layers run chunk by chunk and their bias added after the max (what estimate_normals
-runs); then that path at other batch sizes, and bfloat16 against float32 matrix products (the
-evidence for the precision default).
+Then the network alone, one speed-up step at a time, on the same batch of patches (the default
+batch size): the model as written on the reference operators; BatchNorm folded; the C++
+operators with the EdgeConv and head decompositions (the path taken with gradients on); the
+fused edge kernel, with the max-pooled layers run chunk by chunk and their bias added after the
+max (what estimate_normals runs). Then both paths at other batch sizes, and bfloat16 against
+float32 matrix products (the evidence for the precision default).
 
 Last, the speed/accuracy trade-off of ``points_per_pass`` (one network pass serving several
 nearby points through the centre's jet) on the demo cloud (the pinion mesh, sharp gear teeth,
@@ -38,7 +38,7 @@ from torch.utils.flop_counter import FlopCounterMode
 from graphfit.baselines import pca_normals
 from graphfit.data.patches import make_patches
 from graphfit.demo import load_demo_cloud
-from graphfit.inference import estimate_normals, load_pretrained
+from graphfit.inference import DEFAULT_BATCH_SIZE, estimate_normals, load_pretrained
 from graphfit.metrics import angle_errors_deg, rmse_deg
 from graphfit.nn import GraphFit, GraphFitOutput
 from graphfit.nn.layers import fold_batch_norm
@@ -57,7 +57,7 @@ AGREEMENT_DEG = 0.1
 MATMUL_SIZE = 2048
 # Emulated bfloat16 products run at a few GFLOP/s: a smaller size keeps that comparison short.
 PRECISION_MATMUL_SIZE = 512
-BATCH_SIZE = 512
+BATCH_SIZE = DEFAULT_BATCH_SIZE  # patches of the network-alone rows, as estimate_normals runs
 BATCH_SWEEP = (64, 128, 256, 512, 1024)
 QUICK_BATCH_SWEEP = (64, 256)
 QUICK_STEP_PATCHES = 128
@@ -144,19 +144,34 @@ def print_steps(model: GraphFit, reference: GraphFit, patches: torch.Tensor, pea
     print(f"float32 matmul {MATMUL_SIZE}x{MATMUL_SIZE}: {peak:.1f} GFLOP/s")
 
 
-def print_batch_sizes(model: GraphFit, tree: KDTree, order: torch.Tensor, sizes: tuple[int, ...]):
-    """The fused network's patches/s at each batch size (patches per pass)."""
+def print_batch_sizes(
+    model: GraphFit,
+    reference: GraphFit,
+    tree: KDTree,
+    order: torch.Tensor,
+    sizes: tuple[int, ...],
+):
+    """Patches/s of the fused network and of the reference at each batch size (patches per
+    pass): the ratio at the size each path runs best, not only at the default."""
     network = fold_batch_norm(model)
     gflop = network_gflop_per_patch(network)
     config = model.config
-    print(f"\n{'batch':>6} {'patches/s':>10} {'GFLOP/s':>8}")
+    print(
+        f"\n{'batch':>6} {'patches/s':>10} {'GFLOP/s':>8} {'reference patches/s':>20} {'ratio':>6}"
+    )
     for batch in sizes:
         patches = make_patches(
             tree, order[:batch], config.points_per_patch, config.neighbors_per_patch
         ).points
         repeats = max(1, BATCH_SIZE // batch)
-        seconds = sum(timed_forward(network, patches)[0] for _ in range(repeats)) / repeats
-        print(f"{batch:>6} {batch / seconds:>10,.0f} {gflop * batch / seconds:>8.1f}")
+        rates = [
+            batch * repeats / sum(timed_forward(net, patches)[0] for _ in range(repeats))
+            for net in (network, reference)
+        ]
+        print(
+            f"{batch:>6} {rates[0]:>10,.0f} {gflop * rates[0]:>8.1f} {rates[1]:>20,.0f} "
+            f"{rates[0] / rates[1]:>6.2f}"
+        )
 
 
 def print_precisions(threads: int, model: GraphFit, patches: torch.Tensor):
@@ -323,7 +338,8 @@ def main():
     torch.set_num_threads(threads)
     step_patches = patches[:QUICK_STEP_PATCHES] if args.quick else patches
     print_steps(model, reference, step_patches, matmul_gflops(threads))
-    print_batch_sizes(model, tree, order, QUICK_BATCH_SWEEP if args.quick else BATCH_SWEEP)
+    sweep = QUICK_BATCH_SWEEP if args.quick else BATCH_SWEEP
+    print_batch_sizes(model, reference, tree, order, sweep)
     print_precisions(threads, model, step_patches)
     print_open3d(cloud, check)
     print_large_cloud(*(QUICK_LARGE_CLOUD if args.quick else LARGE_CLOUD), model, threads)

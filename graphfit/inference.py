@@ -25,9 +25,9 @@ __all__ = [
     "load_pretrained",
 ]
 
-# Patches per network pass. The small preset's network ran at the same rate (within noise) from
-# 64 to 256 patches per pass and 10-20% slower at 512 (benchmarks/bench_inference.py); 256 keeps
-# the largest activation (B x P x 512 floats) at 64 MB.
+# Patches per network pass. The small preset's network ran at the same rate, within 8%, from 64
+# to 1024 patches per pass (benchmarks/bench_inference.py); 256 keeps the largest activation
+# (B x P x 256 floats, the head's first layer; the 512-wide pooled layers run in chunks) at 32 MB.
 DEFAULT_BATCH_SIZE = 256
 # Seed of the fixed random order in which those centres are chosen (results are reproducible).
 _COVER_SEED = 0

@@ -392,12 +392,13 @@ def test_fused_inference_agrees_with_the_other_paths(generator):
             )
 
 
-@pytest.mark.parametrize("negative_slope", [None, 0.0, 0.2])
+@pytest.mark.parametrize("negative_slope", [None, 0.0, 0.2, -0.5])
 @pytest.mark.parametrize("folded", [False, True])
 def test_max_over_points_is_the_pooled_layer(negative_slope, folded, generator, monkeypatch):
     """The inference path of PointConv.max_over_points (bias after the max, chunked products)
     equals pooling the layer's output, with BatchNorm scales of both signs, folded or not, over
-    several chunks and a partial last one (7 patches of 10 points, 30 rows per chunk)."""
+    several chunks and a partial last one (7 patches of 10 points, 30 rows per chunk); a
+    decreasing activation (negative slope) pools the output as written."""
     monkeypatch.setattr(layers, "_POOLING_ROWS", 30)
     layer = PointConv(5, 6, negative_slope=negative_slope).double().eval()
     with torch.no_grad():

@@ -110,14 +110,16 @@ class PointConv(nn.Sequential):
 
         In eval mode with gradients off (and no autocast) it never holds the (B, P, C_out)
         output: the BatchNorm is folded into the product and the bias is added after the max
-        (``max_p (W x_p) + c``), and the activation, non-decreasing, commutes with the max. The
+        (``max_p (W x_p) + c``), and the activation, if non-decreasing, commutes with the max. The
         product runs a few patches at a time into one reused buffer (``_POOLING_ROWS``).
         Otherwise it is ``self(features).amax(1)``.
         """
+        decreasing = any(isinstance(m, nn.LeakyReLU) and m.negative_slope < 0 for m in self)
         if (
             self.training
             or torch.is_grad_enabled()
             or torch.is_autocast_enabled(features.device.type)
+            or decreasing  # the activation would not commute with the max
         ):
             return self(features).amax(1)
         weight, bias = _affine(self)
