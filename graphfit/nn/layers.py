@@ -118,7 +118,7 @@ class PointConv(nn.Sequential):
         if (
             self.training
             or torch.is_grad_enabled()
-            or torch.is_autocast_enabled(features.device.type)
+            or _autocast_enabled(features.device)
             or decreasing  # the activation would not commute with the max
         ):
             return self(features).amax(1)
@@ -138,6 +138,12 @@ class PointConv(nn.Sequential):
         for activation in list(self)[2:]:
             pooled = activation(pooled)
         return pooled
+
+
+def _autocast_enabled(device: torch.device) -> bool:
+    """Whether autocast is on for ``device`` (never where it does not exist, e.g. meta)."""
+    kind = device.type
+    return torch.amp.is_autocast_available(kind) and torch.is_autocast_enabled(kind)
 
 
 def shared_mlp(

@@ -6,6 +6,8 @@ import torch
 from torch import Tensor
 from torch.utils.flop_counter import register_flop_formula
 
+from graphfit.ops._device import on_cpu
+
 __all__ = ["edge_mlp_max"]
 
 
@@ -29,7 +31,8 @@ def edge_mlp_max(
     with ``act`` the leaky ReLU of ``negative_slope``. This is EdgeConv with its first linear map
     moved before the gather (``W [f_j - f_i, f_i] = W1 f_j + (W2 - W1) f_i``): the caller computes
     the two per-point terms once per point. Inference only: it has no backward, and it raises if
-    an input requires grad.
+    an input requires grad. Off the CPU (e.g. CUDA) it runs as
+    :func:`graphfit.ops.reference.edge_mlp_max_ref`, which writes the edge activations out.
 
     Args:
         per_neighbor: (B, P, C_0) float32 or float64, gathered along each edge (any strides).
@@ -50,6 +53,12 @@ def edge_mlp_max(
         >>> edge_mlp_max(f, f, idx, [torch.randn(8, 4)], [torch.zeros(2, 16, 8)], 0.2).shape
         torch.Size([2, 16, 8])
     """
+    if not on_cpu(per_neighbor, per_center, idx, *weights, *shifts):
+        from graphfit.ops.reference import edge_mlp_max_ref  # it imports the ops' types
+
+        return edge_mlp_max_ref(
+            per_neighbor, per_center, idx, list(weights), list(shifts), float(negative_slope)
+        ).contiguous()
     return torch.ops.graphfit.edge_mlp_max(
         per_neighbor, per_center, idx, list(weights), list(shifts), float(negative_slope)
     )

@@ -6,6 +6,7 @@ import torch
 from torch import Tensor
 
 from graphfit.ops._autograd import refuse_double_backward
+from graphfit.ops._device import on_cpu
 
 __all__ = ["EdgeFeatures", "edge_features", "feature_knn"]
 
@@ -33,24 +34,34 @@ def edge_features(features: Tensor, k: int) -> EdgeFeatures:
         after ``i``). ``edges[b, :C, i, n] = f[b, :, idx[b, i, n]] - f[b, :, i]`` and
         ``edges[b, C:, i, n] = f[b, :, i]``. Because neighbours are sorted, the graph of a smaller
         k2 < k is ``edges[..., :k2]``. ``edges`` is differentiable with respect to ``features``
-        (C++ backward); ``idx`` is not.
+        (C++ backward); ``idx`` is not. Off the CPU (e.g. CUDA) it runs as
+        :func:`graphfit.ops.reference.edge_features_ref`.
 
     Example:
         >>> out = edge_features(torch.randn(2, 8, 32), k=4)
         >>> out.edges.shape
         torch.Size([2, 16, 32, 4])
     """
+    if not on_cpu(features):
+        from graphfit.ops.reference import edge_features_ref  # it imports this module's types
+
+        return edge_features_ref(features, int(k))
     edges, idx = torch.ops.graphfit.edge_features(features, int(k))
     return EdgeFeatures(idx, edges)
 
 
 def feature_knn(features: Tensor, k: int) -> Tensor:
     """The neighbour indices of :func:`edge_features` alone: (B, P, k) int64, the point itself
-    first, then by increasing feature distance, ties by index. Not differentiable.
+    first, then by increasing feature distance, ties by index. Not differentiable. Off the CPU
+    it runs as :func:`graphfit.ops.reference.feature_knn_ref`.
 
     For layers that apply a linear map before gathering: ``W [f_j - f_i, f_i]`` equals
     ``W1 f_j + (W2 - W1) f_i``, so the map runs once per point instead of once per edge.
     """
+    if not on_cpu(features):
+        from graphfit.ops.reference import feature_knn_ref  # it imports this module's types
+
+        return feature_knn_ref(features, int(k))
     return torch.ops.graphfit.feature_knn(features, int(k))
 
 

@@ -8,6 +8,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from graphfit.ops._autograd import refuse_double_backward
+from graphfit.ops._device import on_cpu
 
 __all__ = [
     "MAX_JET_ORDER",
@@ -78,7 +79,8 @@ def jet_fit(points: Tensor, weights: Tensor, order: int = 3) -> JetFit:
         has all squared pivots >= 1e-12; order 0 (no usable weight, or all points coincident or
         collinear in xy) gives the weighted mean height and the normal (0, 0, 1). Never NaN, never
         random. Gradients with respect to ``points`` and ``weights`` come from a C++ backward
-        pass (no double backward).
+        pass (no double backward). Off the CPU (e.g. CUDA) it runs as
+        :func:`graphfit.ops.reference.jet_fit_ref` in float64, differentiable by autograd.
 
     Example:
         >>> xy = torch.rand(4, 64, 2, dtype=torch.float64) - 0.5
@@ -87,6 +89,16 @@ def jet_fit(points: Tensor, weights: Tensor, order: int = 3) -> JetFit:
         >>> fit.beta[0, 1:].tolist()  # doctest: +ELLIPSIS
         [0.3..., -0.2...]
     """
+    if not on_cpu(points, weights):
+        from graphfit.ops.reference import jet_fit_ref  # it imports this module's types
+
+        # In float64, as the C++ kernel solves, so the order rule decides the same way.
+        fit = jet_fit_ref(points.double(), weights.double(), int(order))
+        return fit._replace(
+            beta=fit.beta.to(points.dtype),
+            normal=fit.normal.to(points.dtype),
+            neighbor_normals=fit.neighbor_normals.to(points.dtype),
+        )
     return JetFit(*torch.ops.graphfit.jet_fit(points, weights, int(order)))
 
 

@@ -1,0 +1,117 @@
+"""Off the CPU, the operators run as their pure-PyTorch twins (graphfit/ops/_device.py): the same
+results as the C++ kernels (checked on the CPU by routing CPU tensors the same way), a model that
+runs on another device end to end, and, where a GPU exists, CUDA against CPU."""
+
+import pytest
+import torch
+
+from graphfit.nn import GraphFit, GraphFitConfig
+from graphfit.ops import (
+    _edge_mlp,
+    _edges,
+    _jet,
+    edge_features,
+    edge_mlp_max,
+    feature_knn,
+    jet_fit,
+    reference,
+)
+from graphfit.synthetic import height_field_patches
+
+TINY = GraphFitConfig.tiny()
+OP_MODULES = (_edge_mlp, _edges, _jet)
+REFERENCES = ("feature_knn_ref", "edge_features_ref", "jet_fit_ref", "edge_mlp_max_ref")
+
+
+@pytest.fixture
+def routed_off_the_cpu(monkeypatch):
+    """The operators' device test answers "not on the CPU", so CPU tensors take the route that
+    CUDA tensors take. Yields the number of calls each reference twin has had."""
+    for module in OP_MODULES:
+        monkeypatch.setattr(module, "on_cpu", lambda *tensors: False)
+    calls = dict.fromkeys(REFERENCES, 0)
+
+    def counted(name, twin):
+        def call(*args, **kwargs):
+            calls[name] += 1
+            return twin(*args, **kwargs)
+
+        return call
+
+    for name in REFERENCES:
+        monkeypatch.setattr(reference, name, counted(name, getattr(reference, name)))
+    yield calls
+
+
+def test_the_reference_route_matches_the_kernels(generator, request):
+    features = torch.randn(3, 8, 40, generator=generator)
+    coefficients = 0.5 * torch.randn(3, 6, generator=generator, dtype=torch.float64)
+    points = height_field_patches(coefficients, 64, generator, 0.01).float()
+    weights = torch.rand(3, 64, generator=generator)
+    idx = feature_knn(features, 6)
+    layer = [torch.randn(5, 8, generator=generator)], [torch.randn(3, 40, 5, generator=generator)]
+    by_point = features.transpose(1, 2)
+    kernels = (
+        feature_knn(features, 6),
+        edge_features(features, 6),
+        jet_fit(points, weights, 3),
+        edge_mlp_max(by_point, by_point, idx, *layer, 0.2),
+    )
+    calls = request.getfixturevalue("routed_off_the_cpu")
+    routed = (
+        feature_knn(features, 6),
+        edge_features(features, 6),
+        jet_fit(points, weights, 3),
+        edge_mlp_max(by_point, by_point, idx, *layer, 0.2),
+    )
+    assert torch.equal(routed[0], kernels[0])
+    assert torch.equal(routed[1].idx, kernels[1].idx)
+    assert torch.equal(routed[1].edges, kernels[1].edges)
+    for name in ("beta", "normal", "neighbor_normals"):
+        actual, expected = getattr(routed[2], name), getattr(kernels[2], name)
+        assert actual.dtype == torch.float32, name  # solved in float64, returned as the input
+        torch.testing.assert_close(actual, expected, rtol=1e-5, atol=1e-5, msg=name)
+    assert torch.equal(routed[2].fitted_order, kernels[2].fitted_order)
+    torch.testing.assert_close(routed[3], kernels[3], rtol=1e-5, atol=1e-5)
+    assert all(count >= 1 for count in calls.values()), calls
+
+
+def test_the_reference_route_is_differentiable(generator, routed_off_the_cpu):
+    """Training off the CPU: gradients through the routed jet fit and edge features."""
+    points = torch.randn(2, 32, 3, generator=generator, dtype=torch.float64, requires_grad=True)
+    weights = torch.rand(2, 32, generator=generator, dtype=torch.float64, requires_grad=True)
+    torch.autograd.gradcheck(lambda p, w: jet_fit(p, w, 2).normal, (points, weights))
+    features = torch.randn(2, 4, 12, generator=generator, dtype=torch.float64, requires_grad=True)
+    torch.autograd.gradcheck(lambda f: edge_features(f, 3).edges, (features,))
+
+
+def test_model_runs_on_another_device():
+    """Nothing in the model is tied to the CPU: on the meta device (tensors without data) it
+    trains (gradients reach the parameters) and infers, fused path and batch of one included,
+    every output where its inputs are."""
+    model = GraphFit(TINY).to("meta")
+    points = torch.empty(3, TINY.points_per_patch, 3, device="meta")
+    output = model(points)
+    output.normal.sum().backward()
+    assert all(p.grad is not None and p.grad.device.type == "meta" for p in model.parameters())
+    model.eval()
+    with torch.inference_mode():
+        for batch in (points, points[:1]):
+            output = model(batch)
+            assert output.normal.shape == (len(batch), 3)
+            assert all(t.device.type == "meta" for t in output if t is not None)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_matches_cpu(generator):
+    torch.manual_seed(0)
+    model = GraphFit(TINY).eval()
+    coefficients = 0.5 * torch.randn(4, 6, generator=generator, dtype=torch.float64)
+    points = height_field_patches(coefficients, TINY.points_per_patch, generator, 0.02).float()
+    with torch.no_grad():
+        expected = model(points)
+        actual = model.cuda()(points.cuda())
+    for name in ("normal", "weights", "beta"):
+        torch.testing.assert_close(
+            getattr(actual, name).cpu(), getattr(expected, name), rtol=1e-4, atol=1e-4
+        )
