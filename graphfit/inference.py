@@ -202,6 +202,11 @@ def estimate_normals(
             float (N, 3) array, non-finite coordinates, fewer points than the model's patch
             (``model.config.neighbors_per_patch``), bad indices or a bad batch size.
 
+    Degenerate clouds are not errors, and never give NaN: duplicate points are neighbours like
+    any other; a planar cloud gets the plane's normal; where a neighbourhood is a line (or a
+    single point repeated) no normal is defined, and the result is a finite unit vector that
+    carries no meaning.
+
     Example:
         >>> normals = estimate_normals(np.random.rand(5000, 3), progress=False)
     """

@@ -84,11 +84,25 @@ def test_invariant_to_batch_size_and_threads(tiny_model, cloud, thread_counts):
         assert angle_errors_deg(threaded, reference).max() < 1e-3
 
 
-def test_duplicates_and_planar_clouds_give_finite_normals(tiny_model, rng):
-    plane = np.concatenate([rng.uniform(-1, 1, (300, 2)), np.zeros((300, 1))], 1)
-    duplicated = np.concatenate([plane, plane])
-    normals = estimate_normals(duplicated, model=tiny_model, progress=False)
-    assert np.isfinite(normals).all()
+def test_duplicates_and_planar_clouds_give_the_plane_normal(rng):
+    """Every point twice, on the plane z = 0: the shipped model gives +-z (measured: RMSE 0.5
+    degrees, 5.3 at worst, on the border where patches are one-sided)."""
+    plane = np.concatenate([rng.uniform(-1, 1, (600, 2)), np.zeros((600, 1))], 1)
+    normals = estimate_normals(np.concatenate([plane, plane]), progress=False)
+    errors = angle_errors_deg(normals, np.broadcast_to([0.0, 0.0, 1.0], normals.shape))
+    assert np.sqrt(np.mean(errors**2)) < 1.5 and errors.max() < 8.0
+
+
+@pytest.mark.parametrize("points", ["line", "one point"])
+def test_clouds_without_a_normal_give_finite_unit_vectors(tiny_model, rng, points):
+    """A line (or one point repeated) defines no normal: the documented behaviour is a finite
+    unit vector, never NaN."""
+    if points == "line":
+        cloud = rng.uniform(-1, 1, (300, 1)) * np.array([0.3, -0.5, 0.8]) + 7.0
+    else:
+        cloud = np.full((300, 3), 2.5)
+    normals = estimate_normals(cloud, model=tiny_model, progress=False)
+    np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-9)
 
 
 def test_oriented_normals_point_outward_on_a_sphere(tiny_model, generator):
