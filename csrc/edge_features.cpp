@@ -28,8 +28,7 @@ constexpr int64_t kPlanesPerTask = 8;
 //
 // An insertion into sorted arrays, behind one comparison with the last kept key: offered in an
 // order unrelated to their keys, most candidates are rejected by it (about
-// capacity * ln(count / capacity) are kept among count). For the graph layers' k = 20 of 128 it
-// ran 25% faster than std::nth_element and a sort of (key, index) pairs.
+// capacity * ln(count / capacity) are kept among count).
 template <typename scalar_t>
 class NearestCandidates {
  public:
@@ -37,9 +36,8 @@ class NearestCandidates {
 
   void clear() { size_ = 0; }
 
+  // `key` must not be NaN.
   void offer(scalar_t key, int64_t index) {
-    // A NaN (from features so large that the key overflows) would break the order: it ranks last.
-    if (std::isnan(key)) key = std::numeric_limits<scalar_t>::infinity();
     const int64_t capacity = static_cast<int64_t>(keys_.size());
     if (size_ == capacity && (capacity == 0 || !(key < keys_[capacity - 1]))) return;
     int64_t position = size_ < capacity ? size_++ : capacity - 1;
@@ -61,6 +59,39 @@ class NearestCandidates {
   int64_t size_ = 0;
 };
 
+// Lanes of key_bound. Fewer lanes keep deeper rankings and so give a tighter bound, more lanes
+// vectorise better: for k = 20 of 128, 4 lanes ran fastest of 1, 2, 4, 8 and 16 (and made the
+// search 1.6x faster than offering every candidate).
+constexpr int64_t kLanes = 4;
+// The deepest per-lane ranking key_bound keeps; beyond it (k > 33) it bounds nothing.
+constexpr int64_t kMaxDepth = 8;
+
+// An upper bound on the `rank`-th smallest of keys[0, count), count a multiple of kLanes (padded
+// with +inf), keys free of NaN. Each lane (the keys j = l mod kLanes) keeps its `depth` smallest by
+// branch-free min/max steps, depth = ceil(rank / kLanes); at least depth * kLanes >= rank keys are
+// <= the largest of the lanes' depth-th smallest. Only the candidates under this bound need
+// ranking: about twice the rank, instead of all of them. +inf when depth > kMaxDepth.
+template <typename scalar_t>
+scalar_t key_bound(const scalar_t* keys, int64_t count, int64_t rank) {
+  constexpr scalar_t kInfinity = std::numeric_limits<scalar_t>::infinity();
+  const int64_t depth = (rank + kLanes - 1) / kLanes;
+  if (rank == 0 || depth > kMaxDepth) return kInfinity;
+  scalar_t smallest[kMaxDepth][kLanes];
+  std::fill(&smallest[0][0], &smallest[0][0] + kMaxDepth * kLanes, kInfinity);
+  for (int64_t start = 0; start < count; start += kLanes) {
+    scalar_t carried[kLanes];  // what each lane still has to place
+    std::copy(keys + start, keys + start + kLanes, carried);
+    for (int64_t level = 0; level < depth; ++level) {
+      for (int64_t lane = 0; lane < kLanes; ++lane) {
+        const scalar_t low = std::min(smallest[level][lane], carried[lane]);
+        carried[lane] = std::max(smallest[level][lane], carried[lane]);
+        smallest[level][lane] = low;
+      }
+    }
+  }
+  return *std::max_element(smallest[depth - 1], smallest[depth - 1] + kLanes);
+}
+
 template <typename scalar_t>
 void find_neighbors(const at::Tensor& features, int64_t k, at::Tensor& idx) {
   const int64_t batch = features.size(0);
@@ -74,15 +105,25 @@ void find_neighbors(const at::Tensor& features, int64_t k, at::Tensor& idx) {
   int64_t* idx_data = idx.data_ptr<int64_t>();
 
   at::parallel_for(0, batch * points, kRowsPerTask, [&](int64_t begin, int64_t end) {
+    constexpr scalar_t kInfinity = std::numeric_limits<scalar_t>::infinity();
     NearestCandidates<scalar_t> nearest(k - 1);  // the point itself comes first, not kept here
+    std::vector<scalar_t> keys((points + kLanes - 1) / kLanes * kLanes, kInfinity);
     for (int64_t row = begin; row < end; ++row) {
       const int64_t b = row / points;
       const int64_t i = row % points;
       const scalar_t* g = gram_data + row * points;
       const scalar_t* norms = norm_data + b * points;
+      for (int64_t j = 0; j < points; ++j) {
+        // Finite features can still overflow the key; a NaN would break the order: it ranks
+        // last.
+        const scalar_t key = norms[j] - 2 * g[j];
+        keys[j] = std::isnan(key) ? kInfinity : key;
+      }
+      keys[i] = kInfinity;  // i is not its own candidate (it goes first)
+      const scalar_t bound = key_bound(keys.data(), static_cast<int64_t>(keys.size()), k - 1);
       nearest.clear();
       for (int64_t j = 0; j < points; ++j) {
-        if (j != i) nearest.offer(norms[j] - 2 * g[j], j);
+        if (j != i && keys[j] <= bound) nearest.offer(keys[j], j);
       }
       int64_t* out = idx_data + row * k;
       out[0] = i;
