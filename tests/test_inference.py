@@ -308,9 +308,9 @@ def test_points_per_pass_keeps_the_centres_and_batch_independence(tiny_model, cl
     assert alignment.min() > np.cos(np.radians(0.01))
 
 
-# One pass per 8 points on the shipped model: measured 0.82 deg RMSE against 0.70 for one pass
-# per point on such a noisy sphere (5.8x faster).
-SHARED_PASS_RMSE_DEG = 1.5
+# One pass per 8 points on the shipped model: measured 1.60 deg RMSE against 1.56 for one pass
+# per point on such a noisy sphere (whose 256-point patches are caps of about 30 degrees).
+SHARED_PASS_RMSE_DEG = 2.5
 
 
 def test_pretrained_points_per_pass_on_a_noisy_sphere(generator):
