@@ -228,7 +228,7 @@ def test_pretrained_model_on_a_noisy_sphere(generator):
 
 
 # The network was trained for normals, not curvature: its jets come out flatter than a sphere
-# (measured with the shipped model on such a cloud: |k r| - 1 about -0.19 on average, -0.27 at
+# (measured with the shipped model on such a cloud: |k r| - 1 about -0.19 on average, -0.30 at
 # worst).
 CURVATURE_MEAN_TOLERANCE = 0.25
 CURVATURE_MAX_TOLERANCE = 0.35
