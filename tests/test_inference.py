@@ -262,7 +262,7 @@ def test_pretrained_curvatures_on_a_sphere(generator):
     torch.testing.assert_close(unoriented, expected)
 
 
-# bfloat16 products in the network: measured 0.02 degrees mean, 0.07 max on a scan-like cloud.
+# bfloat16 products in the network: measured 0.02 degrees mean, 0.1 max on a scan-like cloud.
 BFLOAT16_MAX_DEG = 0.5
 
 
