@@ -63,8 +63,9 @@ class NearestCandidates {
 // vectorise better: for k = 20 of 128, 4 lanes ran fastest of 1, 2, 4, 8 and 16 (and made the
 // search 1.6x faster than offering every candidate).
 constexpr int64_t kLanes = 4;
-// The deepest per-lane ranking key_bound keeps; beyond it (k > 33) it bounds nothing.
-constexpr int64_t kMaxDepth = 8;
+// The deepest per-lane ranking key_bound keeps; beyond it (k > 65) it bounds nothing. At the
+// paper preset's k = 40 of 500 the bound made the search 1.2x faster.
+constexpr int64_t kMaxDepth = 16;
 
 // An upper bound on the `rank`-th smallest of keys[0, count), count a multiple of kLanes (padded
 // with +inf), keys free of NaN. Each lane (the keys j = l mod kLanes) keeps its `depth` smallest by

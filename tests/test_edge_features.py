@@ -106,10 +106,10 @@ def test_empty_batch():
     assert out.idx.shape == (0, 10, 3) and out.edges.shape == (0, 8, 10, 3)
 
 
-@pytest.mark.parametrize("k", [5, 20, 33, 34])
+@pytest.mark.parametrize("k", [5, 20, 40, 65, 66])
 def test_feature_knn_ties_across_the_candidate_bound(k):
     """Many exactly equal distances (integer features in a few clusters): the candidates the
-    search ranks (those under its per-lane bound, for k <= 33) keep every tie, and ties go to
+    search ranks (those under its per-lane bound, for k <= 65) keep every tie, and ties go to
     the lower index, as in the reference."""
     features = (torch.arange(96) % 3).double().view(1, 1, 96).expand(2, 4, 96).contiguous()
     features[1, 0] += torch.arange(96) % 5
