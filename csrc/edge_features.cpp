@@ -22,6 +22,9 @@ constexpr const char* kKnnOp = "feature_knn";
 constexpr int64_t kRowsPerTask = 64;
 constexpr int64_t kPlanesPerTask = 8;
 
+template <typename scalar_t>
+constexpr scalar_t kInfinity = std::numeric_limits<scalar_t>::infinity();
+
 // The `capacity` nearest candidates of one point, in order of (key, index): a strict total order,
 // so the kept set and its order are unique. key = |f_j|^2 - 2 <f_i, f_j> ranks j like
 // |f_j - f_i|^2. Candidates must be offered in increasing index order, which settles ties.
@@ -74,11 +77,10 @@ constexpr int64_t kMaxDepth = 16;
 // ranking: about twice the rank, instead of all of them. +inf when depth > kMaxDepth.
 template <typename scalar_t>
 scalar_t key_bound(const scalar_t* keys, int64_t count, int64_t rank) {
-  constexpr scalar_t kInfinity = std::numeric_limits<scalar_t>::infinity();
   const int64_t depth = (rank + kLanes - 1) / kLanes;
-  if (rank == 0 || depth > kMaxDepth) return kInfinity;
+  if (rank == 0 || depth > kMaxDepth) return kInfinity<scalar_t>;
   scalar_t smallest[kMaxDepth][kLanes];
-  std::fill(&smallest[0][0], &smallest[0][0] + kMaxDepth * kLanes, kInfinity);
+  std::fill(&smallest[0][0], &smallest[0][0] + kMaxDepth * kLanes, kInfinity<scalar_t>);
   for (int64_t start = 0; start < count; start += kLanes) {
     scalar_t carried[kLanes];  // what each lane still has to place
     std::copy(keys + start, keys + start + kLanes, carried);
@@ -106,9 +108,8 @@ void find_neighbors(const at::Tensor& features, int64_t k, at::Tensor& idx) {
   int64_t* idx_data = idx.data_ptr<int64_t>();
 
   at::parallel_for(0, batch * points, kRowsPerTask, [&](int64_t begin, int64_t end) {
-    constexpr scalar_t kInfinity = std::numeric_limits<scalar_t>::infinity();
     NearestCandidates<scalar_t> nearest(k - 1);  // the point itself comes first, not kept here
-    std::vector<scalar_t> keys((points + kLanes - 1) / kLanes * kLanes, kInfinity);
+    std::vector<scalar_t> keys((points + kLanes - 1) / kLanes * kLanes, kInfinity<scalar_t>);
     for (int64_t row = begin; row < end; ++row) {
       const int64_t b = row / points;
       const int64_t i = row % points;
@@ -118,9 +119,9 @@ void find_neighbors(const at::Tensor& features, int64_t k, at::Tensor& idx) {
         // Finite features can still overflow the key; a NaN would break the order: it ranks
         // last.
         const scalar_t key = norms[j] - 2 * g[j];
-        keys[j] = std::isnan(key) ? kInfinity : key;
+        keys[j] = std::isnan(key) ? kInfinity<scalar_t> : key;
       }
-      keys[i] = kInfinity;  // i is not its own candidate (it goes first)
+      keys[i] = kInfinity<scalar_t>;  // i is not its own candidate (it goes first)
       const scalar_t bound = key_bound(keys.data(), static_cast<int64_t>(keys.size()), k - 1);
       nearest.clear();
       for (int64_t j = 0; j < points; ++j) {

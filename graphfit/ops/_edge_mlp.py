@@ -53,15 +53,12 @@ def edge_mlp_max(
         >>> edge_mlp_max(f, f, idx, [torch.randn(8, 4)], [torch.zeros(2, 16, 8)], 0.2).shape
         torch.Size([2, 16, 8])
     """
+    args = (per_neighbor, per_center, idx, list(weights), list(shifts), float(negative_slope))
     if not on_cpu(per_neighbor, per_center, idx, *weights, *shifts):
         from graphfit.ops.reference import edge_mlp_max_ref  # it imports the ops' types
 
-        return edge_mlp_max_ref(
-            per_neighbor, per_center, idx, list(weights), list(shifts), float(negative_slope)
-        ).contiguous()
-    return torch.ops.graphfit.edge_mlp_max(
-        per_neighbor, per_center, idx, list(weights), list(shifts), float(negative_slope)
-    )
+        return edge_mlp_max_ref(*args).contiguous()
+    return torch.ops.graphfit.edge_mlp_max(*args)
 
 
 @torch.library.register_fake("graphfit::edge_mlp_max")
