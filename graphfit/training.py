@@ -104,6 +104,10 @@ MODEL_PRESETS = {
 }
 _PRESET_KEY = "preset"
 
+#: Model fields that a fine-tuning run (``init_checkpoint``) may change: they pick the points of
+#: a patch, or the operators the model runs on, but not the network's parameters.
+_FINE_TUNABLE_MODEL_FIELDS = ("points_per_patch", "patch_neighbors", "use_reference_ops")
+
 #: TrainConfig fields that only steer how a run is executed, not what it computes: a run may be
 #: resumed with other values for these (every other field must match the saved config).
 RUN_CONTROL_FIELDS = (
@@ -313,7 +317,9 @@ class TrainConfig(SerializableConfig):
         init_checkpoint: a checkpoint of :func:`graphfit.nn.save_checkpoint` (e.g. the shipped
             ``graphfit/pretrained/graphfit_small.pt``) whose weights, BatchNorm statistics
             included, replace the random initialisation: the run fine-tunes that model with
-            this config's schedule. Its model config must equal ``model``. None: start from
+            this config's schedule. Its model config must equal ``model`` except in the patch
+            sampling fields (``points_per_patch``, ``patch_neighbors``) and
+            ``use_reference_ops``, which do not change the parameters. None: start from
             the seeded random initialisation.
 
     Raises:
@@ -897,10 +903,12 @@ def _initial_weights(config: TrainConfig) -> dict[str, Tensor]:
     if not path.is_file():
         raise FileNotFoundError(f"train: init_checkpoint not found: {path}")
     initial = GraphFit.from_checkpoint(path)
-    if initial.config != config.model:
+    same_fields = {name: getattr(config.model, name) for name in _FINE_TUNABLE_MODEL_FIELDS}
+    if dataclasses.replace(initial.config, **same_fields) != config.model:
         raise ValueError(
             f"train: init_checkpoint {path} holds a model of another config "
-            f"({initial.config}), expected {config.model}"
+            f"({initial.config}), expected {config.model} (up to the fields "
+            f"{list(_FINE_TUNABLE_MODEL_FIELDS)})"
         )
     return initial.state_dict()
 

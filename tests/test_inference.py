@@ -85,8 +85,9 @@ def test_invariant_to_batch_size_and_threads(tiny_model, cloud, thread_counts):
 
 
 def test_duplicates_and_planar_clouds_give_the_plane_normal(rng):
-    """Every point twice, on the plane z = 0: the shipped model gives +-z (measured: RMSE 0.5
-    degrees, 5.3 at worst, on the border where patches are one-sided)."""
+    """Every point twice, on the plane z = 0: the shipped model gives +-z (measured: RMSE 0.26
+    degrees, 1.0 at worst, on the border where patches are one-sided; 0.5 and 5.4 for the
+    model shipped before)."""
     plane = np.concatenate([rng.uniform(-1, 1, (600, 2)), np.zeros((600, 1))], 1)
     normals = estimate_normals(np.concatenate([plane, plane]), progress=False)
     errors = angle_errors_deg(normals, np.broadcast_to([0.0, 0.0, 1.0], normals.shape))
@@ -215,7 +216,8 @@ def test_errors(tiny_model, points, kwargs, error, message):
         estimate_normals(points, model=tiny_model, progress=False, **kwargs)
 
 
-# The shipped model on a noisy sphere it never saw: RMSE bound in degrees.
+# The shipped model on a noisy sphere it never saw: RMSE bound in degrees (measured 1.19; 1.05
+# for the model shipped before).
 PRETRAINED_SPHERE_RMSE_DEG = 6.0
 
 
@@ -228,8 +230,8 @@ def test_pretrained_model_on_a_noisy_sphere(generator):
 
 
 # The network was trained for normals, not curvature: its jets come out flatter than a sphere
-# (measured with the shipped model on such a cloud: |k r| - 1 about -0.19 on average, -0.30 at
-# worst).
+# (measured with the shipped model on such a cloud: |k r| - 1 about -0.10 on average, -0.19 at
+# worst; -0.19 and -0.30 for the model shipped before).
 CURVATURE_MEAN_TOLERANCE = 0.25
 CURVATURE_MAX_TOLERANCE = 0.35
 
@@ -308,9 +310,9 @@ def test_points_per_pass_keeps_the_centres_and_batch_independence(tiny_model, cl
     assert alignment.min() > np.cos(np.radians(0.01))
 
 
-# One pass per 8 points on the shipped model: measured 1.60 deg RMSE against 1.56 for one pass
-# per point on such a noisy sphere (whose 256-point patches are caps of about 30 degrees).
-SHARED_PASS_RMSE_DEG = 2.5
+# One pass per 8 points on the shipped model: measured 1.15 deg RMSE against 1.11 for one pass
+# per point on such a noisy sphere (whose 160-neighbour patches are caps of about 23 degrees).
+SHARED_PASS_RMSE_DEG = 1.5
 
 
 def test_pretrained_points_per_pass_on_a_noisy_sphere(generator):

@@ -559,8 +559,8 @@ def test_resume_rejects_another_config(dataset, tmp_path):
 
 def test_init_checkpoint_starts_from_its_weights(dataset, tmp_path):
     """A fine-tuning run starts from the given weights (BatchNorm statistics included), not from
-    the seeded initialisation; a checkpoint of another model config or a missing file is an
-    error."""
+    the seeded initialisation, also when it samples its patches otherwise; a checkpoint of
+    another network or a missing file is an error."""
     first = train(_config(dataset, tmp_path / "first", max_steps=2), progress=False)
     tuned = _config(dataset, tmp_path / "tuned", init_checkpoint=str(first), learning_rate=1e-12)
     path = train(tuned, progress=False)
@@ -571,6 +571,18 @@ def test_init_checkpoint_starts_from_its_weights(dataset, tmp_path):
     for name, value in GraphFit.from_checkpoint(path).named_parameters():
         torch.testing.assert_close(value, start[name], rtol=0, atol=1e-9, msg=name)
         assert value.numel() < 4 or not torch.equal(value, fresh[name]), name
+    # Another patch sampling keeps the parameters: a run may fine-tune the model to it.
+    resampled = _config(
+        dataset,
+        tmp_path / "resampled",
+        init_checkpoint=str(first),
+        learning_rate=1e-12,
+        **{"model.patch_neighbors": 48},
+    )
+    resampled_model = GraphFit.from_checkpoint(train(resampled, progress=False))
+    assert resampled_model.config.neighbors_per_patch == 48
+    for name, value in resampled_model.named_parameters():
+        torch.testing.assert_close(value, start[name], rtol=0, atol=1e-9, msg=name)
     other = _config(dataset, tmp_path / "other", init_checkpoint=str(first), model="small")
     with pytest.raises(ValueError, match=r"init_checkpoint .* holds a model of another config"):
         train(other, progress=False)

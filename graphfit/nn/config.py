@@ -240,7 +240,9 @@ class GraphFitConfig(SerializableConfig):
         k1 = 20, k2 = 10 (the graph blocks scale with k). 939,528 parameters and 0.136 GFLOP per
         patch forward (0.224 with the EdgeConv written out). The
         128 points are drawn from the 256 nearest neighbours (``patch_neighbors``), so that the
-        patch spans the support of the paper's 256-point model at half its cost.
+        patch spans the support of the paper's 256-point model at half its cost. The shipped
+        model was trained from this preset, then fine-tuned to 160 neighbours, which measured
+        better on clean and unevenly sampled data (graphfit/pretrained/README.md).
 
         FLOPs (all presets) are those of torch.utils.flop_counter.FlopCounterMode on one patch in
         eval mode, 2 per multiply-add of the matrix products, for the model as it runs on the
