@@ -5,7 +5,7 @@ import numpy as np
 from graphfit.demo import load_demo_cloud, run_demo
 
 # Bound on the shipped model's RMSE (degrees) on the demo cloud (pinion, 0.125% noise; measured
-# 11.1 for the shipped checkpoint, where PCA at its best k, chosen with the ground truth, has 12.3).
+# 11.3 for the shipped checkpoint, where PCA at its best k, chosen with the ground truth, has 12.3).
 DEMO_MODEL_RMSE_DEG = 16.0
 
 

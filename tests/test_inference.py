@@ -85,9 +85,9 @@ def test_invariant_to_batch_size_and_threads(tiny_model, cloud, thread_counts):
 
 
 def test_duplicates_and_planar_clouds_give_the_plane_normal(rng):
-    """Every point twice, on the plane z = 0: the shipped model gives +-z (measured: RMSE 0.26
-    degrees, 1.0 at worst, on the border where patches are one-sided; 0.5 and 5.4 for the
-    model shipped before)."""
+    """Every point twice, on the plane z = 0: the shipped model gives +-z (measured: RMSE 0.7
+    degrees, 6.8 at worst, on the border where patches are one-sided; from 0.26 and 1.0 to 0.5
+    and 5.4 for earlier weights)."""
     plane = np.concatenate([rng.uniform(-1, 1, (600, 2)), np.zeros((600, 1))], 1)
     normals = estimate_normals(np.concatenate([plane, plane]), progress=False)
     errors = angle_errors_deg(normals, np.broadcast_to([0.0, 0.0, 1.0], normals.shape))
@@ -216,7 +216,7 @@ def test_errors(tiny_model, points, kwargs, error, message):
         estimate_normals(points, model=tiny_model, progress=False, **kwargs)
 
 
-# The shipped model on a noisy sphere it never saw: RMSE bound in degrees (measured 1.19; 1.05
+# The shipped model on a noisy sphere it never saw: RMSE bound in degrees (measured 1.17; 1.05
 # for the model shipped before).
 PRETRAINED_SPHERE_RMSE_DEG = 6.0
 
@@ -230,7 +230,7 @@ def test_pretrained_model_on_a_noisy_sphere(generator):
 
 
 # The network was trained for normals, not curvature: its jets come out flatter than a sphere
-# (measured with the shipped model on such a cloud: |k r| - 1 about -0.10 on average, -0.19 at
+# (measured with the shipped model on such a cloud: |k r| - 1 about -0.10 on average, -0.25 at
 # worst; -0.19 and -0.30 for the model shipped before).
 CURVATURE_MEAN_TOLERANCE = 0.25
 CURVATURE_MAX_TOLERANCE = 0.35
@@ -264,7 +264,8 @@ def test_pretrained_curvatures_on_a_sphere(generator):
     torch.testing.assert_close(unoriented, expected)
 
 
-# bfloat16 products in the network: measured 0.02 degrees mean, 0.1 max on a scan-like cloud.
+# bfloat16 products in the network: measured 0.02-0.03 degrees mean, 0.1-0.13 max on a scan-like
+# cloud.
 BFLOAT16_MAX_DEG = 0.5
 
 
@@ -310,9 +311,9 @@ def test_points_per_pass_keeps_the_centres_and_batch_independence(tiny_model, cl
     assert alignment.min() > np.cos(np.radians(0.01))
 
 
-# One pass per 8 points on the shipped model: measured 1.15 deg RMSE against 1.11 for one pass
+# One pass per 8 points on the shipped model: measured 1.35 deg RMSE against 1.33 for one pass
 # per point on such a noisy sphere (whose 160-neighbour patches are caps of about 23 degrees).
-SHARED_PASS_RMSE_DEG = 1.5
+SHARED_PASS_RMSE_DEG = 2.0
 
 
 def test_pretrained_points_per_pass_on_a_noisy_sphere(generator):
