@@ -179,8 +179,8 @@ def estimate_normals(
         precision: "float32" (default) or "bfloat16": the network's matrix products under CPU
             autocast in bfloat16 (the kNN, the fused edge kernel and the jet stay in float32).
             It pays only on CPUs with native bfloat16 (AVX-512 BF16, AMX); on AVX2 it is several
-            times slower. Measured cost: normals within 0.02 degrees of float32 on average
-            (0.1 at worst) on a scan-like cloud (benchmarks/bench_inference.py).
+            times slower. Measured cost: normals within 0.02-0.03 degrees of float32 on average
+            (0.13 at worst) on a scan-like cloud (benchmarks/bench_inference.py).
         points_per_pass: how many of the requested points one network pass serves. 1 (the
             method as published): every point is the centre of its own patch. m > 1: centres
             are chosen greedily (in a fixed random order) so that each requested point is

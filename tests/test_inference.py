@@ -86,8 +86,8 @@ def test_invariant_to_batch_size_and_threads(tiny_model, cloud, thread_counts):
 
 def test_duplicates_and_planar_clouds_give_the_plane_normal(rng):
     """Every point twice, on the plane z = 0: the shipped model gives +-z (measured: RMSE 0.7
-    degrees, 6.8 at worst, on the border where patches are one-sided; from 0.26 and 1.0 to 0.5
-    and 5.4 for earlier weights)."""
+    degrees, 6.8 at worst, on the border where patches are one-sided; earlier weights measured
+    0.26 to 0.5, and 1.0 to 5.4 at worst)."""
     plane = np.concatenate([rng.uniform(-1, 1, (600, 2)), np.zeros((600, 1))], 1)
     normals = estimate_normals(np.concatenate([plane, plane]), progress=False)
     errors = angle_errors_deg(normals, np.broadcast_to([0.0, 0.0, 1.0], normals.shape))
@@ -313,7 +313,7 @@ def test_points_per_pass_keeps_the_centres_and_batch_independence(tiny_model, cl
 
 # One pass per 8 points on the shipped model: measured 1.35 deg RMSE against 1.33 for one pass
 # per point on such a noisy sphere (whose 160-neighbour patches are caps of about 23 degrees).
-SHARED_PASS_RMSE_DEG = 2.0
+SHARED_PASS_RMSE_DEG = 1.5
 
 
 def test_pretrained_points_per_pass_on_a_noisy_sphere(generator):
