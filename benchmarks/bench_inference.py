@@ -5,10 +5,11 @@ operators, and the network's achieved GFLOP/s next to this machine's float32 mat
     python benchmarks/bench_inference.py [--quick]
 
 A full 1M-point scan is the neighbourhood; normals are timed on the same fixed random subset
-of its points for both paths (the whole cloud would take hours on the reference path), kd-tree
-build included. Both paths are first checked to agree within 0.1 degree. What a call for all
-the scan's normals would reach is projected from the same runs: the kd-tree, timed on its own,
-is built once per call, and the rest of each call's time counts as per-point work.
+of its points for both paths (the whole cloud would take hours on the reference path), on the
+model's own patches (``patch_neighbors="model"``), kd-tree build included. Both paths are first
+checked to agree within 0.1 degree. What a call for all the scan's normals would reach is
+projected from the same runs: the kd-tree, timed on its own, is built once per call, and the
+rest of each call's time counts as per-point work.
 
 Then the network alone, one speed-up step at a time, on the same batch of patches (the default
 batch size): the model as written on the reference operators; BatchNorm folded; the C++
@@ -20,6 +21,8 @@ float32 matrix products (the evidence for the precision default).
 Last, the speed/accuracy trade-off of ``points_per_pass`` (one network pass serving several
 nearby points through the centre's jet) on the demo cloud (the pinion mesh, sharp gear teeth,
 0.125% noise): angle RMSE against the triangles' normals at each number of points per pass.
+That and the peak memory of a 10M-point cloud run estimate_normals as users do, with the
+default ``patch_neighbors="auto"``.
 
 For context, Open3D's PCA normals at k = 30 and k = 256 on the whole cloud, when Open3D is
 installed (``pip install open3d==0.20.0``; on Debian it also needs ``apt-get install
@@ -38,7 +41,12 @@ from torch.utils.flop_counter import FlopCounterMode
 from graphfit.baselines import pca_normals
 from graphfit.data.patches import make_patches
 from graphfit.demo import load_demo_cloud
-from graphfit.inference import DEFAULT_BATCH_SIZE, estimate_normals, load_pretrained
+from graphfit.inference import (
+    DEFAULT_BATCH_SIZE,
+    estimate_normals,
+    load_pretrained,
+    patch_sampling,
+)
 from graphfit.metrics import angle_errors_deg, rmse_deg
 from graphfit.nn import GraphFit, GraphFitOutput
 from graphfit.nn.layers import fold_batch_norm
@@ -53,6 +61,10 @@ QUICK_SIZE = (50_000, 128)
 LARGE_CLOUD = (10_000_000, 2048)
 QUICK_LARGE_CLOUD = (1_000_000, 256)
 CHECK_QUERIES = 128
+# The speed table runs both paths on the model's own patches (128 points from 160 neighbours),
+# the patches of the network-alone rows and of their GFLOP count; the sampling that the default
+# "auto" would choose for the cloud is printed next to it.
+SAMPLING = "model"
 AGREEMENT_DEG = 0.1
 MATMUL_SIZE = 2048
 # Emulated bfloat16 products run at a few GFLOP/s: a smaller size keeps that comparison short.
@@ -277,14 +289,15 @@ def main():
     reference.load_state_dict(model.state_dict())
 
     check = order[:CHECK_QUERIES]
-    ours = estimate_normals(cloud, check, model, progress=False)
-    theirs = estimate_normals(cloud, check, reference, progress=False)
+    ours = estimate_normals(cloud, check, model, progress=False, patch_neighbors=SAMPLING)
+    theirs = estimate_normals(cloud, check, reference, progress=False, patch_neighbors=SAMPLING)
     worst = float(angle_errors_deg(ours, theirs).max())
     assert worst < AGREEMENT_DEG, f"paths disagree by up to {worst:.3g} degrees"
     print(f"check: both paths agree within {worst:.2g} degrees on {CHECK_QUERIES} points")
 
     gflop = network_gflop_per_patch(model)
     config = model.config
+    automatic = patch_sampling(cloud, model=model)
     tree = KDTree(cloud)
     patches = make_patches(
         tree, order[:BATCH_SIZE], config.points_per_patch, config.neighbors_per_patch
@@ -292,7 +305,9 @@ def main():
     print(
         f"\ncloud {cloud_size:,} points; {queries:,} normals per call; model "
         f"{config.points_per_patch} points per patch from {config.neighbors_per_patch} "
-        f"neighbours, {gflop:.3f} GFLOP per patch (network)"
+        f"neighbours, {gflop:.3f} GFLOP per patch (network); the default patch_neighbors="
+        f"'auto' would take {automatic.points_per_patch} points from "
+        f"{automatic.patch_neighbors} neighbours here"
     )
     header = (
         f"{'threads':>7} {'graphfit pts/s':>15} {'reference pts/s':>16} {'speed-up':>9} "
@@ -306,7 +321,7 @@ def main():
         for network in (model, reference):
             call = functools.partial(
                 estimate_normals, cloud, order[:queries], network, num_threads=threads,
-                progress=False,
+                progress=False, patch_neighbors=SAMPLING,
             )  # fmt: skip
             call_seconds, peak_gb = peak_rss_during(call)
             seconds.append(call_seconds)

@@ -19,7 +19,7 @@ from graphfit import (
 )
 from graphfit._version import __version__
 from graphfit.evaluation import evaluate
-from graphfit.inference import estimate_normals, load_pretrained
+from graphfit.inference import estimate_normals, load_pretrained, patch_sampling
 from graphfit.nn import GraphFit, GraphFitConfig
 from graphfit.orient import orient_normals
 from graphfit.training import train
@@ -35,5 +35,6 @@ __all__ = [
     "nn",
     "ops",
     "orient_normals",
+    "patch_sampling",
     "train",
 ]

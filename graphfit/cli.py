@@ -44,6 +44,7 @@ def _estimate(args: argparse.Namespace) -> int:
         progress=not args.quiet,
         precision=args.precision,
         points_per_pass=args.points_per_pass,
+        patch_neighbors=args.patch_neighbors,
     )
     write_point_cloud(args.output, cloud.points, normals)
     if not args.quiet:
@@ -88,11 +89,31 @@ def _evaluate(args: argparse.Namespace) -> int:
         model=model,
         max_eval_points=args.max_eval_points,
         progress=not args.quiet,
+        patch_neighbors=args.patch_neighbors,
     )
     print(report.format_table())
     if args.json:
         report.to_json(args.json)
     return 0
+
+
+def _patch_neighbors(text: str) -> int | str:
+    """--patch-neighbors: "auto", "model" or an int (estimate_normals checks the value)."""
+    try:
+        return int(text)
+    except ValueError:
+        return text
+
+
+def _add_patch_neighbors(command: argparse.ArgumentParser) -> None:
+    command.add_argument(
+        "--patch-neighbors",
+        type=_patch_neighbors,
+        default="auto",
+        metavar="{auto,model,K}",
+        help="the model's patches: auto (sized from the cloud's noise level), model (the "
+        "model's own), or K: its points per patch drawn from K neighbours; default auto",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -150,6 +171,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar=("X", "Y", "Z"),
         help="position the normals face, for --orient viewpoint",
     )
+    _add_patch_neighbors(estimate)
     estimate.set_defaults(run=_estimate)
 
     prepare = commands.add_parser("prepare-data", help="sample a PCPNet-format dataset")
@@ -185,6 +207,7 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         help="evaluate the first N evaluation points of each shape (default: all)",
     )
+    _add_patch_neighbors(evaluation)
     evaluation.set_defaults(run=_evaluate)
 
     for command in (demo, estimate, prepare, train, evaluation):

@@ -11,7 +11,7 @@ import numpy as np
 from graphfit.baselines import CLASSICAL_KS, CLASSICAL_METHODS, classical_normals
 from graphfit.data.meshes import NOISE_LEVELS, add_gaussian_noise, load_mesh, sample_surface
 from graphfit.evaluation import Scores
-from graphfit.inference import estimate_normals, load_pretrained
+from graphfit.inference import estimate_normals, load_pretrained, patch_sampling
 from graphfit.io import write_point_cloud
 from graphfit.metrics import angle_errors_deg
 from graphfit.render import render_panels, write_png
@@ -77,11 +77,12 @@ def run_demo(output_dir: str | Path = "graphfit-demo", *, progress: bool = True)
             sweep[(method, best_k)],
         )
 
+    sampling = patch_sampling(cloud, model=model)
     print(
         f"demo cloud: {DEMO_MESH} ({len(cloud):,} points, noise 0.125% of the diagonal), "
         f"normals at {len(indices):,} of them; "
-        f"model: {model.config.points_per_patch} points from {model.config.neighbors_per_patch}"
-        " neighbours"
+        f"model: {sampling.points_per_patch} points per patch from {sampling.patch_neighbors}"
+        " neighbours (chosen from the noise level)"
     )
     print(f"{'method':<32} {'RMSE (deg)':>10} {'PGP5':>7} {'PGP10':>7} {'seconds':>8}")
     for name, (scores, seconds, _) in results.items():

@@ -44,7 +44,7 @@ from graphfit.baselines import (
 )
 from graphfit.data.meshes import SETTINGS
 from graphfit.data.pcpnet import PointCloudShape, read_shape, read_shape_list
-from graphfit.inference import estimate_normals
+from graphfit.inference import estimate_normals, required_points
 from graphfit.metrics import PGP_THRESHOLDS_DEG, pgp, rmse_deg
 from graphfit.nn import GraphFit
 
@@ -507,6 +507,7 @@ def _evaluate_shape(
     methods: tuple[str, ...],
     batch_size: int,
     max_eval_points: int | None,
+    patch_neighbors: int | str,
 ) -> ShapeResult:
     if shape.eval_indices is None:
         indices = np.arange(len(shape.points), dtype=np.int64)
@@ -522,7 +523,12 @@ def _evaluate_shape(
     if model is not None:  # estimate_normals builds its own (float32, centred) tree
         start = time.perf_counter()
         normals = estimate_normals(
-            shape.points, indices, model, batch_size=batch_size, progress=False
+            shape.points,
+            indices,
+            model,
+            batch_size=batch_size,
+            progress=False,
+            patch_neighbors=patch_neighbors,
         )
         seconds[MODEL_KEY] = time.perf_counter() - start
         scores[MODEL_KEY] = Scores.of(normals, gt)
@@ -547,6 +553,7 @@ def evaluate(
     setting_of: Callable[[str], str] = setting_of_shape,
     max_eval_points: int | None = None,
     progress: bool = True,
+    patch_neighbors: int | str = "auto",
 ) -> EvaluationReport:
     """Runs the PCPNet benchmark protocol on a list of shapes (see the module docstring).
 
@@ -567,6 +574,9 @@ def evaluate(
         max_eval_points: evaluate only the first this many evaluation points of each shape (a
             fixed subset, for quicker runs); default None, all of them as the protocol says.
         progress: show a progress bar over shapes (tqdm, on stderr). Default True.
+        patch_neighbors: the model's patch support, as in
+            :func:`graphfit.inference.estimate_normals` (default "auto": chosen per shape from
+            its noise level).
 
     Returns:
         :class:`EvaluationReport`.
@@ -578,7 +588,8 @@ def evaluate(
         ValueError: nothing to evaluate (no model and ``classical=False``), bad ks or methods
             (see :func:`graphfit.baselines.classical_normals`), a bad batch size, a shape name
             without a known setting, a shape with fewer points than the largest k (or the
-            model's patch neighbours), or the file errors of
+            model's patches: see :func:`graphfit.inference.required_points`), a bad
+            ``patch_neighbors`` or one given without a model, or the file errors of
             :func:`graphfit.data.pcpnet.read_shape`.
     """
     if model is not None and not isinstance(model, GraphFit):
@@ -590,6 +601,14 @@ def evaluate(
     else:
         ks, methods = (), ()
     batch_size = _check_batch_size(batch_size)
+    if model is None and patch_neighbors != "auto":
+        raise ValueError(
+            f"patch_neighbors={patch_neighbors!r} has no effect without a model: pass a model "
+            "or leave it at 'auto'"
+        )
+    needed = (
+        None if model is None else required_points(model.config, patch_neighbors, owner="evaluate")
+    )
     if max_eval_points is not None and (
         isinstance(max_eval_points, bool)
         or not isinstance(max_eval_points, int)
@@ -613,9 +632,18 @@ def evaluate(
         shape = read_shape(root, name)
         if ks:
             _check_shape_size(shape, ks[-1], f"k={ks[-1]}")
-        if model is not None:
-            _check_shape_size(shape, model.config.neighbors_per_patch, "the model's patches")
+        if needed is not None:
+            _check_shape_size(shape, needed, "the model's patches")
         results.append(
-            _evaluate_shape(shape, settings[name], model, ks, methods, batch_size, max_eval_points)
+            _evaluate_shape(
+                shape,
+                settings[name],
+                model,
+                ks,
+                methods,
+                batch_size,
+                max_eval_points,
+                patch_neighbors,
+            )
         )
     return EvaluationReport(tuple(results), ks, methods, model is not None)

@@ -2,6 +2,7 @@
 
 import contextlib
 import functools
+import operator
 import weakref
 from collections.abc import Iterator
 from importlib import resources
@@ -12,17 +13,21 @@ import torch
 from torch import Tensor
 
 from graphfit.data.patches import make_patches, to_patch_frame, to_world_frame
-from graphfit.nn import GraphFit
+from graphfit.nn import GraphFit, GraphFitConfig
 from graphfit.nn.layers import fold_batch_norm
 from graphfit.ops import KDTree, jet_curvatures, jet_normals_at
 from graphfit.orient import ORIENTATIONS, orient_normals
+from graphfit.support import PatchSampling, auto_patch_sampling
 
 __all__ = [
     "DEFAULT_BATCH_SIZE",
     "PRECISIONS",
     "PRETRAINED_CHECKPOINT",
+    "PATCH_NEIGHBOR_CHOICES",
     "estimate_normals",
     "load_pretrained",
+    "patch_sampling",
+    "required_points",
 ]
 
 # Patches per network pass. The small preset's network ran at the same rate, within 8%, from 64
@@ -35,6 +40,11 @@ _COVER_SEED = 0
 PRECISIONS = ("float32", "bfloat16")
 # The checkpoint shipped inside the package (see graphfit/pretrained/README.md).
 PRETRAINED_CHECKPOINT = "graphfit_small.pt"
+# The named choices of estimate_normals's patch_neighbors: patches chosen from the cloud's noise
+# level, or the model's own (an int is the third way).
+PATCH_NEIGHBOR_CHOICES = ("auto", "model")
+# The name that starts estimate_normals' error messages.
+_OWNER = "graphfit.estimate_normals"
 
 ArrayLike = np.ndarray | Tensor
 
@@ -155,6 +165,7 @@ def estimate_normals(
     return_curvatures: bool = False,
     precision: str = "float32",
     points_per_pass: int = 1,
+    patch_neighbors: int | str = "auto",
 ) -> ArrayLike | tuple[ArrayLike, ArrayLike]:
     """Estimates unit normals of a point cloud with a GraphFit model.
 
@@ -187,7 +198,18 @@ def estimate_normals(
             among the m nearest neighbours of one centre, and takes the normal (and
             curvatures) of that centre's fitted jet at its own position: up to m times fewer
             passes, for some accuracy (measured in benchmarks/bench_inference.py).
-            1 <= m <= the model's patch size.
+            1 <= m <= the model's K (``neighbors_per_patch``); m is capped at the K of the
+            call's patches (see ``patch_neighbors``), so that every point a pass serves is
+            among its centre's K nearest neighbours.
+        patch_neighbors: how many nearest neighbours K each patch's points are drawn from
+            (``GraphFitConfig.patch_neighbors``; the network's parameters depend neither on it
+            nor on the number of points P). "auto" (default): the patches chosen for the cloud
+            from its noise level by :func:`graphfit.support.auto_patch_sampling`: P/2 points
+            from P/2 neighbours on clean clouds (P from P with ``return_curvatures``), P from P
+            under mild noise, P from 3P under stronger noise (calibrated on training meshes,
+            measured on held-out ones in graphfit/pretrained/README.md); :func:`patch_sampling`
+            tells the choice. "model": the model's own P and K. An int (or numpy integer):
+            the model's P from that K, P <= K <= N.
 
     Returns:
         (N, 3) or (M, 3) unit normals of the same type (numpy or torch) and dtype as
@@ -199,8 +221,9 @@ def estimate_normals(
 
     Raises:
         TypeError, ValueError: naming the argument and the value, for points that are not a
-            float (N, 3) array, non-finite coordinates, fewer points than the model's patch
-            (``model.config.neighbors_per_patch``), bad indices or a bad batch size.
+            float (N, 3) array, non-finite coordinates, fewer points than the patch (P points,
+            or K for an int or "model" ``patch_neighbors``), bad indices, a bad batch size or
+            a bad ``patch_neighbors``.
 
     Degenerate clouds are not errors, and never give NaN: duplicate points are neighbours like
     any other; a planar cloud gets the plane's normal; where a neighbourhood is a line (or a
@@ -239,29 +262,30 @@ def estimate_normals(
             "graphfit.estimate_normals: expected points_per_pass in "
             f"[1, {config.neighbors_per_patch}] (the model's patch), got {points_per_pass}"
         )
+    fixed = _fixed_sampling(patch_neighbors, config, _OWNER)
     queries = _as_indices(indices, cloud.shape[0])
     result = torch.empty(queries.shape[0], 3, dtype=torch.float64)
     curvatures = torch.zeros(queries.shape[0] if return_curvatures else 0, 2, dtype=torch.float64)
-    if queries.numel():
-        neighbors = config.neighbors_per_patch
-        if cloud.shape[0] < neighbors:
-            raise ValueError(
-                f"graphfit.estimate_normals: expected at least {neighbors} points (the patch "
-                f"size of the model), got {cloud.shape[0]}"
-            )
-        centred = cloud - cloud.mean(0)
-        tree = KDTree(centred.float())
-        served = _cover(tree, cloud.shape[0], queries, points_per_pass)
-        network = _inference_network(model)
-        with _threads(num_threads), torch.inference_mode():
-            for batch in _batches(served.shape[0], batch_size, progress):
-                normals, batch_curvatures = _jet_estimates(
-                    network, tree, centred, queries, served[batch], precision, return_curvatures
-                )
-                valid = served[batch] >= 0
-                result[served[batch][valid]] = normals[valid]
-                if return_curvatures:
-                    curvatures[served[batch][valid]] = batch_curvatures[valid]
+    with _threads(num_threads):
+        if queries.numel():
+            _check_cloud_size(cloud, patch_neighbors, config, _OWNER)
+            centred, tree = _centred(cloud)
+            sampling = fixed
+            if sampling is None:
+                sampling = auto_patch_sampling(tree, config, small_patches=not return_curvatures)
+            per_pass = min(points_per_pass, sampling.patch_neighbors)
+            served = _cover(tree, cloud.shape[0], queries, per_pass)
+            network = _inference_network(model).resampled(*sampling)
+            with torch.inference_mode():
+                for batch in _batches(served.shape[0], batch_size, progress):
+                    normals, batch_curvatures = _jet_estimates(
+                        network, tree, centred, queries, served[batch], precision,
+                        return_curvatures,
+                    )  # fmt: skip
+                    valid = served[batch] >= 0
+                    result[served[batch][valid]] = normals[valid]
+                    if return_curvatures:
+                        curvatures[served[batch][valid]] = batch_curvatures[valid]
     if orient is not None and queries.numel():
         oriented = torch.from_numpy(
             orient_normals(
@@ -278,6 +302,108 @@ def estimate_normals(
     if not return_curvatures:
         return _like(result, points)
     return _like(result, points), _like(curvatures, points)
+
+
+def _fixed_sampling(
+    patch_neighbors: int | str, config: GraphFitConfig, owner: str
+) -> PatchSampling | None:
+    """The patches that ``patch_neighbors`` fixes for a model of ``config``, or None for
+    "auto" (chosen per cloud); ``owner`` starts the error messages."""
+    if isinstance(patch_neighbors, str):
+        if patch_neighbors not in PATCH_NEIGHBOR_CHOICES:
+            raise ValueError(
+                f"{owner}: expected patch_neighbors in {PATCH_NEIGHBOR_CHOICES} or an int, "
+                f"got {patch_neighbors!r}"
+            )
+        if patch_neighbors == "auto":
+            return None
+        return PatchSampling(config.points_per_patch, config.neighbors_per_patch)
+    try:
+        neighbors = operator.index(patch_neighbors)  # ints and numpy integers, not floats
+    except TypeError:
+        raise TypeError(
+            f"{owner}: expected patch_neighbors in {PATCH_NEIGHBOR_CHOICES} or an int, "
+            f"got {patch_neighbors!r}"
+        ) from None
+    if isinstance(patch_neighbors, bool) or neighbors < config.points_per_patch:
+        raise ValueError(
+            f"{owner}: expected patch_neighbors >= the model's points_per_patch = "
+            f"{config.points_per_patch}, got {patch_neighbors!r}"
+        )
+    return PatchSampling(config.points_per_patch, neighbors)
+
+
+def required_points(
+    config: GraphFitConfig, patch_neighbors: int | str = "auto", *, owner: str = _OWNER
+) -> int:
+    """The fewest points a cloud needs for :func:`estimate_normals` with a model of ``config``.
+
+    Args:
+        config: the model's configuration.
+        patch_neighbors: as in :func:`estimate_normals`.
+        owner: the name that starts the error messages.
+
+    Returns:
+        The model's P for "auto" (which never asks for more neighbours than the cloud has), the
+        K of the patches otherwise.
+
+    Raises:
+        TypeError, ValueError: for a bad ``patch_neighbors``, as :func:`estimate_normals` does.
+    """
+    fixed = _fixed_sampling(patch_neighbors, config, owner)
+    return config.points_per_patch if fixed is None else fixed.patch_neighbors
+
+
+def patch_sampling(
+    points: ArrayLike,
+    *,
+    model: GraphFit | None = None,
+    patch_neighbors: int | str = "auto",
+    return_curvatures: bool = False,
+) -> PatchSampling:
+    """The patches that :func:`estimate_normals` makes for ``points`` with these ``model``,
+    ``patch_neighbors`` and ``return_curvatures`` arguments.
+
+    Args:
+        points, model, patch_neighbors, return_curvatures: as in :func:`estimate_normals`.
+
+    Returns:
+        :class:`graphfit.support.PatchSampling`: points per patch and the nearest neighbours
+        they are drawn from.
+
+    Raises:
+        TypeError, ValueError: those of :func:`estimate_normals` for the same arguments.
+    """
+    owner = "graphfit.patch_sampling"
+    cloud = _as_points(points)
+    config = (load_pretrained() if model is None else model).config
+    fixed = _fixed_sampling(patch_neighbors, config, owner)
+    _check_cloud_size(cloud, patch_neighbors, config, owner)
+    if fixed is not None:
+        return fixed
+    return auto_patch_sampling(_centred(cloud)[1], config, small_patches=not return_curvatures)
+
+
+def _check_cloud_size(
+    cloud: Tensor, patch_neighbors: int | str, config: GraphFitConfig, owner: str
+) -> None:
+    """Raises unless the cloud holds a whole patch (:func:`required_points`)."""
+    needed = required_points(config, patch_neighbors, owner=owner)
+    if cloud.shape[0] < needed:
+        source = (
+            "the patch size of the model"
+            if isinstance(patch_neighbors, str)
+            else f"patch_neighbors = {patch_neighbors}"
+        )
+        raise ValueError(
+            f"{owner}: expected at least {needed} points ({source}), got {cloud.shape[0]}"
+        )
+
+
+def _centred(cloud: Tensor) -> tuple[Tensor, KDTree]:
+    """The float64 cloud re-centred on its mean, and the float32 kd-tree of that."""
+    centred = cloud - cloud.mean(0)
+    return centred, KDTree(centred.float())
 
 
 # The folded inference copy of each model estimate_normals has seen, with the state it was made
@@ -346,8 +472,9 @@ def _jet_estimates(
 ) -> tuple[Tensor, Tensor | None]:
     """Normals (C, m, 3) and, if asked, curvatures (C, m, 2) (float64, world frame) of the
     points ``served`` (C, m) (positions into ``queries``, the centre first, -1 for none) from
-    one network pass over the C centres' patches: each point gets its centre's jet at its own
-    position (the centre at the origin). ``precision`` applies to the network alone."""
+    one network pass over the C centres' patches (drawn as ``network.config`` says): each point
+    gets its centre's jet at its own position (the centre at the origin). ``precision`` applies
+    to the network alone."""
     config = network.config
     members = queries[served.clamp(min=0)]  # (C, m) cloud indices; empty slots: the centre's
     members = torch.where(served >= 0, members, members[:, :1])

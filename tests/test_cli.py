@@ -71,6 +71,14 @@ def test_estimate_writes_unit_normals(tmp_path, tiny_checkpoint, sphere_file):
             ["estimate", "{sphere}", "-o", "{tmp}/out.ply", "--points-per-pass", "0"],
             "expected points_per_pass in [1, 32] (the model's patch), got 0",
         ),
+        (
+            ["estimate", "{sphere}", "-o", "{tmp}/out.ply", "--patch-neighbors", "wide"],
+            "expected patch_neighbors in ('auto', 'model') or an int, got 'wide'",
+        ),
+        (
+            ["estimate", "{sphere}", "-o", "{tmp}/out.ply", "--patch-neighbors", "16"],
+            "expected patch_neighbors >= the model's points_per_patch = 32, got 16",
+        ),
     ],
 )
 def test_errors_are_one_line(tmp_path, sphere_file, tiny_checkpoint, capsys, arguments, message):
@@ -93,17 +101,26 @@ def test_estimate_with_orientation(tmp_path, tiny_checkpoint, sphere_file):
     assert (np.einsum("ij,ij->i", cloud.normals, cloud.points) <= 0).all()
 
 
-def test_estimate_with_several_points_per_pass(tmp_path, tiny_checkpoint, sphere_file):
-    """The flag reaches estimate_normals: the file holds its points_per_pass=4 normals, which
-    differ from one pass per point."""
-    output = tmp_path / "shared.npy"
-    assert run_estimate(sphere_file, output, tiny_checkpoint, "--points-per-pass", "4") == 0
+@pytest.mark.parametrize(
+    ("flag", "value", "option"),
+    [
+        ("--points-per-pass", "4", {"points_per_pass": 4}),
+        ("--patch-neighbors", "64", {"patch_neighbors": 64}),
+    ],
+)
+def test_estimate_options_reach_estimate_normals(
+    tmp_path, tiny_checkpoint, sphere_file, flag, value, option
+):
+    """The file holds the normals of estimate_normals with the option, which differ from those
+    of the defaults (one pass per point, automatic patches)."""
+    output = tmp_path / "normals.npy"
+    assert run_estimate(sphere_file, output, tiny_checkpoint, flag, value) == 0
     written = read_point_cloud(output)
     model = GraphFit.from_checkpoint(tiny_checkpoint)
-    shared = estimate_normals(written.points, model=model, progress=False, points_per_pass=4)
-    single = estimate_normals(written.points, model=model, progress=False)
-    np.testing.assert_allclose(written.normals, shared, atol=1e-5)
-    assert np.abs(np.einsum("ij,ij->i", written.normals, single)).min() < 0.999
+    expected = estimate_normals(written.points, model=model, progress=False, **option)
+    default = estimate_normals(written.points, model=model, progress=False)
+    np.testing.assert_allclose(written.normals, expected, atol=1e-5)
+    assert np.abs(np.einsum("ij,ij->i", written.normals, default)).min() < 0.999
 
 
 def test_estimate_in_bfloat16_is_close_to_float32(tmp_path, tiny_checkpoint, sphere_file):
@@ -153,3 +170,30 @@ def test_evaluate_classical_only(tmp_path, generator, capsys):
     assert code == 0 and report.is_file()
     table = capsys.readouterr().out
     assert "best classical" in table and "noise_low" in table
+
+
+def test_evaluate_passes_the_patch_support(tmp_path, generator, tiny_checkpoint):
+    """--patch-neighbors reaches graphfit.evaluate: the written report's model score is the
+    library's for the same support."""
+    from graphfit.data.pcpnet import write_shape, write_shape_list
+    from graphfit.evaluation import MODEL_KEY, EvaluationReport, evaluate
+
+    points, normals = sphere_cloud(800, generator)
+    write_shape(tmp_path, "ball_clean", points.numpy(), normals.numpy(), eval_indices=np.arange(60))
+    write_shape_list(tmp_path / "list.txt", ["ball_clean"])
+    report = tmp_path / "report.json"
+    arguments = ["--data", str(tmp_path), "--list", str(tmp_path / "list.txt"), "--checkpoint"]
+    code = main(
+        ["evaluate", *arguments, str(tiny_checkpoint), "--patch-neighbors", "48"]
+        + ["--json", str(report), "-q"]
+    )
+    assert code == 0
+    expected = evaluate(
+        tmp_path,
+        ["ball_clean"],
+        model=GraphFit.from_checkpoint(tiny_checkpoint),
+        progress=False,
+        patch_neighbors=48,
+    )
+    written = EvaluationReport.from_json(report)
+    assert written.average(MODEL_KEY).rmse == expected.average(MODEL_KEY).rmse

@@ -5,7 +5,8 @@ import numpy as np
 from graphfit.demo import load_demo_cloud, run_demo
 
 # Bound on the shipped model's RMSE (degrees) on the demo cloud (pinion, 0.125% noise; measured
-# 11.3 for the shipped checkpoint, where PCA at its best k, chosen with the ground truth, has 12.3).
+# 10.8 for the shipped checkpoint with its automatic patches, 11.3 on its own patches, where PCA
+# at its best k, chosen with the ground truth, has 12.3).
 DEMO_MODEL_RMSE_DEG = 16.0
 
 

@@ -18,6 +18,7 @@ from graphfit.evaluation import (
     evaluate,
     setting_of_shape,
 )
+from graphfit.inference import estimate_normals
 from graphfit.nn import GraphFit, GraphFitConfig
 
 SEED = 0
@@ -144,6 +145,29 @@ def test_model_only_evaluation(tmp_path, rng):
     assert report.keys == (MODEL_KEY,) and report.ks == () and report.methods == ()
     assert 0.0 <= report.average(MODEL_KEY).rmse <= 90.0
     assert "best classical" not in report.format_table()
+
+
+def test_patch_neighbors_reaches_the_model(tmp_path, rng):
+    """The model's score at each support is that of estimate_normals with the same argument,
+    and the support changes it."""
+    points, normals = sphere_and_ellipsoid(rng)["ellipsoid"]
+    indices = np.arange(0, CLOUD_POINTS, 50)
+    write_shape(tmp_path, "egg_clean", points, normals, eval_indices=indices)
+    model = GraphFit(GraphFitConfig.tiny()).eval()
+    scores = {}
+    for support in (32, 96):
+        report = evaluate(
+            tmp_path,
+            ["egg_clean"],
+            model=model,
+            classical=False,
+            progress=False,
+            patch_neighbors=support,
+        )
+        estimate = estimate_normals(points, indices, model, progress=False, patch_neighbors=support)
+        scores[support] = report.average(MODEL_KEY).rmse
+        assert scores[support] == pytest.approx(Scores.of(estimate, normals[indices]).rmse)
+    assert abs(scores[32] - scores[96]) > 0.1
 
 
 # ------------------------------------------------------------------ constructed numbers
@@ -305,6 +329,16 @@ def test_setting_of_shape_rejects_other_names(name):
             "expected max_eval_points to be None or an int >= 1, got 0",
         ),
         ({"setting_of": lambda name: AVERAGE}, ValueError, "expected a str other than 'average'"),
+        (
+            {"model": GraphFit(GraphFitConfig.tiny()), "patch_neighbors": "wide"},
+            ValueError,
+            r"evaluate: expected patch_neighbors in \('auto', 'model'\) or an int, got 'wide'",
+        ),
+        (
+            {"patch_neighbors": 64},
+            ValueError,
+            "patch_neighbors=64 has no effect without a model",
+        ),
     ],
 )
 def test_evaluate_error_messages(dataset, kwargs, error, message):

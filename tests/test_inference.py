@@ -1,12 +1,13 @@
 """graphfit.estimate_normals: types, invariances, errors, and the shipped model's accuracy."""
 
+import dataclasses
 import math
 
 import numpy as np
 import pytest
 import torch
 
-from graphfit.inference import _cover, estimate_normals, load_pretrained
+from graphfit.inference import _cover, estimate_normals, load_pretrained, patch_sampling
 from graphfit.metrics import angle_errors_deg, rmse_deg
 from graphfit.nn import GraphFit, GraphFitConfig
 from graphfit.ops import KDTree
@@ -85,9 +86,9 @@ def test_invariant_to_batch_size_and_threads(tiny_model, cloud, thread_counts):
 
 
 def test_duplicates_and_planar_clouds_give_the_plane_normal(rng):
-    """Every point twice, on the plane z = 0: the shipped model gives +-z (measured: RMSE 0.7
-    degrees, 6.8 at worst, on the border where patches are one-sided; earlier weights measured
-    0.26 to 0.5, and 1.0 to 5.4 at worst)."""
+    """Every point twice, on the plane z = 0: the shipped model gives +-z (measured: RMSE 0.8
+    degrees, 6.2 at worst, on the border where patches are one-sided; 0.7 and 6.8 on its own
+    patches; earlier weights measured 0.26 to 0.5, and 1.0 to 5.4 at worst)."""
     plane = np.concatenate([rng.uniform(-1, 1, (600, 2)), np.zeros((600, 1))], 1)
     normals = estimate_normals(np.concatenate([plane, plane]), progress=False)
     errors = angle_errors_deg(normals, np.broadcast_to([0.0, 0.0, 1.0], normals.shape))
@@ -205,6 +206,30 @@ def test_empty_cloud(tiny_model):
         (np.zeros((50, 3)), {"num_threads": 0}, ValueError, "expected num_threads >= 1, got 0"),
         (
             np.zeros((50, 3)),
+            {"patch_neighbors": "wide"},
+            ValueError,
+            r"expected patch_neighbors in \('auto', 'model'\) or an int, got 'wide'",
+        ),
+        (
+            np.zeros((50, 3)),
+            {"patch_neighbors": 40.0},
+            TypeError,
+            r"expected patch_neighbors in \('auto', 'model'\) or an int, got 40.0",
+        ),
+        (
+            np.zeros((50, 3)),
+            {"patch_neighbors": 16},
+            ValueError,
+            "expected patch_neighbors >= the model's points_per_patch = 32, got 16",
+        ),
+        (
+            np.zeros((50, 3)),
+            {"patch_neighbors": 60},
+            ValueError,
+            r"expected at least 60 points \(patch_neighbors = 60\), got 50",
+        ),
+        (
+            np.zeros((50, 3)),
             {"orient": "outward"},
             ValueError,
             r"expected orient None or one of \('viewpoint', 'mst'\), got 'outward'",
@@ -216,8 +241,67 @@ def test_errors(tiny_model, points, kwargs, error, message):
         estimate_normals(points, model=tiny_model, progress=False, **kwargs)
 
 
-# The shipped model on a noisy sphere it never saw: RMSE bound in degrees (measured 1.17; 1.05
-# for the model shipped before).
+def test_patch_neighbors_is_the_support_of_the_patches(tiny_model, cloud):
+    """An int K runs the model as if its config drew its patches from K neighbours, and "model"
+    as its config says; the weights are the same."""
+    config = dataclasses.replace(tiny_model.config, patch_neighbors=48)
+    widened = GraphFit(config).eval()
+    widened.load_state_dict(tiny_model.state_dict())
+    expected = estimate_normals(cloud, model=widened, progress=False, patch_neighbors="model")
+    normals = estimate_normals(cloud, model=tiny_model, progress=False, patch_neighbors=48)
+    assert angle_errors_deg(normals, expected).max() < 1e-3
+    narrow = estimate_normals(cloud, model=tiny_model, progress=False, patch_neighbors="model")
+    assert angle_errors_deg(narrow, expected).max() > 1  # the support matters
+
+
+def test_auto_sampling_on_a_clean_cloud_is_the_small_patch(tiny_model, cloud):
+    """A clean sphere: "auto" runs the weights on P/2 = 16 points from 16 neighbours, whatever
+    K the model was trained with, and so needs only P points."""
+    config = dataclasses.replace(tiny_model.config, patch_neighbors=48)
+    widened = GraphFit(config).eval()
+    widened.load_state_dict(tiny_model.state_dict())
+    small = GraphFit(dataclasses.replace(config, points_per_patch=16, patch_neighbors=16)).eval()
+    small.load_state_dict(tiny_model.state_dict())
+    expected = estimate_normals(cloud, model=small, progress=False, patch_neighbors="model")
+    automatic = estimate_normals(cloud, model=widened, progress=False)
+    assert angle_errors_deg(automatic, expected).max() < 1e-3
+    few = estimate_normals(cloud[:40], model=widened, progress=False)
+    np.testing.assert_allclose(np.linalg.norm(few, axis=1), 1, atol=1e-6)
+    with pytest.raises(ValueError, match=r"expected at least 48 points .*, got 40"):
+        estimate_normals(cloud[:40], model=widened, progress=False, patch_neighbors="model")
+
+
+def test_patch_sampling_tells_the_patches_of_a_call(tiny_model, cloud):
+    """What estimate_normals would use, with its errors."""
+    widened = GraphFit(dataclasses.replace(tiny_model.config, patch_neighbors=48)).eval()
+    assert patch_sampling(cloud, model=widened) == (16, 16)
+    assert patch_sampling(cloud, model=widened, patch_neighbors="model") == (32, 48)
+    assert patch_sampling(cloud, model=widened, patch_neighbors=np.int64(100)) == (32, 100)
+    with pytest.raises(
+        ValueError,
+        match=r"graphfit.patch_sampling: expected at least 48 points \(the patch size of the model",
+    ):
+        patch_sampling(cloud[:40], model=widened, patch_neighbors="model")
+    assert patch_sampling(cloud, model=widened, return_curvatures=True) == (32, 32)
+    with pytest.raises(TypeError, match="graphfit.patch_sampling: expected patch_neighbors in"):
+        patch_sampling(cloud, model=widened, patch_neighbors=48.0)
+
+
+def test_points_per_pass_is_bounded_by_the_models_k_and_capped_by_the_calls(tiny_model, cloud):
+    """A model of P = 32 from K = 48: up to 48 points per pass are accepted; on a clean cloud
+    "auto" makes 16-neighbour patches, so 40 per pass serve as 16 do."""
+    widened = GraphFit(dataclasses.replace(tiny_model.config, patch_neighbors=48)).eval()
+    with pytest.raises(ValueError, match=r"expected points_per_pass in \[1, 48\] .*, got 49"):
+        estimate_normals(cloud, model=widened, progress=False, points_per_pass=49)
+    capped = estimate_normals(cloud, model=widened, progress=False, points_per_pass=40)
+    sixteen = estimate_normals(cloud, model=widened, progress=False, points_per_pass=16)
+    np.testing.assert_array_equal(capped, sixteen)
+    one = estimate_normals(cloud, model=widened, progress=False)
+    assert angle_errors_deg(capped, one).max() > 1  # the passes were shared
+
+
+# The shipped model on a noisy sphere it never saw: RMSE bound in degrees (measured 1.08 with
+# the automatic patches, 128 points from 128 neighbours; 1.17 on its own 128 from 160).
 PRETRAINED_SPHERE_RMSE_DEG = 6.0
 
 
@@ -230,8 +314,9 @@ def test_pretrained_model_on_a_noisy_sphere(generator):
 
 
 # The network was trained for normals, not curvature: its jets come out flatter than a sphere
-# (measured with the shipped model on such a cloud: |k r| - 1 about -0.10 on average, -0.25 at
-# worst; -0.19 and -0.30 for the model shipped before).
+# (measured with the shipped model on such a cloud, which with return_curvatures keeps 128-point
+# patches: |k r| - 1 about -0.10 on average, -0.26 at worst; -0.32 and -1.07 on the 64-point
+# patches a clean cloud gets without curvatures).
 CURVATURE_MEAN_TOLERANCE = 0.25
 CURVATURE_MAX_TOLERANCE = 0.35
 
@@ -311,9 +396,10 @@ def test_points_per_pass_keeps_the_centres_and_batch_independence(tiny_model, cl
     assert alignment.min() > np.cos(np.radians(0.01))
 
 
-# One pass per 8 points on the shipped model: measured 1.35 deg RMSE against 1.33 for one pass
-# per point on such a noisy sphere (whose 160-neighbour patches are caps of about 23 degrees).
-SHARED_PASS_RMSE_DEG = 1.5
+# One pass per 8 points on the shipped model: measured 1.98 deg RMSE against 1.55 for one pass
+# per point on such a sphere, which reads as clean and so gets 64-point patches (caps of about
+# 15 degrees; on its own 128 points from 160 neighbours: 1.35 and 1.33).
+SHARED_PASS_RMSE_DEG = 2.5
 
 
 def test_pretrained_points_per_pass_on_a_noisy_sphere(generator):

@@ -246,6 +246,42 @@ def test_rejects_wrong_patch_size():
         model(torch.randn(2, 31, 3))
 
 
+def test_resampled_runs_the_same_weights_on_other_patches(generator):
+    """A twin for 20-point patches: its outputs are those of a model built for them with the
+    same state, it shares the parameters (a change shows in both) and the model is unchanged."""
+    model = GraphFit(TINY).eval()
+    twin = model.resampled(20, 40)
+    assert twin.config == dataclasses.replace(TINY, points_per_patch=20, patch_neighbors=40)
+    assert model.config == TINY
+    built = GraphFit(twin.config).eval()
+    built.load_state_dict(model.state_dict())
+    coefficients = 0.5 * torch.randn(3, 6, generator=generator, dtype=torch.float64)
+    patches = height_field_patches(coefficients, 20, generator, 0.02).float()
+    with torch.no_grad():
+        assert_outputs_equal(twin(patches), built(patches))
+        next(model.parameters()).add_(1.0)
+        assert not torch.equal(twin(patches).normal, built(patches).normal)
+    with pytest.raises(ValueError, match=r"expected k1 <= points_per_patch = 10, got k1=12"):
+        model.resampled(10, 10)
+
+
+def test_resampled_has_its_own_registries_and_keeps_absent_parts(generator):
+    """A hook on the twin is the twin's alone; a model without its optional parts (None) keeps
+    them absent in the twin."""
+    bare = dataclasses.replace(
+        TINY, use_input_transform=False, use_feature_transform=False, use_offsets=False
+    )
+    model = GraphFit(bare).eval()
+    twin = model.resampled(20, 20)
+    calls = []
+    twin.register_forward_hook(lambda *_: calls.append("twin"))
+    with torch.no_grad():
+        model(torch.randn(2, bare.points_per_patch, 3, generator=generator))
+        output = twin(torch.randn(2, 20, 3, generator=generator))
+    assert calls == ["twin"]
+    assert twin.input_transform is None and output.input_transform is None
+
+
 def test_rejects_a_config_dict():
     with pytest.raises(TypeError, match="expected a GraphFitConfig .* got dict"):
         GraphFit(TINY.to_dict())

@@ -2,6 +2,7 @@
 Representation for Point Cloud Normal Estimation", ECCV 2022) and its checkpoints."""
 
 import contextlib
+import dataclasses
 import os
 from typing import Any, NamedTuple, Self
 
@@ -204,6 +205,41 @@ class GraphFit(nn.Module):
         first = F.linear(skip, weight[:, width:])
         first += per_patch[:, None]  # in place: the product's output is not saved for backward
         return after_first_conv(self.head, first)
+
+    def resampled(self, points_per_patch: int, patch_neighbors: int | None) -> Self:
+        """This network for patches of ``points_per_patch`` points drawn from
+        ``patch_neighbors`` neighbours (the config fields of those names).
+
+        The parameters do not depend on the patch sampling (every layer is shared over the
+        points, the graphs are kNN graphs and the poolings are maxima and means over the
+        points), so the same weights run on any P >= k1. The result is a new GraphFit with its
+        own config, hooks and train/eval flag whose submodules are ``self``'s: it shares every
+        parameter and buffer, and a change to a submodule (training mode, device, dtype, an
+        optimizer step) reaches both.
+
+        Args:
+            points_per_patch: P of the new config.
+            patch_neighbors: K of the new config (None for K = P).
+
+        Returns:
+            The resampled network, in ``self``'s train/eval mode.
+
+        Raises:
+            TypeError, ValueError: the config's errors for invalid values.
+        """
+        config = dataclasses.replace(
+            self.config, points_per_patch=points_per_patch, patch_neighbors=patch_neighbors
+        )
+        twin = type(self).__new__(type(self))
+        nn.Module.__init__(twin)  # its own parameter, module and hook registries
+        registries = set(vars(twin))
+        for name, value in vars(self).items():  # the plain attributes (absent parts are None)
+            if name not in registries:
+                object.__setattr__(twin, name, value)
+        twin._modules.update(self._modules)
+        twin.config = config
+        twin.training = self.training
+        return twin
 
     def _check_points(self, points: Tensor) -> None:
         expected = self.config.points_per_patch

@@ -1,0 +1,146 @@
+"""Choosing a GraphFit model's patch support for a cloud from its estimated noise level.
+
+A model draws its P patch points from the K nearest neighbours of each query (the config fields
+``points_per_patch`` and ``patch_neighbors``), and neither is fixed by the network: its
+parameters do not depend on them (:meth:`graphfit.nn.GraphFit.resampled`). A small patch
+resolves detail on clean and unevenly sampled clouds, a wide one averages out noise; the same
+holds for the classical estimators, whose best k falls from 256 to 16 between the noisiest and the
+cleanest settings of the benchmark. :func:`auto_patch_sampling` makes that choice per cloud from
+its noise level: P/2 points from P/2 neighbours on clean clouds, P from P under mild noise, P
+from 3P under stronger noise.
+
+The noise level is scale-free: the median, over a fixed sample of points, of the RMS residual of
+an unweighted order-2 jet fitted to their nearest neighbours, in units of the patch radius (the
+patches of :meth:`graphfit.ops.KDTree.extract_patches` lie in the unit ball). A quadric absorbs
+the surface's curvature, so what is left is mostly noise; the median ignores the minority of
+patches that straddle a sharp edge, and the small probe (:data:`NOISE_PROBE_NEIGHBORS`) keeps
+thin parts and sparse regions from reading as noise.
+"""
+
+from typing import NamedTuple
+
+import numpy as np
+import torch
+
+from graphfit.nn import GraphFitConfig
+from graphfit.ops import KDTree, jet_coefficient_count, jet_fit
+from graphfit.synthetic import evaluate_height_field
+
+__all__ = [
+    "CLEAN_LEVEL",
+    "NOISE_PROBE_NEIGHBORS",
+    "NOISE_SAMPLES",
+    "NOISY_LEVEL",
+    "PatchSampling",
+    "auto_patch_sampling",
+    "noise_level",
+]
+
+#: Points whose neighbourhoods estimate a cloud's noise level (all of them if the cloud is smaller).
+NOISE_SAMPLES = 1000
+#: Neighbours of each noise probe: small enough that the curvature of thin parts and the spacing
+#: of sparse regions stay out of the residual.
+NOISE_PROBE_NEIGHBORS = 32
+# Seed of the fixed sample, so that a cloud always gets the same patches.
+_NOISE_SEED = 0
+# Order of the jet whose residual measures the noise: a quadric takes up the curvature.
+_NOISE_JET_ORDER = 2
+# The clean band's patches: P / this many points, from as many neighbours.
+_CLEAN_PATCH_DIVISOR = 2
+# The support of the noisiest band, in units of P.
+_WIDE_SUPPORT = 3
+#: The noise levels (:func:`noise_level` at :data:`NOISE_PROBE_NEIGHBORS`) where
+#: :func:`auto_patch_sampling` leaves the small patch (P/2 points from P/2 neighbours) for P from
+#: P, and that for P from 3P. Calibrated with the shipped model (P = 128, trained at K = 160) on 78
+#: clouds of its training meshes (data/meshes100k: 52 clean or noisy, and gradient and striped
+#: density variants of 13 of them), where the levels were: clean and density variants
+#: 0.000-0.038, Gaussian noise of 0.125% of the bounding-box diagonal 0.095-0.157, of 0.6%
+#: 0.279-0.320, of 1.2% 0.313-0.337 (a ball of points without a surface reads about 0.33). The
+#: first group had its lowest error at 64 points from 64 neighbours, the second at 128 from 128,
+#: the two noisiest at 128 from 256 to 512 (384 the best on average). The mean RMSE over the 78
+#: clouds was 11.43 degrees with these bands, 11.29 taking the best of the six samplings tried
+#: per cloud, 12.82 at 128 from 128 everywhere and 12.87 at 128 from 256; over the 52 clean or
+#: noisy ones, 13.51 with the bands against 14.55 at the model's own 128 from 160. The bands sit
+#: in the gaps between the groups: any values in [0.04, 0.09] and [0.17, 0.27] make the same
+#: choices there. CLEAN_LEVEL sits at the low end of its gap: a cloud between the groups gets
+#: the patch size the model was trained at (smooth spheres of 20,000 points with noise of 0.005
+#: of their radius read 0.056 and came out at 2.05 degrees on 64 points, 1.08 on 128). On the
+#: held-out meshes: graphfit/pretrained/README.md.
+CLEAN_LEVEL = 0.045
+NOISY_LEVEL = 0.22
+
+
+class PatchSampling(NamedTuple):
+    """How a model's patches are drawn: ``points_per_patch`` points spread over the
+    ``patch_neighbors`` nearest neighbours of each query (the GraphFitConfig fields)."""
+
+    points_per_patch: int
+    patch_neighbors: int
+
+
+def noise_level(tree: KDTree, neighbors: int, samples: int = NOISE_SAMPLES) -> float:
+    """The noise level of the cloud in ``tree``, relative to the radius of ``neighbors``-point
+    patches: the median over up to ``samples`` points (a fixed random choice) of the RMS height
+    residual of an unweighted order-2 jet fitted to each point's ``neighbors`` nearest neighbours,
+    in their PCA frame, scaled into the unit ball. Patches too small or too degenerate for a
+    quadric are fitted at a lower order (the rule of :func:`graphfit.ops.jet_fit`).
+
+    Args:
+        tree: kd-tree over the cloud.
+        neighbors: patch size, 1 <= neighbors <= N.
+        samples: how many points to measure, >= 1.
+
+    Returns:
+        A float in [0, 1): 0 for a cloud whose every sampled patch is a quadric, about 0.33 for a
+        ball of points with no surface.
+
+    Raises:
+        ValueError: naming the argument and its value, for ``neighbors`` outside [1, N] or
+            ``samples`` < 1.
+    """
+    count = len(tree)
+    if not 1 <= neighbors <= count:
+        raise ValueError(
+            f"noise_level: expected neighbors in [1, {count}] (the cloud's points), got {neighbors}"
+        )
+    if samples < 1:
+        raise ValueError(f"noise_level: expected samples >= 1, got {samples}")
+    chosen = np.random.default_rng(_NOISE_SEED).choice(count, min(samples, count), replace=False)
+    patches = tree.extract_patches(torch.from_numpy(np.sort(chosen)), neighbors).patches.double()
+    weights = torch.ones(patches.shape[:2], dtype=torch.float64)
+    beta = jet_fit(patches, weights, _NOISE_JET_ORDER).beta  # (S, 6)
+    x, y, z = patches.unbind(-1)
+    residual = z - evaluate_height_field(beta, x, y)  # (S, neighbors)
+    return float(residual.square().mean(1).sqrt().median())
+
+
+def auto_patch_sampling(
+    tree: KDTree, config: GraphFitConfig, *, small_patches: bool = True
+) -> PatchSampling:
+    """The patch sampling for a model of ``config`` on the cloud in ``tree``, from its noise level
+    at :data:`NOISE_PROBE_NEIGHBORS` neighbours (:func:`noise_level`): below
+    :data:`CLEAN_LEVEL`, P/2 points from P/2 neighbours (no fewer than k1, the model's largest
+    feature-space graph, nor than the jet's coefficients); below :data:`NOISY_LEVEL`, P from P;
+    from there, P from 3P. Never more neighbours than the cloud's N points.
+
+    Args:
+        tree: kd-tree over the cloud, N >= P points (the caller checks).
+        config: the model's configuration (P = ``points_per_patch``).
+        small_patches: False keeps clean clouds at P from P. For curvatures: the jets of the
+            small patches come out much flatter than the surface (on a clean sphere of radius
+            3, the shipped model's |k r| - 1 measured 0.32 on average and 1.07 at worst on 64
+            points, 0.10 and 0.26 on 128).
+
+    Returns:
+        :class:`PatchSampling`.
+    """
+    patch_points = config.points_per_patch
+    count = len(tree)
+    level = noise_level(tree, min(NOISE_PROBE_NEIGHBORS, count))
+    if small_patches and level < CLEAN_LEVEL:
+        fewest = max(config.k1, jet_coefficient_count(config.jet_order))
+        small = max(patch_points // _CLEAN_PATCH_DIVISOR, fewest)
+        return PatchSampling(small, small)
+    if level < NOISY_LEVEL:
+        return PatchSampling(patch_points, patch_points)
+    return PatchSampling(patch_points, min(_WIDE_SUPPORT * patch_points, count))
