@@ -268,11 +268,9 @@ def estimate_normals(
     curvatures = torch.zeros(queries.shape[0] if return_curvatures else 0, 2, dtype=torch.float64)
     with _threads(num_threads):
         if queries.numel():
-            _check_cloud_size(cloud, patch_neighbors, config, _OWNER)
-            centred, tree = _centred(cloud)
-            sampling = fixed
-            if sampling is None:
-                sampling = auto_patch_sampling(tree, config, small_patches=not return_curvatures)
+            centred, tree, sampling = _prepare_patches(
+                cloud, config, patch_neighbors, fixed, return_curvatures, _OWNER
+            )
             per_pass = min(points_per_pass, sampling.patch_neighbors)
             served = _cover(tree, cloud.shape[0], queries, per_pass)
             network = _inference_network(model).resampled(*sampling)
@@ -350,7 +348,11 @@ def required_points(
     Raises:
         TypeError, ValueError: for a bad ``patch_neighbors``, as :func:`estimate_normals` does.
     """
-    fixed = _fixed_sampling(patch_neighbors, config, owner)
+    return _needed_points(_fixed_sampling(patch_neighbors, config, owner), config)
+
+
+def _needed_points(fixed: PatchSampling | None, config: GraphFitConfig) -> int:
+    """The fewest points for the patches ``fixed`` (None: "auto", the model's P)."""
     return config.points_per_patch if fixed is None else fixed.patch_neighbors
 
 
@@ -378,17 +380,22 @@ def patch_sampling(
     cloud = _as_points(points)
     config = (load_pretrained() if model is None else model).config
     fixed = _fixed_sampling(patch_neighbors, config, owner)
-    _check_cloud_size(cloud, patch_neighbors, config, owner)
-    if fixed is not None:
-        return fixed
-    return auto_patch_sampling(_centred(cloud)[1], config, small_patches=not return_curvatures)
+    return _prepare_patches(cloud, config, patch_neighbors, fixed, return_curvatures, owner)[2]
 
 
-def _check_cloud_size(
-    cloud: Tensor, patch_neighbors: int | str, config: GraphFitConfig, owner: str
-) -> None:
-    """Raises unless the cloud holds a whole patch (:func:`required_points`)."""
-    needed = required_points(config, patch_neighbors, owner=owner)
+def _prepare_patches(
+    cloud: Tensor,
+    config: GraphFitConfig,
+    patch_neighbors: int | str,
+    fixed: PatchSampling | None,
+    return_curvatures: bool,
+    owner: str,
+) -> tuple[Tensor, KDTree, PatchSampling]:
+    """What every call with patches needs: the float64 cloud re-centred on its mean, the
+    float32 kd-tree of that, and the call's patches (``fixed``, from
+    :func:`_fixed_sampling` of ``patch_neighbors``, or chosen from the noise level if None).
+    Raises unless the cloud holds a whole patch (:func:`required_points`)."""
+    needed = _needed_points(fixed, config)
     if cloud.shape[0] < needed:
         source = (
             "the patch size of the model"
@@ -398,12 +405,11 @@ def _check_cloud_size(
         raise ValueError(
             f"{owner}: expected at least {needed} points ({source}), got {cloud.shape[0]}"
         )
-
-
-def _centred(cloud: Tensor) -> tuple[Tensor, KDTree]:
-    """The float64 cloud re-centred on its mean, and the float32 kd-tree of that."""
     centred = cloud - cloud.mean(0)
-    return centred, KDTree(centred.float())
+    tree = KDTree(centred.float())
+    if fixed is None:
+        fixed = auto_patch_sampling(tree, config, small_patches=not return_curvatures)
+    return centred, tree, fixed
 
 
 # The folded inference copy of each model estimate_normals has seen, with the state it was made
