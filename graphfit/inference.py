@@ -209,7 +209,9 @@ def estimate_normals(
             under mild noise, P from 3P under stronger noise (calibrated on training meshes,
             measured on held-out ones in graphfit/pretrained/README.md); :func:`patch_sampling`
             tells the choice. "model": the model's own P and K. An int (or numpy integer):
-            the model's P from that K, P <= K <= N.
+            the model's P from that K, P <= K <= N. A :class:`graphfit.support.PatchSampling`
+            (what :func:`patch_sampling` returns): those P points from K neighbours, k1 <= P <=
+            K (to give every part of a cloud the choice made once for the whole).
 
     Returns:
         (N, 3) or (M, 3) unit normals of the same type (numpy or torch) and dtype as
@@ -307,6 +309,14 @@ def _fixed_sampling(
 ) -> PatchSampling | None:
     """The patches that ``patch_neighbors`` fixes for a model of ``config``, or None for
     "auto" (chosen per cloud); ``owner`` starts the error messages."""
+    if isinstance(patch_neighbors, PatchSampling):
+        points_per_patch, neighbors = (operator.index(value) for value in patch_neighbors)
+        if not config.k1 <= points_per_patch <= neighbors:
+            raise ValueError(
+                f"{owner}: expected patch_neighbors as PatchSampling(P, K) with the model's k1 = "
+                f"{config.k1} <= P <= K, got {patch_neighbors!r}"
+            )
+        return PatchSampling(points_per_patch, neighbors)
     if isinstance(patch_neighbors, str):
         if patch_neighbors not in PATCH_NEIGHBOR_CHOICES:
             raise ValueError(

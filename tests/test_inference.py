@@ -11,6 +11,7 @@ from graphfit.inference import _cover, estimate_normals, load_pretrained, patch_
 from graphfit.metrics import angle_errors_deg, rmse_deg
 from graphfit.nn import GraphFit, GraphFitConfig
 from graphfit.ops import KDTree
+from graphfit.support import PatchSampling
 from graphfit.synthetic import sphere_cloud
 
 
@@ -285,6 +286,27 @@ def test_patch_sampling_tells_the_patches_of_a_call(tiny_model, cloud):
     assert patch_sampling(cloud, model=widened, return_curvatures=True) == (32, 32)
     with pytest.raises(TypeError, match="graphfit.patch_sampling: expected patch_neighbors in"):
         patch_sampling(cloud, model=widened, patch_neighbors=48.0)
+
+
+def test_an_explicit_patch_sampling_is_the_automatic_choice_made_elsewhere(tiny_model, cloud):
+    """The pair patch_sampling returns, passed back: the same normals as "auto" on the cloud it
+    was chosen from, and the same patches on any other cloud (a tile of a bigger one)."""
+    widened = GraphFit(dataclasses.replace(tiny_model.config, patch_neighbors=48)).eval()
+    chosen = patch_sampling(cloud, model=widened)
+    automatic = estimate_normals(cloud, model=widened, progress=False)
+    explicit = estimate_normals(cloud, model=widened, progress=False, patch_neighbors=chosen)
+    assert angle_errors_deg(explicit, automatic).max() < 1e-4
+    wide = PatchSampling(16, 48)
+    assert patch_sampling(cloud, model=widened, patch_neighbors=wide) == wide
+    with pytest.raises(ValueError, match=r"expected at least 48 points \(patch_neighbors = "):
+        estimate_normals(cloud[:40], model=widened, progress=False, patch_neighbors=wide)
+    for bad in (PatchSampling(8, 8), PatchSampling(32, 16)):
+        with pytest.raises(
+            ValueError,
+            match=r"graphfit.estimate_normals: expected patch_neighbors as PatchSampling\(P, K\) "
+            rf"with the model's k1 = 12 <= P <= K, got PatchSampling\(points_per_patch={bad[0]}",
+        ):
+            estimate_normals(cloud, model=widened, progress=False, patch_neighbors=bad)
 
 
 def test_points_per_pass_is_bounded_by_the_models_k_and_capped_by_the_calls(tiny_model, cloud):
