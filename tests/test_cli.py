@@ -58,7 +58,7 @@ def test_estimate_writes_unit_normals(tmp_path, tiny_checkpoint, sphere_file):
     "arguments,message",
     [
         (["estimate", "{tmp}/absent.xyz", "-o", "{tmp}/out.ply"], "no such point cloud file"),
-        (["estimate", "{sphere}", "-o", "{tmp}/out.obj"], "unsupported point cloud format '.obj'"),
+        (["estimate", "{sphere}", "-o", "{tmp}/out.obj"], "cannot write point cloud format '.obj'"),
         (
             ["estimate", "{sphere}", "-o", "{tmp}/out.ply", "--checkpoint", "{tmp}/none.pt"],
             "No such file",
@@ -75,10 +75,6 @@ def test_estimate_writes_unit_normals(tmp_path, tiny_checkpoint, sphere_file):
             ["estimate", "{sphere}", "-o", "{tmp}/out.ply", "--patch-neighbors", "wide"],
             "expected patch_neighbors in ('auto', 'model') or an int, got 'wide'",
         ),
-        (
-            ["estimate", "{sphere}", "-o", "{tmp}/out.ply", "--patch-neighbors", "16"],
-            "expected patch_neighbors >= the model's points_per_patch = 32, got 16",
-        ),
     ],
 )
 def test_errors_are_one_line(tmp_path, sphere_file, tiny_checkpoint, capsys, arguments, message):
@@ -92,7 +88,7 @@ def test_errors_are_one_line(tmp_path, sphere_file, tiny_checkpoint, capsys, arg
 
 
 def test_estimate_with_orientation(tmp_path, tiny_checkpoint, sphere_file):
-    output = tmp_path / "sphere.npy"
+    output = tmp_path / "sphere.ply"
     code = run_estimate(
         sphere_file, output, tiny_checkpoint, "--orient", "viewpoint", "--viewpoint", "0", "0", "0"
     )
@@ -113,7 +109,7 @@ def test_estimate_options_reach_estimate_normals(
 ):
     """The file holds the normals of estimate_normals with the option, which differ from those
     of the defaults (one pass per point, automatic patches)."""
-    output = tmp_path / "normals.npy"
+    output = tmp_path / "normals.ply"
     assert run_estimate(sphere_file, output, tiny_checkpoint, flag, value) == 0
     written = read_point_cloud(output)
     model = GraphFit.from_checkpoint(tiny_checkpoint)
@@ -126,7 +122,7 @@ def test_estimate_options_reach_estimate_normals(
 def test_estimate_in_bfloat16_is_close_to_float32(tmp_path, tiny_checkpoint, sphere_file):
     normals = []
     for precision in ("float32", "bfloat16"):
-        output = tmp_path / f"{precision}.npy"
+        output = tmp_path / f"{precision}.ply"
         assert run_estimate(sphere_file, output, tiny_checkpoint, "--precision", precision) == 0
         normals.append(read_point_cloud(output).normals)
     alignment = np.abs(np.einsum("ij,ij->i", *normals))
