@@ -3,6 +3,7 @@
 import contextlib
 import functools
 import operator
+import sys
 import weakref
 from collections.abc import Iterator
 from importlib import resources
@@ -13,10 +14,11 @@ import torch
 from torch import Tensor
 
 from graphfit.data.patches import make_patches, to_patch_frame, to_world_frame
+from graphfit.inputs import as_bool, as_indices, as_int, as_points, like_input, normalise_cloud
 from graphfit.nn import GraphFit, GraphFitConfig
 from graphfit.nn.layers import fold_batch_norm
-from graphfit.ops import KDTree, jet_curvatures, jet_normals_at
-from graphfit.orient import ORIENTATIONS, orient_normals
+from graphfit.ops import KDTree, jet_coefficient_count, jet_curvatures, jet_normals_at
+from graphfit.orient import DEFAULT_ORIENTATION_NEIGHBORS, check_orientation, orient_normals
 from graphfit.support import PatchSampling, auto_patch_sampling
 
 __all__ = [
@@ -25,6 +27,7 @@ __all__ = [
     "PRETRAINED_CHECKPOINT",
     "PATCH_NEIGHBOR_CHOICES",
     "estimate_normals",
+    "fewest_patch_points",
     "load_pretrained",
     "patch_sampling",
     "required_points",
@@ -43,10 +46,16 @@ PRETRAINED_CHECKPOINT = "graphfit_small.pt"
 # The named choices of estimate_normals's patch_neighbors: patches chosen from the cloud's noise
 # level, or the model's own (an int is the third way).
 PATCH_NEIGHBOR_CHOICES = ("auto", "model")
+# A cloud with fewer points than the model's patch gets patches of 1 / this of its points (no
+# fewer than the model runs on): a whole small cloud is rarely one smooth patch. On two draws of
+# 60 points of a sphere the shipped model measured 50 degrees RMSE on patches of all 60, 15-18
+# on 30 to 32 (24: 16, 48: 18); on 100 points, 13-16 on 48 to 50 and 18 on 64.
+_SMALL_CLOUD_DIVISOR = 2
 # The name that starts estimate_normals' error messages.
 _OWNER = "graphfit.estimate_normals"
 
-ArrayLike = np.ndarray | Tensor
+# What estimate_normals reads as points (see graphfit.inputs) and as indices.
+ArrayLike = np.ndarray | Tensor | object
 
 
 def pretrained_path() -> Path:
@@ -74,64 +83,13 @@ def load_pretrained() -> GraphFit:
     return _cached_pretrained()
 
 
-def _as_points(points: ArrayLike) -> Tensor:
-    """Validates the cloud and returns it as a float64 CPU tensor."""
-    if isinstance(points, np.ndarray):
-        if points.dtype not in (np.float32, np.float64):
-            raise TypeError(
-                "graphfit.estimate_normals: expected points of a float dtype "
-                f"(float32 or float64), got {points.dtype}"
-            )
-        tensor = torch.from_numpy(np.ascontiguousarray(points))
-    elif isinstance(points, Tensor):
-        if points.dtype not in (torch.float32, torch.float64):
-            raise TypeError(
-                "graphfit.estimate_normals: expected points of a float dtype "
-                f"(float32 or float64), got {points.dtype}"
-            )
-        tensor = points.detach().cpu()
-    else:
-        raise TypeError(
-            "graphfit.estimate_normals: expected points as a numpy array or a torch "
-            f"tensor, got {type(points).__name__}"
-        )
-    if tensor.dim() != 2 or tensor.shape[1] != 3:
-        raise ValueError(
-            f"graphfit.estimate_normals: expected points of shape (N, 3), got {tuple(tensor.shape)}"
-        )
-    tensor = tensor.double()
-    finite = torch.isfinite(tensor).all(1)
-    if not bool(finite.all()):
-        first = int((~finite).nonzero()[0, 0])
-        raise ValueError(
-            "graphfit.estimate_normals: expected finite points, got "
-            f"{tensor[first].tolist()} at row {first}"
-        )
-    return tensor
-
-
-def _as_indices(indices: ArrayLike | None, count: int) -> Tensor:
-    if indices is None:
-        return torch.arange(count)
-    tensor = torch.as_tensor(np.asarray(indices) if not isinstance(indices, Tensor) else indices)
-    if tensor.dim() != 1 or tensor.is_floating_point() or tensor.dtype == torch.bool:
-        raise ValueError(
-            "graphfit.estimate_normals: expected indices as a 1-D integer array, got "
-            f"shape {tuple(tensor.shape)} and dtype {tensor.dtype}"
-        )
-    tensor = tensor.long().cpu()
-    if tensor.numel() and (int(tensor.min()) < 0 or int(tensor.max()) >= count):
-        bad = int(tensor.min()) if int(tensor.min()) < 0 else int(tensor.max())
-        raise ValueError(f"graphfit.estimate_normals: expected indices in [0, {count}), got {bad}")
-    return tensor
-
-
 @contextlib.contextmanager
 def _threads(num_threads: int | None) -> Iterator[None]:
     """Runs the block with ``num_threads`` torch threads (unchanged if None), then restores."""
     if num_threads is None:
         yield
         return
+    num_threads = as_int(num_threads, "num_threads", _OWNER)
     if num_threads < 1:
         raise ValueError(f"graphfit.estimate_normals: expected num_threads >= 1, got {num_threads}")
     previous = torch.get_num_threads()
@@ -140,6 +98,13 @@ def _threads(num_threads: int | None) -> Iterator[None]:
         yield
     finally:
         torch.set_num_threads(previous)
+
+
+def _show_progress(progress: bool | None) -> bool:
+    """``progress`` as given, or (None) whether stderr is a terminal: no bar inside programs."""
+    if progress is None:
+        return sys.stderr is not None and sys.stderr.isatty()
+    return as_bool(progress, "progress", _OWNER)
 
 
 def _batches(count: int, batch_size: int, progress: bool) -> Iterator[slice]:
@@ -161,7 +126,8 @@ def estimate_normals(
     num_threads: int | None = None,
     orient: str | None = None,
     viewpoint: ArrayLike | None = None,
-    progress: bool = True,
+    direction: ArrayLike | None = None,
+    progress: bool | None = None,
     return_curvatures: bool = False,
     precision: str = "float32",
     points_per_pass: int = 1,
@@ -170,21 +136,33 @@ def estimate_normals(
     """Estimates unit normals of a point cloud with a GraphFit model.
 
     Args:
-        points: (N, 3) numpy array or torch tensor, float32 or float64, in any units and at any
-            position (the cloud is re-centred in float64 before the float32 kd-tree is built,
-            and every patch is normalised to the unit ball).
-        indices: optional (M,) integer indices of the points whose normals are wanted; the whole
-            cloud is still their neighbourhood. Default: every point.
-        model: a GraphFit model; default :func:`load_pretrained`.
-        batch_size: patches per network pass.
-        num_threads: torch threads for the call (restored afterwards); default: unchanged.
+        points: (N, 3) coordinates in any units and at any position, finite: a numpy array or
+            torch tensor (float or integer), any array-like (a list of triples), or a point
+            container read by duck typing (no import of its package): an Open3D ``PointCloud``
+            (``.points``), a trimesh mesh or ``PointCloud`` (``.vertices``), a laspy
+            ``LasData`` (``.xyz``, the scaled coordinates), a DataFrame with x, y, z (or X, Y,
+            Z) columns. The cloud is centred and scaled by powers of two into [-1, 1) in
+            float64 (exactly, see :func:`graphfit.inputs.normalise_cloud`) before the float32
+            kd-tree is built, so any finite float64 cloud gives the normals of its shape,
+            from 1e-300 to 1e300 units.
+        indices: the points whose normals are wanted, the whole cloud still their
+            neighbourhood: (M,) integers in [0, N) (repeats give repeated rows) or a boolean
+            mask of length N. Default: every point.
+        model: a GraphFit model; default :func:`load_pretrained`. A model in another float
+            dtype (``model.double()``) runs as a float32 copy (the patches are float32).
+        batch_size: patches per network pass, an int >= 1.
+        num_threads: torch threads for the call (an int >= 1, restored afterwards); default:
+            unchanged.
         orient: None (the method's normals are unoriented: arbitrary signs), "mst" (consistent
-            signs by propagation over a neighbour graph, outward on closed shapes) or
-            "viewpoint" (facing ``viewpoint``); see :func:`graphfit.orient.orient_normals`.
-            "mst" orients over the estimated points only, so use it with ``indices=None`` or
-            indices that sample the surface densely.
-        viewpoint: (3,) position for ``orient="viewpoint"``, in the units of ``points``.
-        progress: show a progress bar.
+            signs by propagation over a neighbour graph: closed shapes outward, open surfaces
+            towards ``direction``, up by default), "viewpoint" (facing ``viewpoint``) or
+            "direction" (a non-negative component along ``direction``); see
+            :mod:`graphfit.orient`. "mst" orients over the estimated points only, so use it
+            with ``indices=None`` or indices that sample the surface densely.
+        viewpoint: for ``orient="viewpoint"``: (3,) position in the units of ``points``, or
+            (M, 3), one per requested point (sensor positions of a trajectory).
+        direction: for ``orient="direction"`` or "mst": (3,) direction; default +z (up).
+        progress: show a progress bar; default None: only when stderr is a terminal.
         return_curvatures: also return the principal curvatures of each point's fitted jet
             (:func:`graphfit.ops.jet_curvatures`), in 1 / the units of ``points``.
         precision: "float32" (default) or "bfloat16": the network's matrix products under CPU
@@ -207,25 +185,35 @@ def estimate_normals(
             from its noise level by :func:`graphfit.support.auto_patch_sampling`: P/2 points
             from P/2 neighbours on clean clouds (P from P with ``return_curvatures``), P from P
             under mild noise, P from 3P under stronger noise (calibrated on training meshes,
-            measured on held-out ones in graphfit/pretrained/README.md); :func:`patch_sampling`
-            tells the choice. "model": the model's own P and K. An int (or numpy integer):
-            the model's P from that K, P <= K <= N. A :class:`graphfit.support.PatchSampling`
+            measured on held-out ones in graphfit/pretrained/README.md), never more than the
+            cloud's N points: a cloud smaller than the model's patch gets patches of all its
+            points. "model": the model's own P and K. An int K (or numpy integer): the model's
+            P from K neighbours, or all K if K < P. A :class:`graphfit.support.PatchSampling`
             (what :func:`patch_sampling` returns): those P points from K neighbours, k1 <= P <=
-            K (to give every part of a cloud the choice made once for the whole).
+            K (to give every part of a cloud the choice made once for the whole). The network
+            runs on any patch of at least :func:`fewest_patch_points` points (20 for the shipped
+            model: its k1 graph and the jet's 10 coefficients); :func:`patch_sampling` tells
+            the choice.
 
     Returns:
-        (N, 3) or (M, 3) unit normals of the same type (numpy or torch) and dtype as
-        ``points``. An empty cloud gives an empty result. With ``return_curvatures``, the tuple
-        ``(normals, curvatures)``: curvatures (N, 2) or (M, 2), k1 >= k2, signed relative to
-        the returned normal (positive where the surface bends towards it: a sphere with
-        outward normals has -1/r), of the same type and dtype; zero where the jet fell back to
-        order 1.
+        (N, 3) or (M, 3) unit normals. The type follows ``points``: a float32 or float64 numpy
+        array or torch tensor gets its own type, dtype and device back, a torch tensor of
+        another dtype a float64 tensor, every other input (lists, float16 or integer arrays,
+        point containers) a float64 numpy array. An empty cloud or empty indices give an empty
+        result. With ``return_curvatures``, the tuple ``(normals, curvatures)``: curvatures
+        (N, 2) or (M, 2), k1 >= k2, signed relative to the returned normal (positive where the
+        surface bends towards it: a sphere with outward normals has -1/r), of the same type;
+        zero where the jet fell back to order 1.
 
     Raises:
-        TypeError, ValueError: naming the argument and the value, for points that are not a
-            float (N, 3) array, non-finite coordinates, fewer points than the patch (P points,
-            or K for an int or "model" ``patch_neighbors``), bad indices, a bad batch size or
-            a bad ``patch_neighbors``.
+        TypeError, ValueError: naming the argument and the value, for points that are not
+            (N, 3) real coordinates, non-finite coordinates, fewer points than the patches need
+            (:func:`fewest_patch_points`, or K for an int or "model" ``patch_neighbors``), bad
+            indices (out of range, beyond int64, a mask of another length), ints given as
+            floats, strings or bools (``batch_size``, ``num_threads``, ``points_per_pass``),
+            non-bool flags (``return_curvatures``, ``progress``), a model that is not a
+            GraphFit, and the orientation errors of :func:`graphfit.orient.check_orientation`
+            (a viewpoint with NaN included).
 
     Degenerate clouds are not errors, and never give NaN: duplicate points are neighbours like
     any other; a planar cloud gets the plane's normal; where a neighbourhood is a line (or a
@@ -233,31 +221,25 @@ def estimate_normals(
     carries no meaning.
 
     Example:
-        >>> normals = estimate_normals(np.random.rand(5000, 3), progress=False)
+        >>> normals = estimate_normals(np.random.rand(5000, 3))
+        >>> normals = estimate_normals(np.asarray(pcd.points))  # or simply pcd (Open3D)
     """
-    cloud = _as_points(points)
-    if orient == "viewpoint" and (viewpoint is None or np.shape(viewpoint) != (3,)):
-        raise ValueError(
-            "graphfit.estimate_normals: orient='viewpoint' needs viewpoint=(x, y, z), got "
-            f"{viewpoint!r}"
-        )
-    if orient != "viewpoint" and viewpoint is not None:
-        raise ValueError(
-            "graphfit.estimate_normals: viewpoint is only used with orient='viewpoint', got "
-            f"orient={orient!r}"
-        )
-    if orient is not None and orient not in ORIENTATIONS:
-        raise ValueError(
-            f"graphfit.estimate_normals: expected orient None or one of "
-            f"{ORIENTATIONS}, got {orient!r}"
-        )
+    cloud = as_points(points, _OWNER)
+    queries = as_indices(indices, cloud.shape[0], _OWNER)
+    batch_size = as_int(batch_size, "batch_size", _OWNER)
+    points_per_pass = as_int(points_per_pass, "points_per_pass", _OWNER)
+    return_curvatures = as_bool(return_curvatures, "return_curvatures", _OWNER)
+    progress = _show_progress(progress)
+    viewpoint, direction = check_orientation(
+        orient, viewpoint, direction, queries.shape[0], name="orient", owner=_OWNER
+    )
     if precision not in PRECISIONS:
         raise ValueError(
             f"graphfit.estimate_normals: expected precision in {PRECISIONS}, got {precision!r}"
         )
     if batch_size < 1:
         raise ValueError(f"graphfit.estimate_normals: expected batch_size >= 1, got {batch_size}")
-    model = load_pretrained() if model is None else model
+    model = _checked_model(model, _OWNER)
     config = model.config
     if not 1 <= points_per_pass <= config.neighbors_per_patch:
         raise ValueError(
@@ -265,43 +247,98 @@ def estimate_normals(
             f"[1, {config.neighbors_per_patch}] (the model's patch), got {points_per_pass}"
         )
     fixed = _fixed_sampling(patch_neighbors, config, _OWNER)
-    queries = _as_indices(indices, cloud.shape[0])
-    result = torch.empty(queries.shape[0], 3, dtype=torch.float64)
-    curvatures = torch.zeros(queries.shape[0] if return_curvatures else 0, 2, dtype=torch.float64)
+    # Repeated indices are estimated once, in the order of their first occurrence (the order
+    # that points_per_pass > 1 depends on), then copied to every row that asks for them.
+    unique, rows = _first_occurrences(queries, indices is None)
+    normals = torch.empty(unique.shape[0], 3, dtype=torch.float64)
+    curvatures = torch.zeros(unique.shape[0] if return_curvatures else 0, 2, dtype=torch.float64)
     with _threads(num_threads):
-        if queries.numel():
-            centred, tree, sampling = _prepare_patches(
+        if unique.numel():
+            normalised, tree, sampling, exponent = _prepare_patches(
                 cloud, config, patch_neighbors, fixed, return_curvatures, _OWNER
             )
             per_pass = min(points_per_pass, sampling.patch_neighbors)
-            served = _cover(tree, cloud.shape[0], queries, per_pass)
+            served = _cover(tree, cloud.shape[0], unique, per_pass)
             network = _inference_network(model).resampled(*sampling)
             with torch.inference_mode():
                 for batch in _batches(served.shape[0], batch_size, progress):
-                    normals, batch_curvatures = _jet_estimates(
-                        network, tree, centred, queries, served[batch], precision,
+                    batch_normals, batch_curvatures = _jet_estimates(
+                        network, tree, normalised, unique, served[batch], precision,
                         return_curvatures,
                     )  # fmt: skip
                     valid = served[batch] >= 0
-                    result[served[batch][valid]] = normals[valid]
+                    normals[served[batch][valid]] = batch_normals[valid]
                     if return_curvatures:
                         curvatures[served[batch][valid]] = batch_curvatures[valid]
-    if orient is not None and queries.numel():
-        oriented = torch.from_numpy(
-            orient_normals(
-                cloud[queries].numpy(),
-                result.numpy(),
-                orient,
-                viewpoint=None if viewpoint is None else np.asarray(viewpoint),
-            )
-        )
-        if return_curvatures:  # a flipped normal flips the curvatures' signs, and their order
-            flipped = (oriented * result).sum(-1) < 0
-            curvatures[flipped] = -curvatures[flipped].flip(-1)
-        result = oriented
+            # normalised lengths are world lengths times 2**-exponent, curvatures the inverse
+            curvatures = torch.from_numpy(np.ldexp(curvatures.numpy(), -exponent))
+    if orient == "mst" and unique.numel():
+        normals = _oriented(normals, curvatures, cloud[unique], "mst", None, direction)
+    normals = normals[rows]
+    if return_curvatures:
+        curvatures = curvatures[rows]
+    if orient in ("viewpoint", "direction") and rows.numel():
+        normals = _oriented(normals, curvatures, cloud[queries], orient, viewpoint, direction)
     if not return_curvatures:
-        return _like(result, points)
-    return _like(result, points), _like(curvatures, points)
+        return like_input(normals, points)
+    return like_input(normals, points), like_input(curvatures, points)
+
+
+def _checked_model(model: GraphFit | None, owner: str) -> GraphFit:
+    """``model``, or the shipped one for None; a TypeError for anything but a GraphFit."""
+    if model is None:
+        return load_pretrained()
+    if not isinstance(model, GraphFit):
+        raise TypeError(
+            f"{owner}: expected model as a graphfit.nn.GraphFit, got {type(model).__name__}"
+        )
+    return model
+
+
+def _first_occurrences(queries: Tensor, distinct: bool) -> tuple[Tensor, Tensor]:
+    """The distinct values of ``queries`` in the order they first occur, and for each query
+    the position of its value among them (``unique[rows] == queries``). ``distinct``: the
+    queries are known to be distinct (no work)."""
+    if distinct:
+        return queries, torch.arange(queries.shape[0])
+    values, first, inverse = np.unique(queries.numpy(), return_index=True, return_inverse=True)
+    order = np.argsort(first, kind="stable")
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    return torch.from_numpy(values[order]), torch.from_numpy(rank[inverse])
+
+
+def _oriented(
+    normals: Tensor,
+    curvatures: Tensor,
+    points: Tensor,
+    method: str,
+    viewpoint: np.ndarray | None,
+    direction: np.ndarray,
+) -> Tensor:
+    """``normals`` oriented by ``method`` (see :func:`graphfit.orient.orient_normals`);
+    ``curvatures`` (empty if not asked for) follow in place: a flipped normal flips the
+    curvatures' signs, and their order."""
+    oriented = torch.from_numpy(
+        orient_normals(
+            points.numpy(),
+            normals.numpy(),
+            method,
+            viewpoint=viewpoint,
+            direction=None if method == "viewpoint" else direction,
+            neighbors=min(DEFAULT_ORIENTATION_NEIGHBORS, max(len(points), 2)),
+        )
+    )
+    if curvatures.numel():
+        flipped = (oriented * normals).sum(-1) < 0
+        curvatures[flipped] = -curvatures[flipped].flip(-1)
+    return oriented
+
+
+def fewest_patch_points(config: GraphFitConfig) -> int:
+    """The fewest points a patch of a model of ``config`` may have: its k1 feature graph and
+    the coefficients of its jet need that many (20 for the shipped model)."""
+    return max(config.k1, jet_coefficient_count(config.jet_order))
 
 
 def _fixed_sampling(
@@ -326,19 +363,22 @@ def _fixed_sampling(
         if patch_neighbors == "auto":
             return None
         return PatchSampling(config.points_per_patch, config.neighbors_per_patch)
-    try:
-        neighbors = operator.index(patch_neighbors)  # ints and numpy integers, not floats
-    except TypeError:
+    neighbors = None
+    if not isinstance(patch_neighbors, bool | np.bool_):
+        with contextlib.suppress(TypeError):  # ints and numpy integers, not floats
+            neighbors = operator.index(patch_neighbors)
+    if neighbors is None:
         raise TypeError(
             f"{owner}: expected patch_neighbors in {PATCH_NEIGHBOR_CHOICES} or an int, "
             f"got {patch_neighbors!r}"
-        ) from None
-    if isinstance(patch_neighbors, bool) or neighbors < config.points_per_patch:
-        raise ValueError(
-            f"{owner}: expected patch_neighbors >= the model's points_per_patch = "
-            f"{config.points_per_patch}, got {patch_neighbors!r}"
         )
-    return PatchSampling(config.points_per_patch, neighbors)
+    fewest = fewest_patch_points(config)
+    if neighbors < fewest:
+        raise ValueError(
+            f"{owner}: expected patch_neighbors >= {fewest} (the fewest points the model runs "
+            f"on: its k1 and its jet's coefficients), got {patch_neighbors!r}"
+        )
+    return PatchSampling(min(config.points_per_patch, neighbors), neighbors)
 
 
 def required_points(
@@ -352,8 +392,8 @@ def required_points(
         owner: the name that starts the error messages.
 
     Returns:
-        The model's P for "auto" (which never asks for more neighbours than the cloud has), the
-        K of the patches otherwise.
+        :func:`fewest_patch_points` for "auto" (which never asks for more points than the cloud
+        has), the K of the patches otherwise.
 
     Raises:
         TypeError, ValueError: for a bad ``patch_neighbors``, as :func:`estimate_normals` does.
@@ -362,8 +402,8 @@ def required_points(
 
 
 def _needed_points(fixed: PatchSampling | None, config: GraphFitConfig) -> int:
-    """The fewest points for the patches ``fixed`` (None: "auto", the model's P)."""
-    return config.points_per_patch if fixed is None else fixed.patch_neighbors
+    """The fewest points for the patches ``fixed`` (None: "auto")."""
+    return fewest_patch_points(config) if fixed is None else fixed.patch_neighbors
 
 
 def patch_sampling(
@@ -381,14 +421,15 @@ def patch_sampling(
 
     Returns:
         :class:`graphfit.support.PatchSampling`: points per patch and the nearest neighbours
-        they are drawn from.
+        they are drawn from (for a cloud smaller than the model's patch, all its points).
 
     Raises:
         TypeError, ValueError: those of :func:`estimate_normals` for the same arguments.
     """
     owner = "graphfit.patch_sampling"
-    cloud = _as_points(points)
-    config = (load_pretrained() if model is None else model).config
+    cloud = as_points(points, owner)
+    return_curvatures = as_bool(return_curvatures, "return_curvatures", owner)
+    config = _checked_model(model, owner).config
     fixed = _fixed_sampling(patch_neighbors, config, owner)
     return _prepare_patches(cloud, config, patch_neighbors, fixed, return_curvatures, owner)[2]
 
@@ -400,26 +441,34 @@ def _prepare_patches(
     fixed: PatchSampling | None,
     return_curvatures: bool,
     owner: str,
-) -> tuple[Tensor, KDTree, PatchSampling]:
-    """What every call with patches needs: the float64 cloud re-centred on its mean, the
-    float32 kd-tree of that, and the call's patches (``fixed``, from
-    :func:`_fixed_sampling` of ``patch_neighbors``, or chosen from the noise level if None).
-    Raises unless the cloud holds a whole patch (:func:`required_points`)."""
+) -> tuple[Tensor, KDTree, PatchSampling, int]:
+    """What every call with patches needs: the float64 cloud normalised into [-1, 1)
+    (:func:`graphfit.inputs.normalise_cloud`), the float32 kd-tree of that, the call's patches
+    (``fixed``, from :func:`_fixed_sampling` of ``patch_neighbors``, or chosen from the noise
+    level if None, within the cloud's points) and the power of two by which normalised lengths
+    are smaller than world ones. Raises unless the cloud holds a whole patch
+    (:func:`required_points`)."""
     needed = _needed_points(fixed, config)
-    if cloud.shape[0] < needed:
-        source = (
-            "the patch size of the model"
-            if isinstance(patch_neighbors, str)
-            else f"patch_neighbors = {patch_neighbors}"
-        )
-        raise ValueError(
-            f"{owner}: expected at least {needed} points ({source}), got {cloud.shape[0]}"
-        )
-    centred = cloud - cloud.mean(0)
-    tree = KDTree(centred.float())
+    count = cloud.shape[0]
+    if count < needed:
+        if not isinstance(patch_neighbors, str):
+            source = f"patch_neighbors = {patch_neighbors}"
+        elif patch_neighbors == "model":
+            source = "the patch size of the model"
+        else:
+            source = "the fewest points the model runs on"
+        raise ValueError(f"{owner}: expected at least {needed} points ({source}), got {count}")
+    normalised, normalisation = normalise_cloud(cloud.numpy())
+    normalised = torch.from_numpy(normalised)
+    tree = KDTree(normalised.float())
     if fixed is None:
-        fixed = auto_patch_sampling(tree, config, small_patches=not return_curvatures)
-    return centred, tree, fixed
+        chosen = auto_patch_sampling(tree, config, small_patches=not return_curvatures)
+        fixed = PatchSampling(*(min(size, count) for size in chosen))
+        if count < config.points_per_patch:  # a small cloud: patches of half of it
+            half = max(fewest_patch_points(config), count // _SMALL_CLOUD_DIVISOR)
+            size = min(half, fixed.points_per_patch)
+            fixed = PatchSampling(size, size)
+    return normalised, tree, fixed, normalisation.exponent
 
 
 # The folded inference copy of each model estimate_normals has seen, with the state it was made
@@ -437,13 +486,21 @@ def _inference_network(model: GraphFit) -> GraphFit:
     ``load_state_dict``) and device, and the model's dtype and device follow from them."""
     tensors = (*model.parameters(), *model.buffers())
     if any(tensor.is_inference() for tensor in tensors):  # no version counter: never reused
-        return fold_batch_norm(model)
+        return _float32(fold_batch_norm(model))
     state = tuple((t.data_ptr(), t._version, t.dtype, t.device) for t in tensors)
     cached = _INFERENCE_NETWORKS.get(model)
     if cached is not None and cached[0] == state:
         return cached[1]
-    network = fold_batch_norm(model)
+    network = _float32(fold_batch_norm(model))
     _INFERENCE_NETWORKS[model] = (state, network)
+    return network
+
+
+def _float32(network: GraphFit) -> GraphFit:
+    """``network`` (a copy of the caller's model) with float32 parameters: the patches are
+    float32, so a model converted with ``.double()`` or ``.half()`` runs in float32."""
+    if any(p.dtype != torch.float32 for p in (*network.parameters(), *network.buffers())):
+        network = network.float()
     return network
 
 
@@ -480,13 +537,14 @@ def _cover(tree: KDTree, cloud_size: int, queries: Tensor, points_per_pass: int)
 def _jet_estimates(
     network: GraphFit,
     tree: KDTree,
-    centred: Tensor,
+    normalised: Tensor,
     queries: Tensor,
     served: Tensor,
     precision: str,
     return_curvatures: bool,
 ) -> tuple[Tensor, Tensor | None]:
-    """Normals (C, m, 3) and, if asked, curvatures (C, m, 2) (float64, world frame) of the
+    """Normals (C, m, 3) (float64, world frame) and, if asked, curvatures (C, m, 2) (in
+    1 / the units of ``normalised``) of the
     points ``served`` (C, m) (positions into ``queries``, the centre first, -1 for none) from
     one network pass over the C centres' patches (drawn as ``network.config`` says): each point
     gets its centre's jet at its own position (the centre at the origin). ``precision`` applies
@@ -498,7 +556,7 @@ def _jet_estimates(
     with torch.autocast("cpu", torch.bfloat16, enabled=precision == "bfloat16"):
         output = network(patches.points.to(next(network.parameters()).device))
     rotation, scale = patches.rotation.double(), patches.scale.double()[:, None, None]
-    offsets = centred[members] - centred[members[:, :1]]  # (C, m, 3), world units
+    offsets = normalised[members] - normalised[members[:, :1]]  # (C, m, 3)
     local = to_patch_frame(offsets, rotation) / scale  # the patch frame
     jet_frame = output.input_transform
     jet_frame = torch.eye(3).expand(len(members), 3, 3) if jet_frame is None else jet_frame
@@ -509,11 +567,4 @@ def _jet_estimates(
     world = torch.nn.functional.normalize(to_world_frame(normals, rotation), dim=-1)
     if not return_curvatures:
         return world, None
-    return world, jet_curvatures(beta, xy) / scale  # patch units are world units / scale
-
-
-def _like(values: Tensor, points: ArrayLike) -> ArrayLike:
-    """``values`` (float64, CPU) as the type (numpy or torch), dtype and device of ``points``."""
-    if isinstance(points, np.ndarray):
-        return values.numpy().astype(points.dtype, copy=False)
-    return values.to(dtype=points.dtype, device=points.device)
+    return world, jet_curvatures(beta, xy) / scale  # patch units: normalised units / scale

@@ -369,9 +369,10 @@ def test_missing_ground_truth_is_reported_before_any_work(tmp_path, rng):
 
 def test_model_patches_larger_than_the_shape_are_rejected(tmp_path, rng):
     points, normals = sphere_and_ellipsoid(rng)["sphere"]
-    write_shape(tmp_path, "dot_clean", points[:20], normals[:20])
+    write_shape(tmp_path, "dot_clean", points[:11], normals[:11])
+    # "auto" runs on small shapes, down to the tiny model's k1 = 12 points
     with pytest.raises(
-        ValueError, match="has 20 points, fewer than the 32 neighbours of the model"
+        ValueError, match="has 11 points, fewer than the 12 neighbours of the model"
     ):
         evaluate(
             tmp_path,

@@ -131,22 +131,22 @@ def test_empty_cloud(tiny_model):
     "points,kwargs,error,message",
     [
         (
-            np.zeros((50, 3), dtype=np.int64),
+            np.zeros((50, 3), dtype=bool),
             {},
             TypeError,
-            "expected points of a float dtype .*, got int64",
+            r"expected points of a real dtype \(float or integer\), got bool",
         ),
         (
-            torch.zeros(50, 3, dtype=torch.int32),
+            torch.zeros(50, 3, dtype=torch.complex64),
             {},
             TypeError,
-            "expected points of a float dtype .*, got torch.int32",
+            r"expected points of a real dtype \(float or integer\), got torch.complex64",
         ),
         (
-            [[0.0, 0.0, 0.0]],
+            [[0.0, 0.0, 0.0], [0.0]],
             {},
             TypeError,
-            "expected points as a numpy array or a torch tensor, got list",
+            r"expected points as an \(N, 3\) array-like or a point container, got list",
         ),
         (np.zeros((50, 2)), {}, ValueError, r"expected points of shape \(N, 3\), got \(50, 2\)"),
         (
@@ -156,22 +156,22 @@ def test_empty_cloud(tiny_model):
             r"expected finite points, got \[nan, nan, nan\] at row 0",
         ),
         (
-            np.zeros((20, 3)),
+            np.zeros((11, 3)),
             {},
             ValueError,
-            r"expected at least 32 points \(the patch size of the model\), got 20",
+            r"expected at least 12 points \(the fewest points the model runs on\), got 11",
         ),
         (
             np.zeros((50, 3)),
             {"indices": np.zeros((2, 2), dtype=int)},
             ValueError,
-            r"expected indices as a 1-D integer array, got shape \(2, 2\)",
+            r"expected indices as a 1-D integer array or a boolean mask, got shape \(2, 2\)",
         ),
         (
             np.zeros((50, 3)),
             {"indices": np.array([0.5])},
             ValueError,
-            "expected indices as a 1-D integer array, got shape .* and dtype torch.float64",
+            r"expected indices as a 1-D integer array or a boolean mask, got shape \(1,\) and dtype float64",
         ),
         (
             np.zeros((50, 3)),
@@ -219,9 +219,9 @@ def test_empty_cloud(tiny_model):
         ),
         (
             np.zeros((50, 3)),
-            {"patch_neighbors": 16},
+            {"patch_neighbors": 11},
             ValueError,
-            "expected patch_neighbors >= the model's points_per_patch = 32, got 16",
+            r"expected patch_neighbors >= 12 \(the fewest points the model runs on: its k1 and its jet's coefficients\), got 11",
         ),
         (
             np.zeros((50, 3)),
@@ -233,7 +233,7 @@ def test_empty_cloud(tiny_model):
             np.zeros((50, 3)),
             {"orient": "outward"},
             ValueError,
-            r"expected orient None or one of \('viewpoint', 'mst'\), got 'outward'",
+            r"expected orient None or one of \('viewpoint', 'direction', 'mst'\), got 'outward'",
         ),
     ],
 )

@@ -1,4 +1,5 @@
-"""graphfit.orient: closed shapes come out with outward normals; viewpoint orientation; errors."""
+"""graphfit.orient: closed shapes come out outward, open surfaces towards the direction (up);
+viewpoints, one or one per point; directions; errors."""
 
 import numpy as np
 import pytest
@@ -78,6 +79,98 @@ def test_neighbor_queries_in_chunks_change_nothing(rng, monkeypatch):
     np.testing.assert_array_equal(orient_normals(points, normals), expected)
 
 
+def terrain(rng, count=4000):
+    """A height field over [-1, 1]^2 with hills, valleys and a tilt; its upward normals."""
+    x, y = rng.uniform(-1, 1, (2, count))
+    height = 0.25 * np.sin(3 * x) * np.cos(2 * y) + 0.1 * x + 0.3 * y**2
+    slope_x = 0.75 * np.cos(3 * x) * np.cos(2 * y) + 0.1
+    slope_y = -0.5 * np.sin(3 * x) * np.sin(2 * y) + 0.6 * y
+    up = np.stack([-slope_x, -slope_y, np.ones(count)], 1)
+    return np.stack([x, y, height], 1), up / np.linalg.norm(up, axis=1, keepdims=True)
+
+
+def plane(rng, count=3000):
+    points = np.concatenate([rng.uniform(-1, 1, (count, 2)), np.zeros((count, 1))], 1)
+    return points, np.tile([0.0, 0.0, 1.0], (count, 1))
+
+
+def wall(rng, count, origin, along, height=1.0, width=2.0):
+    """A vertical rectangle from ``origin``, ``width`` along the horizontal unit ``along``."""
+    s, t = rng.uniform(0, 1, (2, count))
+    along = np.asarray(along, dtype=float)
+    points = np.asarray(origin) + width * s[:, None] * along + height * t[:, None] * [0, 0, 1]
+    outside = np.cross([0.0, 0.0, 1.0], along)  # to the left of the wall's run
+    return points, np.tile(outside, (count, 1))
+
+
+def building(rng, roof=True):
+    """The four walls of a 2 x 2 x 1 box run clockwise seen from above (so that the left of each
+    wall is outside), with a flat roof and no floor (what a scan sees); outward normals."""
+    corners = [(-1, -1, 0), (-1, 1, 0), (1, 1, 0), (1, -1, 0)]
+    runs = [(0, 1, 0), (1, 0, 0), (0, -1, 0), (-1, 0, 0)]
+    parts = [wall(rng, 1500, corner, run) for corner, run in zip(corners, runs, strict=True)]
+    if roof:
+        top, up = plane(rng, 1500)
+        parts.append((top + [0, 0, 1.0], up))
+    return np.concatenate([p for p, _ in parts]), np.concatenate([n for _, n in parts])
+
+
+def agreement(oriented, expected):
+    return (np.einsum("ij,ij->i", oriented, expected) > 0).mean()
+
+
+@pytest.mark.parametrize("surface", [terrain, plane])
+@pytest.mark.parametrize("angle_noise", [0.0, 0.1])
+def test_open_surfaces_come_out_upward(surface, angle_noise, rng):
+    """A height field and a plane: all normals up (before the rule, MST turned 100% of such
+    normals down). With a direction, towards it."""
+    points, up = surface(rng)
+    normals = scramble(up, rng, angle_noise)
+    assert agreement(orient_normals(points, normals), up) > 0.999
+    down = orient_normals(points, normals, direction=[0.2, 0.0, -1.0])
+    assert agreement(down, -up) > 0.999
+
+
+def test_a_tilted_open_surface_follows_the_direction(rng):
+    """The plane stood on its side (normals along x): oriented towards +x when asked, and
+    consistently signed whichever way."""
+    points, normals = plane(rng)
+    points, normals = points[:, [2, 0, 1]], normals[:, [2, 0, 1]]
+    oriented = orient_normals(points, scramble(normals, rng), direction=(1, 0, 0.3))
+    assert agreement(oriented, normals) > 0.999
+
+
+def test_building_walls_come_out_facing_outside(rng):
+    """Four walls and a roof: closed enough (one extreme point, on a wall's bottom edge, is off
+    its axis): outward. Four walls without the roof are open, and no wall faces up: the outward
+    vote decides, also outside."""
+    for roof in (True, False):
+        points, outward = building(rng, roof)
+        oriented = orient_normals(points, scramble(outward, rng, 0.05))
+        assert agreement(oriented, outward) > 0.999
+
+
+def test_a_single_wall_is_consistent_and_follows_a_direction_that_faces_it(rng):
+    """One vertical wall has no up side and no outside: the signs agree among themselves, and
+    a direction (or a viewpoint) facing it picks the side."""
+    points, outside = wall(rng, 3000, (0, 0, 0), (1, 0, 0))  # outside: +y
+    normals = scramble(outside, rng, 0.05)
+    consistent = orient_normals(points, normals)
+    assert max(agreement(consistent, outside), agreement(consistent, -outside)) > 0.999
+    towards_street = orient_normals(points, normals, direction=(0, 1, 0))
+    assert agreement(towards_street, outside) > 0.999
+
+
+def test_huge_and_tiny_coordinates(rng):
+    """The neighbour graph is built on the cloud normalised by powers of two: coordinates of
+    1e300 or 1e-300 units orient as at unit scale."""
+    points, outward = ellipsoid(rng, 3000)
+    normals = scramble(outward, rng, 0.05)
+    expected = orient_normals(points, normals)
+    for scale in (1e300, 1e-300):
+        np.testing.assert_array_equal(orient_normals(points * scale, normals), expected)
+
+
 def test_viewpoint(rng):
     points = np.concatenate([rng.uniform(-1, 1, (500, 2)), np.zeros((500, 1))], 1)
     normals = scramble(np.tile([0.0, 0.0, 1.0], (500, 1)), rng)
@@ -85,23 +178,93 @@ def test_viewpoint(rng):
     assert (below[:, 2] == -1).all()
 
 
+def test_one_viewpoint_per_point(rng):
+    """Sensor positions along a trajectory, one per point: half the points were seen from
+    above, half from below."""
+    points = np.concatenate([rng.uniform(-1, 1, (500, 2)), np.zeros((500, 1))], 1)
+    normals = scramble(np.tile([0.0, 0.0, 1.0], (500, 1)), rng)
+    sensors = points + np.where(np.arange(500)[:, None] < 250, 3.0, -3.0) * [0, 0.1, 1.0]
+    oriented = orient_normals(points, normals, "viewpoint", viewpoint=sensors)
+    np.testing.assert_array_equal(oriented[:, 2], np.where(np.arange(500) < 250, 1.0, -1.0))
+
+
+def test_direction(rng):
+    points, up = terrain(rng, 500)
+    normals = scramble(up, rng)
+    oriented = orient_normals(points, normals, "direction")
+    assert (oriented[:, 2] > 0).all()
+    east = orient_normals(points, normals, "direction", direction=[2.0, 0, 0])
+    assert (east[:, 0] >= 0).all()
+
+
 @pytest.mark.parametrize(
-    "kwargs,message",
+    "kwargs,error,message",
     [
         (
             {"normals": np.zeros((4, 3))},
+            ValueError,
             r"expected points and normals of the same shape \(N, 3\), got \(5, 3\) and \(4, 3\)",
         ),
-        ({"method": "poisson"}, r"expected method in \('viewpoint', 'mst'\), got 'poisson'"),
-        ({"method": "viewpoint"}, r"the 'viewpoint' method needs viewpoint=\(x, y, z\), got None"),
+        (
+            {"method": "poisson"},
+            ValueError,
+            r"expected method in \('viewpoint', 'direction', 'mst'\), got 'poisson'",
+        ),
+        ({"method": None}, ValueError, r"expected method in \('viewpoint', .*, got None"),
+        (
+            {"method": "viewpoint"},
+            ValueError,
+            r"method='viewpoint' needs viewpoint=\(x, y, z\) or one per point \(5, 3\), got None",
+        ),
         (
             {"method": "viewpoint", "viewpoint": [1, 2]},
-            r"the 'viewpoint' method needs viewpoint=\(x, y, z\), got \[1, 2\]",
+            ValueError,
+            r"expected viewpoint of shape \(3,\) or \(5, 3\) \(one per point\), got shape \(2,\)",
         ),
-        ({"neighbors": 1}, r"expected neighbors in \[2, 5\], got 1"),
+        (
+            {"method": "viewpoint", "viewpoint": [0.0, float("nan"), 1.0]},
+            ValueError,
+            r"expected a finite viewpoint, got \[0.0, nan, 1.0\] at row 0",
+        ),
+        (
+            {"method": "viewpoint", "viewpoint": [[0.0, 0, 0]] * 3 + [[0, float("inf"), 0]] * 2},
+            ValueError,
+            r"expected a finite viewpoint, got \[0.0, inf, 0.0\] at row 3",
+        ),
+        (
+            {"method": "viewpoint", "viewpoint": "above"},
+            TypeError,
+            "expected viewpoint as numbers, got 'above'",
+        ),
+        (
+            {"viewpoint": [0, 0, 1]},
+            ValueError,
+            "viewpoint is only used with method='viewpoint', got method='mst'",
+        ),
+        (
+            {"method": "viewpoint", "viewpoint": [0, 0, 1], "direction": [0, 0, 1]},
+            ValueError,
+            "direction is only used with method='direction' or 'mst', got method='viewpoint'",
+        ),
+        (
+            {"method": "direction", "direction": [0, 1]},
+            ValueError,
+            r"expected direction of shape \(3,\), got shape \(2,\)",
+        ),
+        (
+            {"direction": [0, 0, 0]},
+            ValueError,
+            r"expected a finite non-zero direction, got \[0.0, 0.0, 0.0\]",
+        ),
+        (
+            {"method": "direction", "direction": [0, float("nan"), 1]},
+            ValueError,
+            r"expected a finite non-zero direction, got \[0.0, nan, 1.0\]",
+        ),
+        ({"neighbors": 1}, ValueError, r"expected neighbors in \[2, 5\], got 1"),
     ],
 )
-def test_errors(kwargs, message, rng):
+def test_errors(kwargs, error, message, rng):
     arguments = {"points": rng.normal(size=(5, 3)), "normals": rng.normal(size=(5, 3)), **kwargs}
-    with pytest.raises(ValueError, match="orient_normals: " + message):
+    with pytest.raises(error, match="orient_normals: " + message):
         orient_normals(**arguments)
