@@ -24,6 +24,7 @@ Example:
 
 import json
 import os
+import re
 import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -55,6 +56,7 @@ __all__ = [
     "CLASSICAL_METHODS",
     "DEFAULT_BATCH_SIZE",
     "MODEL_KEY",
+    "PCPNET_SUFFIXES",
     "EvaluationReport",
     "Scores",
     "ShapeResult",
@@ -85,22 +87,40 @@ def classical_key(method: str, k: int) -> str:
     return f"{method}@{k}"
 
 
+#: The PCPNet dataset's own shape-name suffixes (its test lists, e.g. ``testset_all.txt``) and
+#: the settings they are: white noise of 1%, 5% and 10% of the shape's bounding-box radius (the
+#: 0.125%, 0.6% and 1.2% of the diagonal of the paper), the density gradient and the stripes.
+PCPNET_SUFFIXES: dict[str, str] = {
+    "_noise_white_1.00e-02": "noise_low",
+    "_noise_white_5.00e-02": "noise_med",
+    "_noise_white_1.00e-01": "noise_high",
+    "_ddist_minmax_layers": "striped",
+    "_ddist_minmax": "gradient",
+}
+# A clean PCPNet shape is named by its mesh and point count alone, e.g. "fandisk100k".
+_PCPNET_CLEAN_NAME = re.compile(r".*[A-Za-z_].*\d+k")
+
+
 def setting_of_shape(name: str) -> str:
-    """The benchmark setting of a shape named ``<stem>_<setting>`` (see
-    :func:`graphfit.data.pcpnet.shape_name`), e.g. ``"noise_med"`` for ``"bunny_noise_med"``.
+    """The benchmark setting of a shape: ``<stem>_<setting>`` (see
+    :func:`graphfit.data.pcpnet.shape_name`), e.g. ``"noise_med"`` for ``"bunny_noise_med"``,
+    or a name of the PCPNet dataset itself: ``"fandisk100k"`` is clean,
+    ``"fandisk100k_noise_white_1.00e-02"`` noise_low (see :data:`PCPNET_SUFFIXES`).
 
     Raises:
-        ValueError: the name does not end in ``_<setting>`` for a setting of
-            :data:`graphfit.data.meshes.SETTINGS` (pass ``setting_of=`` to :func:`evaluate`
-            for other naming schemes).
+        ValueError: a name that is neither (pass ``setting_of=`` to :func:`evaluate` for other
+            naming schemes).
     """
-    for setting in sorted(SETTINGS, key=len, reverse=True):  # longest suffix first
-        suffix = f"_{setting}"
+    suffixes = {f"_{setting}": setting for setting in SETTINGS} | PCPNET_SUFFIXES
+    for suffix in sorted(suffixes, key=len, reverse=True):  # longest suffix first
         if name.endswith(suffix) and len(name) > len(suffix):
-            return setting
+            return suffixes[suffix]
+    if _PCPNET_CLEAN_NAME.fullmatch(name):
+        return "clean"
     raise ValueError(
         f"cannot tell the setting of shape {name!r}: expected a name ending in _<setting> with "
-        f"a setting in {SETTINGS} (pass setting_of= for other names)"
+        f"a setting in {SETTINGS}, a PCPNet name (<mesh><count>k, optionally followed by one of "
+        f"{tuple(PCPNET_SUFFIXES)}), or pass setting_of= for other names"
     )
 
 

@@ -1,4 +1,5 @@
-"""The graphfit command line: subcommands end to end, and one-line errors with exit code 1."""
+"""The graphfit command line: subcommands end to end, checks before any work, one-line errors
+with exit code 1, Ctrl-C with exit code 130, and outputs that never lose data."""
 
 import subprocess
 import sys
@@ -7,11 +8,18 @@ import numpy as np
 import pytest
 import torch
 
+import graphfit.cli.estimate
+import graphfit.cli.evaluate
+import graphfit.io.npy
 from graphfit.cli import main
+from graphfit.evaluation import PCPNET_SUFFIXES, setting_of_shape
 from graphfit.inference import estimate_normals
 from graphfit.io import read_point_cloud, write_point_cloud
 from graphfit.nn import GraphFit, GraphFitConfig, save_checkpoint
 from graphfit.synthetic import sphere_cloud
+
+POINTS = 400
+NORMALS = ["x", "y", "z", "nx", "ny", "nz"]
 
 
 @pytest.fixture
@@ -23,26 +31,20 @@ def tiny_checkpoint(tmp_path):
 
 
 @pytest.fixture
-def sphere_file(tmp_path, generator):
-    points, _ = sphere_cloud(400, generator)
+def sphere_points(generator):
+    return sphere_cloud(POINTS, generator)[0].numpy()
+
+
+@pytest.fixture
+def sphere_file(tmp_path, sphere_points):
     path = tmp_path / "sphere.xyz"
-    write_point_cloud(path, points.numpy())
+    write_point_cloud(path, sphere_points)
     return path
 
 
 def run_estimate(source, output, checkpoint, *options) -> int:
-    return main(
-        [
-            "estimate",
-            str(source),
-            "-o",
-            str(output),
-            "--checkpoint",
-            str(checkpoint),
-            *options,
-            "-q",
-        ]
-    )
+    arguments = ["estimate", *map(str, np.atleast_1d(source)), "-o", str(output)]
+    return main([*arguments, "--checkpoint", str(checkpoint), *options, "-q"])
 
 
 def test_estimate_writes_unit_normals(tmp_path, tiny_checkpoint, sphere_file):
@@ -50,41 +52,264 @@ def test_estimate_writes_unit_normals(tmp_path, tiny_checkpoint, sphere_file):
     code = run_estimate(sphere_file, output, tiny_checkpoint, "--threads", "1")
     assert code == 0
     cloud = read_point_cloud(output)
-    assert cloud.points.shape == (400, 3)
+    assert cloud.points.shape == (POINTS, 3)
     np.testing.assert_allclose(np.linalg.norm(cloud.normals, axis=1), 1, atol=1e-5)
 
 
-@pytest.mark.parametrize(
-    "arguments,message",
-    [
-        (["estimate", "{tmp}/absent.xyz", "-o", "{tmp}/out.ply"], "no such point cloud file"),
-        (["estimate", "{sphere}", "-o", "{tmp}/out.obj"], "cannot write point cloud format '.obj'"),
-        (
-            ["estimate", "{sphere}", "-o", "{tmp}/out.ply", "--checkpoint", "{tmp}/none.pt"],
-            "No such file",
-        ),
-        (
-            ["estimate", "{sphere}", "-o", "{tmp}/out.ply", "--batch-size", "0"],
-            "expected batch_size >= 1, got 0",
-        ),
-        (
-            ["estimate", "{sphere}", "-o", "{tmp}/out.ply", "--points-per-pass", "0"],
-            "expected points_per_pass in [1, 32] (the model's patch), got 0",
-        ),
-        (
-            ["estimate", "{sphere}", "-o", "{tmp}/out.ply", "--patch-neighbors", "wide"],
-            "expected patch_neighbors in ('auto', 'model') or an int, got 'wide'",
-        ),
-    ],
-)
-def test_errors_are_one_line(tmp_path, sphere_file, tiny_checkpoint, capsys, arguments, message):
+@pytest.fixture
+def no_work(monkeypatch):
+    """Makes reading a cloud and estimating normals fail the test: the errors below must come
+    before either."""
+
+    def forbidden(*_, **__):
+        raise AssertionError("work started before the arguments were checked")
+
+    monkeypatch.setattr(graphfit.cli.estimate, "read_point_cloud", forbidden)
+    monkeypatch.setattr(graphfit.cli.estimate, "estimate_normals", forbidden)
+    monkeypatch.setattr(graphfit.cli.evaluate, "evaluate", forbidden)
+
+
+ESTIMATE_ERRORS = [
+    (["{tmp}/absent.xyz", "-o", "{tmp}/out.ply"], "no such point cloud file: {tmp}/absent.xyz"),
+    (
+        ["{sphere}", "-o", "{tmp}/out.e57"],
+        "cannot write point cloud format '.e57' of {tmp}/out.e57",
+    ),
+    (["{sphere}", "-o", "{tmp}/out"], "cannot write point cloud format '(no extension)'"),
+    (
+        ["{sphere}", "-o", "{tmp}/missing/out.ply"],
+        "output folder does not exist: {tmp}/missing (for",
+    ),
+    (["{sphere}", "-o", "{tmp}/missing/"], "output folder does not exist: {tmp}/missing"),
+    (
+        ["{sphere}", "{tmp}/b.xyz", "-o", "{tmp}/out.ply"],
+        "expected -o to be a folder for 2 inputs, got the file name {tmp}/out.ply",
+    ),
+    (
+        ["{sphere}", "{tmp}/scans/sphere.xyz", "-o", "{tmp}/"],
+        "would both be written to {tmp}/sphere_normals.xyz",
+    ),
+    (
+        ["{sphere}", "-o", "{sphere}"],
+        "output {sphere} is the input {sphere}: choose another output, or pass overwrite (--overwrite)",
+    ),
+    (["{tmp}/empty", "-o", "{tmp}/"], "no point cloud files (.las, .laz, .ply"),
+    (
+        ["{tmp}/notes.doc", "-o", "{tmp}/out.ply"],
+        "cannot read point cloud format '.doc' of {tmp}/notes.doc",
+    ),
+    (
+        ["{sphere}", "-o", "{tmp}/o.ply", "--checkpoint", "{tmp}/none.pt"],
+        "no such checkpoint: {tmp}/none.pt",
+    ),
+    (
+        ["{sphere}", "-o", "{tmp}/o.ply", "--threads", "0"],
+        "argument --threads: expected an int >= 1, got '0'",
+    ),
+    (
+        ["{sphere}", "-o", "{tmp}/o.ply", "--batch-size", "0"],
+        "argument --batch-size: expected an int >= 1, got '0'",
+    ),
+    (
+        ["{sphere}", "-o", "{tmp}/o.ply", "--batch-size", "2.5"],
+        "argument --batch-size: expected an int >= 1, got '2.5'",
+    ),
+    (
+        ["{sphere}", "-o", "{tmp}/o.ply", "--points-per-pass", "0"],
+        "argument --points-per-pass: expected an int >= 1, got '0'",
+    ),
+    (
+        ["{sphere}", "-o", "{tmp}/o.ply", "--patch-neighbors", "wide"],
+        "argument --patch-neighbors: expected auto, model or an int K >= 1, got 'wide'",
+    ),
+    (
+        ["{sphere}", "-o", "{tmp}/o.ply", "--orient", "viewpoint"],
+        "--orient viewpoint needs --viewpoint X Y Z, got none",
+    ),
+    (
+        ["{sphere}", "-o", "{tmp}/o.ply", "--viewpoint", "0", "0", "1"],
+        "--viewpoint is only used with --orient viewpoint, got --orient None",
+    ),
+    (
+        ["{sphere}", "-o", "{tmp}/o.ply", "--orient", "viewpoint", "--viewpoint", "nan", "0", "1"],
+        "expected a finite --viewpoint, got nan 0.0 1.0",
+    ),
+    (
+        ["{sphere}", "-o", "{tmp}/o.ply", "--orient", "sideways"],
+        "argument --orient: invalid choice: 'sideways'",
+    ),
+    (
+        ["{sphere}", "-o", "{tmp}/o.ply", "--columns", "x,y"],
+        "argument --columns: expected comma-separated column names such as x,y,z,intensity, got 'x,y'",
+    ),
+    (
+        ["{tmp}/mesh.ply", "-o", "{tmp}/o.ply", "--columns", "x,y,z"],
+        "--columns names the columns of text and .npy files only, got {tmp}/mesh.ply",
+    ),
+]
+
+
+@pytest.mark.parametrize(("arguments", "message"), ESTIMATE_ERRORS)
+def test_estimate_errors_are_one_line_and_come_first(
+    tmp_path, sphere_file, tiny_checkpoint, capsys, no_work, arguments, message
+):
+    (tmp_path / "b.xyz").write_text("1 2 3\n")
+    (tmp_path / "scans").mkdir()
+    (tmp_path / "scans" / "sphere.xyz").write_text("1 2 3\n")
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "notes.doc").write_text("")
+    (tmp_path / "mesh.ply").write_text("")
     filled = [a.format(tmp=tmp_path, sphere=sphere_file) for a in arguments]
     if "--checkpoint" not in filled:
         filled += ["--checkpoint", str(tiny_checkpoint)]
-    assert main([*filled, "-q"]) == 1
+    assert main(["estimate", *filled, "-q"]) == 1
     error = capsys.readouterr().err
-    assert error.startswith("graphfit estimate: error: ") and message in error
+    assert error.startswith("graphfit estimate: error: ")
+    assert message.format(tmp=tmp_path, sphere=sphere_file) in error
     assert error.count("\n") == 1
+    assert sphere_file.read_text().count("\n") == POINTS + 1  # the input untouched
+
+
+def test_usage_errors_exit_1_with_one_line(capsys):
+    assert main(["estimate"]) == 1
+    error = capsys.readouterr().err
+    assert error == (
+        "graphfit estimate: error: the following arguments are required: INPUT, -o/--output "
+        "(see graphfit estimate --help)\n"
+    )
+    assert main(["sideways"]) == 1
+    assert capsys.readouterr().err.startswith("graphfit: error: argument COMMAND: invalid choice")
+
+
+def test_version_and_plain_help(capsys):
+    assert main(["--version"]) == 0
+    assert capsys.readouterr().out.strip() == f"graphfit {graphfit.__version__}"
+    assert main(["estimate", "--help"]) == 0
+    help_text = capsys.readouterr().out
+    assert "Examples:" in help_text and "graphfit estimate scans/*.laz -o out/" in help_text
+    assert "(default: 256)" in help_text  # the real default batch size
+    assert "``" not in help_text and ":func:" not in help_text
+    assert main(["--help"]) == 0
+    assert "``" not in capsys.readouterr().out
+
+
+def test_many_inputs_and_folders(tmp_path, tiny_checkpoint, sphere_points, capsys):
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    write_point_cloud(scans / "a.xyz", sphere_points)
+    write_point_cloud(scans / "b.laz", sphere_points)
+    import trimesh
+
+    mesh = trimesh.creation.icosphere(subdivisions=3)
+    mesh.export(str(tmp_path / "ball.off"))
+    out = tmp_path / "out"
+    out.mkdir()
+    arguments = ["estimate", str(scans), str(tmp_path / "ball.off"), "-o", f"{out}/"]
+    assert main([*arguments, "--checkpoint", str(tiny_checkpoint)]) == 0
+    captured = capsys.readouterr()
+    assert sorted(p.name for p in out.iterdir()) == [
+        "a_normals.xyz",
+        "b_normals.laz",
+        "ball_normals.ply",
+    ]
+    for name, count in (("a_normals.xyz", POINTS), ("b_normals.laz", POINTS)):
+        cloud = read_point_cloud(out / name)
+        assert len(cloud) == count
+        np.testing.assert_allclose(np.linalg.norm(cloud.normals, axis=1), 1, atol=1e-5)
+    assert len(read_point_cloud(out / "ball_normals.ply").faces) == len(mesh.faces)
+    lines = captured.out.splitlines()
+    assert len(lines) == 3
+    assert f"a.xyz -> {out}/a_normals.xyz: 400 points, patches of " in lines[0]
+    assert "neighbours (auto)" in lines[0] and "normals/s" in lines[0]
+    assert "%|" in captured.err  # the progress bar is shown without -q
+
+
+def test_curvatures_and_columns(tmp_path, tiny_checkpoint, sphere_points):
+    source = tmp_path / "scan.csv"
+    rows = [f"{x!r},{y!r},{z!r},{i}" for i, (x, y, z) in enumerate(sphere_points.tolist())]
+    source.write_text("\n".join(rows) + "\n")
+    output = tmp_path / "scan_out.csv"
+    options = ("--columns", "x,y,z,intensity", "--curvatures")
+    assert run_estimate(source, output, tiny_checkpoint, *options) == 0
+    lines = output.read_text().splitlines()
+    assert all(line.startswith(row + ",") for line, row in zip(lines, rows, strict=True))
+    cloud = read_point_cloud(output, columns=["x", "y", "z", "intensity", *NORMALS[3:], "k1", "k2"])
+    np.testing.assert_array_equal(cloud.points, sphere_points)
+    assert (cloud.attributes["k1"] >= cloud.attributes["k2"]).all()
+
+
+def test_overwrite(tmp_path, tiny_checkpoint, sphere_file):
+    assert run_estimate(sphere_file, sphere_file, tiny_checkpoint) == 1
+    assert read_point_cloud(sphere_file).normals is None
+    assert run_estimate(sphere_file, sphere_file, tiny_checkpoint, "--overwrite") == 0
+    assert read_point_cloud(sphere_file).normals.shape == (POINTS, 3)
+
+
+def test_ctrl_c_exits_130_and_keeps_the_old_output(
+    tmp_path, tiny_checkpoint, sphere_file, capsys, monkeypatch
+):
+    output = tmp_path / "out.npy"
+    np.save(output, np.zeros((2, 3)))
+    old = output.read_bytes()
+
+    def interrupted_save(file, array, **_):
+        file.write(b"\x93NUMPY a partial")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(graphfit.io.npy.np, "save", interrupted_save)
+    assert run_estimate(sphere_file, output, tiny_checkpoint) == 130
+    assert capsys.readouterr().err == "graphfit estimate: interrupted\n"
+    assert output.read_bytes() == old
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.npy", "sphere.xyz", "tiny.pt"]
+
+
+def test_module_entry_point_interrupt(tmp_path, sphere_file):
+    """A real SIGINT to a running ``python -m graphfit``: one line, exit code 130."""
+    script = (
+        "import os, signal, graphfit.cli.estimate as e\n"
+        "def stop(*_, **__): os.kill(os.getpid(), signal.SIGINT)\n"
+        "e.estimate_normals = stop\n"
+        "from graphfit.cli import main\n"
+        f"raise SystemExit(main(['estimate', {str(sphere_file)!r}, '-o', "
+        f"{str(tmp_path / 'o.ply')!r}, '-q']))\n"
+    )
+    completed = subprocess.run(
+        [sys.executable, "-P", "-c", script], capture_output=True, text=True, check=False
+    )
+    assert completed.returncode == 130 and completed.stderr == "graphfit estimate: interrupted\n"
+    assert not (tmp_path / "o.ply").exists()
+
+
+@pytest.mark.parametrize(
+    ("damage", "message"),
+    [
+        ("truncate", r"not a graphfit checkpoint: .*tiny\.pt \(torch\.load cannot read it"),
+        ("random", r"not a graphfit checkpoint: .*tiny\.pt \(torch\.load cannot read it"),
+        ("tensor", r"not a graphfit checkpoint: .*tiny\.pt \(it holds a Tensor, not the dict"),
+        (
+            "missing key",
+            r"not a usable graphfit checkpoint: .*Missing key\(s\) in state_dict: \"head\.[^\"]+\"",
+        ),
+    ],
+)
+def test_bad_checkpoints(tmp_path, tiny_checkpoint, sphere_file, capsys, damage, message):
+    data = tiny_checkpoint.read_bytes()
+    if damage == "truncate":
+        tiny_checkpoint.write_bytes(data[: len(data) // 2])
+    elif damage == "random":
+        tiny_checkpoint.write_bytes(np.random.default_rng(0).bytes(4096))
+    elif damage == "tensor":
+        torch.save(torch.zeros(3), tiny_checkpoint)
+    else:
+        checkpoint = torch.load(tiny_checkpoint, weights_only=True)
+        del checkpoint["state_dict"][
+            next(k for k in checkpoint["state_dict"] if k.startswith("head."))
+        ]
+        torch.save(checkpoint, tiny_checkpoint)
+    assert run_estimate(sphere_file, tmp_path / "o.ply", tiny_checkpoint) == 1
+    error = capsys.readouterr().err
+    assert error.count("\n") == 1 and "weights_only" not in error
+    assert __import__("re").search(message, error), error
 
 
 def test_estimate_with_orientation(tmp_path, tiny_checkpoint, sphere_file):
@@ -139,33 +364,104 @@ def test_module_entry_point():
     assert completed.returncode == 0 and "estimate" in completed.stdout
 
 
-def test_evaluate_classical_only(tmp_path, generator, capsys):
+def _two_shapes(root, generator, names=("ball_clean", "ball_noise_low")):
     from graphfit.data.pcpnet import write_shape, write_shape_list
 
     points, normals = sphere_cloud(800, generator)
-    names = ["ball_clean", "ball_noise_low"]
     noisy = points + 0.002 * torch.randn(points.shape, generator=generator, dtype=points.dtype)
     for name, cloud in zip(names, (points, noisy), strict=True):
-        write_shape(tmp_path, name, cloud.numpy(), normals.numpy(), eval_indices=np.arange(100))
-    write_shape_list(tmp_path / "list.txt", names)
+        write_shape(root, name, cloud.numpy(), normals.numpy(), eval_indices=np.arange(100))
+    write_shape_list(root / "list.txt", names)
+
+
+def test_evaluate_classical_only(tmp_path, generator, capsys):
+    _two_shapes(tmp_path, generator)
     report = tmp_path / "report.json"
-    code = main(
-        [
-            "evaluate",
-            "--data",
-            str(tmp_path),
-            "--list",
-            str(tmp_path / "list.txt"),
-            "--max-eval-points",
-            "40",
-            "--json",
-            str(report),
-            "-q",
-        ]
-    )
+    arguments = ["--data", str(tmp_path), "--list", str(tmp_path / "list.txt")]
+    code = main(["evaluate", *arguments, "--max-eval-points", "40", "--json", str(report), "-q"])
     assert code == 0 and report.is_file()
     table = capsys.readouterr().out
     assert "best classical" in table and "noise_low" in table
+
+
+@pytest.mark.parametrize(
+    ("name", "setting"),
+    [
+        ("fandisk100k", "clean"),
+        ("Cup34100k_noise_white_1.00e-02", "noise_low"),
+        ("fandisk100k_noise_white_5.00e-02", "noise_med"),
+        ("star_smooth100k_noise_white_1.00e-01", "noise_high"),
+        ("boxunion2100k_ddist_minmax", "gradient"),
+        ("pipe100k_ddist_minmax_layers", "striped"),
+    ],
+)
+def test_pcpnet_names_tell_their_setting(name, setting):
+    assert setting_of_shape(name) == setting
+    assert set(PCPNET_SUFFIXES.values()) <= {
+        "noise_low",
+        "noise_med",
+        "noise_high",
+        "gradient",
+        "striped",
+    }
+
+
+def test_unknown_pcpnet_level_is_refused():
+    with pytest.raises(
+        ValueError,
+        match=r"cannot tell the setting of shape 'fandisk100k_noise_white_2\.00e-02': expected .* a PCPNet name",
+    ):
+        setting_of_shape("fandisk100k_noise_white_2.00e-02")
+
+
+def test_evaluate_pcpnet_names_and_a_list_inside_data(tmp_path, generator, capsys, monkeypatch):
+    data = tmp_path / "pcpnet"
+    _two_shapes(data, generator, names=("fandisk100k", "fandisk100k_noise_white_1.00e-02"))
+    monkeypatch.chdir(tmp_path)  # list.txt is not here but in --data
+    code = main(
+        ["evaluate", "--data", str(data), "--list", "list.txt", "--max-eval-points", "20", "-q"]
+    )
+    assert code == 0
+    header = capsys.readouterr().out.splitlines()[0].split()
+    assert header == ["clean", "noise_low", "average"]
+
+
+@pytest.mark.parametrize(
+    ("arguments", "message"),
+    [
+        (
+            ["--json", "{tmp}/missing/report.json"],
+            "output folder does not exist: {tmp}/missing (for {tmp}/missing/report.json)",
+        ),
+        (
+            ["--json", "{tmp}/report.txt"],
+            "cannot write point cloud format '.txt' of {tmp}/report.txt; expected one of .json",
+        ),
+        (["--list", "absent.txt"], "shape list not found: absent.txt (nor {tmp}/absent.txt)"),
+        (["--max-eval-points", "0"], "argument --max-eval-points: expected an int >= 1, got '0'"),
+        (["--checkpoint", "{tmp}/none.pt"], "no such checkpoint: {tmp}/none.pt"),
+    ],
+)
+def test_evaluate_errors_come_before_the_evaluation(
+    tmp_path, generator, capsys, no_work, arguments, message
+):
+    _two_shapes(tmp_path, generator)
+    filled = [a.format(tmp=tmp_path) for a in arguments]
+    base = ["--data", str(tmp_path)] + (
+        [] if "--list" in filled else ["--list", str(tmp_path / "list.txt")]
+    )
+    assert main(["evaluate", *base, *filled, "-q"]) == 1
+    error = capsys.readouterr().err
+    assert error.startswith("graphfit evaluate: error: ") and error.count("\n") == 1
+    assert message.format(tmp=tmp_path) in error
+
+
+def test_evaluate_read_only_json_folder(tmp_path, generator, capsys, no_work, monkeypatch):
+    _two_shapes(tmp_path, generator)
+    monkeypatch.setattr("graphfit.io.os.access", lambda *_: False)  # as for a non-root user
+    arguments = ["--data", str(tmp_path), "--list", str(tmp_path / "list.txt")]
+    assert main(["evaluate", *arguments, "--json", str(tmp_path / "r.json"), "-q"]) == 1
+    assert f"output folder is not writable: {tmp_path}" in capsys.readouterr().err
 
 
 def test_evaluate_passes_the_patch_support(tmp_path, generator, tiny_checkpoint):

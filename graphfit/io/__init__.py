@@ -126,13 +126,16 @@ def check_output_path(
     inputs: Sequence[str | os.PathLike[str]] = (),
     *,
     overwrite: bool = False,
+    extensions: Sequence[str] = WRITABLE_EXTENSIONS,
 ) -> Path:
-    """Checks, before any work, that :func:`write_point_cloud` can write ``path``.
+    """Checks, before any work, that :func:`write_point_cloud` (or another writer of one of
+    ``extensions``) can write ``path``.
 
     Args:
         path: the output file.
         inputs: files that must not be written over (the inputs of the run).
         overwrite: allow ``path`` to be one of ``inputs``.
+        extensions: the extensions the writer knows.
 
     Returns:
         ``path`` as a Path.
@@ -144,7 +147,7 @@ def check_output_path(
         PermissionError: the folder is not writable.
     """
     path = Path(path)
-    _extension(path, WRITABLE_EXTENSIONS, "write")
+    _extension(path, extensions, "write")
     if path.is_dir():
         raise ValueError(f"expected an output file, got the folder {path}")
     folder = path.parent

@@ -22,6 +22,9 @@ __all__ = ["read_ply", "write_ply"]
 
 _COORDINATES = ("x", "y", "z")
 _FACE_INDEX_TYPE = "i4"
+# The face element's vertex list, as PLY writers spell it.
+_FACE_INDEX_NAMES = ("vertex_indices", "vertex_index")
+_TRIANGLE = 3
 _FACE_LENGTH_TYPE = "u1"
 
 
@@ -56,7 +59,24 @@ def read_ply(path: Path) -> PointCloud:
         for name in names
         if name not in skipped and vertex.dtype[name].kind != "O"
     }
-    return PointCloud(points, normals, attributes, source=data, format=".ply", path=path)
+    return PointCloud(
+        points, normals, attributes, faces=_triangles(data), source=data, format=".ply", path=path
+    )
+
+
+def _triangles(data) -> np.ndarray | None:
+    """The (F, 3) faces of a PLY whose faces are all triangles, else None (kept all the same
+    in the file's own data)."""
+    if "face" not in data:
+        return None
+    names = data["face"].data.dtype.names
+    name = next((n for n in _FACE_INDEX_NAMES if n in names), None)
+    if name is None or len(data["face"]) == 0:
+        return None
+    faces = data["face"][name]
+    if any(len(face) != _TRIANGLE for face in faces):
+        return None
+    return np.stack(faces).astype(np.int64)
 
 
 def _with_columns(vertex: np.ndarray, columns: dict[str, np.ndarray], dtype) -> np.ndarray:

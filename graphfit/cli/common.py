@@ -1,0 +1,96 @@
+"""What the subcommands share: the checkpoint loader, argument types and common options."""
+
+import argparse
+import os
+from pathlib import Path
+
+import torch
+
+from graphfit.inference import load_pretrained
+from graphfit.nn import GraphFit
+
+__all__ = [
+    "FORMATTER",
+    "add_patch_neighbors",
+    "add_quiet",
+    "count_argument",
+    "load_model",
+    "patch_neighbors_argument",
+]
+
+#: Help keeps its line breaks and examples as written.
+FORMATTER = argparse.RawDescriptionHelpFormatter
+
+
+def load_model(checkpoint: str | os.PathLike[str] | None) -> GraphFit:
+    """The shipped model (None) or the GraphFit model of a checkpoint file.
+
+    Raises:
+        FileNotFoundError: no such file.
+        ValueError: a file that is not a graphfit checkpoint (truncated, random, another
+            program's), or one whose weights do not fit its model (naming the keys).
+    """
+    if checkpoint is None:
+        return load_pretrained()
+    path = Path(checkpoint)
+    if not path.is_file():
+        raise FileNotFoundError(f"no such checkpoint: {path}")
+    try:
+        contents = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:  # noqa: BLE001  (torch.load raises many kinds on a bad file)
+        # torch's own message advises weights_only=False, which would run the file's code.
+        raise ValueError(
+            f"not a graphfit checkpoint: {path} (torch.load cannot read it: "
+            f"{type(error).__name__}; a truncated file, or not one that graphfit saved)"
+        ) from None
+    if not isinstance(contents, dict):
+        raise ValueError(
+            f"not a graphfit checkpoint: {path} (it holds a {type(contents).__name__}, not the "
+            "dict that graphfit saves)"
+        )
+    try:
+        return GraphFit.from_checkpoint(contents)
+    except (RuntimeError, ValueError, KeyError, TypeError) as error:
+        detail = " ".join(str(error).split())  # load_state_dict lists the keys on later lines
+        raise ValueError(f"not a usable graphfit checkpoint: {path} ({detail})") from None
+
+
+def count_argument(text: str) -> int:
+    """An int >= 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an int >= 1, got {text!r}")
+    return value
+
+
+def patch_neighbors_argument(text: str) -> int | str:
+    """--patch-neighbors: "auto", "model" or an int K >= 1 (estimate_normals checks K)."""
+    if text in ("auto", "model"):
+        return text
+    try:
+        return count_argument(text)
+    except argparse.ArgumentTypeError:
+        raise argparse.ArgumentTypeError(
+            f"expected auto, model or an int K >= 1, got {text!r}"
+        ) from None
+
+
+def add_patch_neighbors(command: argparse.ArgumentParser) -> None:
+    command.add_argument(
+        "--patch-neighbors",
+        type=patch_neighbors_argument,
+        default="auto",
+        metavar="{auto,model,K}",
+        help="the model's patches: auto (sized from each cloud's noise level), model (the "
+        "model's own), or K: the model's points per patch drawn from K neighbours "
+        "(default: %(default)s)",
+    )
+
+
+def add_quiet(command: argparse.ArgumentParser) -> None:
+    command.add_argument(
+        "-q", "--quiet", action="store_true", help="no progress bars and no summary lines"
+    )

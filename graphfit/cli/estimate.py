@@ -1,0 +1,361 @@
+"""``graphfit estimate``: point cloud files in, the same files with normals out.
+
+:func:`estimate_file` does one input and one output; a run checks every argument and output
+(:func:`output_paths`) before it reads anything, then calls it once per input.
+"""
+
+import argparse
+import os
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from graphfit.cli.common import (
+    FORMATTER,
+    add_patch_neighbors,
+    add_quiet,
+    count_argument,
+    load_model,
+)
+from graphfit.inference import DEFAULT_BATCH_SIZE, estimate_normals, patch_sampling
+from graphfit.io import (
+    SUPPORTED_EXTENSIONS,
+    WRITABLE_EXTENSIONS,
+    check_output_path,
+    read_point_cloud,
+    write_point_cloud,
+)
+from graphfit.nn import GraphFit
+from graphfit.orient import ORIENTATIONS
+from graphfit.support import PatchSampling
+
+__all__ = [
+    "ESTIMATE_HELP",
+    "OUTPUT_SUFFIX",
+    "FileSummary",
+    "add_estimate_command",
+    "estimate_file",
+    "output_paths",
+    "run_estimate",
+]
+
+#: Added to an input's stem to name its output in an output folder.
+OUTPUT_SUFFIX = "_normals"
+# Inputs whose own format cannot be written (meshes, E57, PCD) are written as PLY.
+_FALLBACK_EXTENSION = ".ply"
+
+
+class FileSummary(NamedTuple):
+    """What :func:`estimate_file` did with one file (times in seconds)."""
+
+    source: Path
+    target: Path
+    points: int
+    sampling: PatchSampling
+    automatic: bool
+    read_seconds: float
+    estimate_seconds: float
+    write_seconds: float
+
+    def line(self) -> str:
+        """One line for the terminal."""
+        rate = self.points / max(self.estimate_seconds, sys.float_info.min)
+        chosen = " (auto)" if self.automatic else ""
+        return (
+            f"{self.source} -> {self.target}: {self.points:,} points, patches of "
+            f"{self.sampling.points_per_patch} points from {self.sampling.patch_neighbors} "
+            f"neighbours{chosen}, {self.estimate_seconds:.1f} s ({rate:,.0f} normals/s; read "
+            f"{self.read_seconds:.1f} s, write {self.write_seconds:.1f} s)"
+        )
+
+
+def estimate_file(
+    source: str | os.PathLike[str],
+    target: str | os.PathLike[str],
+    model: GraphFit,
+    options: dict[str, Any],
+    *,
+    columns: Sequence[str] | None = None,
+    curvatures: bool = False,
+    overwrite: bool = False,
+) -> FileSummary:
+    """Reads one point cloud file, estimates its normals and writes them with everything the
+    file held (atomically: an interrupted run leaves ``target`` as it was).
+
+    Args:
+        source: the input file (see :func:`graphfit.io.read_point_cloud`).
+        target: the output file; its format follows its extension.
+        model: the GraphFit model.
+        options: keyword arguments of :func:`graphfit.inference.estimate_normals`
+            (``patch_neighbors`` included; not ``model`` or ``return_curvatures``).
+        columns: names of the input's columns (text and .npy), or None.
+        curvatures: also write the principal curvatures.
+        overwrite: allow ``target`` to be ``source``.
+
+    Returns:
+        :class:`FileSummary`.
+    """
+    source, target = Path(source), Path(target)
+    start = time.perf_counter()
+    cloud = read_point_cloud(source, columns=columns)
+    read_done = time.perf_counter()
+    requested = options.get("patch_neighbors", "auto")
+    sampling = patch_sampling(
+        cloud.points, model=model, patch_neighbors=requested, return_curvatures=curvatures
+    )
+    result = estimate_normals(
+        cloud.points,
+        model=model,
+        return_curvatures=curvatures,
+        **{**options, "patch_neighbors": sampling},
+    )
+    normals, curvature_values = result if curvatures else (result, None)
+    estimated = time.perf_counter()
+    write_point_cloud(target, cloud, normals, curvatures=curvature_values, overwrite=overwrite)
+    return FileSummary(
+        source,
+        target,
+        len(cloud),
+        sampling,
+        requested == "auto",
+        read_done - start,
+        estimated - read_done,
+        time.perf_counter() - estimated,
+    )
+
+
+def _expand_inputs(inputs: Sequence[str]) -> list[Path]:
+    """The input files: files as given, folders as the point cloud files they hold (sorted)."""
+    files = []
+    for name in inputs:
+        path = Path(name)
+        if path.is_dir():
+            found = sorted(
+                p
+                for p in path.iterdir()
+                if p.is_file() and p.suffix.lower() in SUPPORTED_EXTENSIONS
+            )
+            if not found:
+                raise FileNotFoundError(
+                    f"no point cloud files ({', '.join(SUPPORTED_EXTENSIONS)}) in the folder {path}"
+                )
+            files += found
+        elif not path.is_file():
+            raise FileNotFoundError(f"no such point cloud file: {path}")
+        elif path.suffix.lower() not in SUPPORTED_EXTENSIONS:
+            raise ValueError(
+                f"cannot read point cloud format {path.suffix or '(no extension)'!r} of {path}; "
+                f"expected one of {', '.join(SUPPORTED_EXTENSIONS)}"
+            )
+        else:
+            files.append(path)
+    return files
+
+
+def _output_name(source: Path) -> str:
+    extension = source.suffix.lower()
+    extension = extension if extension in WRITABLE_EXTENSIONS else _FALLBACK_EXTENSION
+    return f"{source.stem}{OUTPUT_SUFFIX}{extension}"
+
+
+def output_paths(
+    inputs: Sequence[str], output: str, *, overwrite: bool = False
+) -> list[tuple[Path, Path]]:
+    """The (input, output) pairs of one ``graphfit estimate`` run, every output checked
+    (:func:`graphfit.io.check_output_path`) before anything is read.
+
+    Args:
+        inputs: files and folders (a folder stands for its point cloud files).
+        output: an output file for a single input, or a folder (existing, or ending in a path
+            separator) that receives ``<stem>_normals<extension>`` per input (PLY for inputs
+            whose format cannot be written).
+        overwrite: allow an output to be an input.
+
+    Raises:
+        FileNotFoundError: a missing input or output folder.
+        ValueError: an unknown extension, an output file for several inputs, two inputs with
+            the same output, or an output that is an input (without ``overwrite``).
+        PermissionError: an output folder that is not writable.
+    """
+    sources = _expand_inputs(inputs)
+    folder = Path(output)
+    if output.endswith((os.sep, "/")) or folder.is_dir():
+        if not folder.is_dir():
+            raise FileNotFoundError(f"output folder does not exist: {folder}")
+        pairs = [(source, folder / _output_name(source)) for source in sources]
+    elif len(sources) == 1:
+        pairs = [(sources[0], folder)]
+    else:
+        raise ValueError(
+            f"expected -o to be a folder for {len(sources)} inputs, got the file name {output}"
+        )
+    seen: dict[Path, Path] = {}
+    for source, target in pairs:
+        check_output_path(target, sources, overwrite=overwrite)
+        key = target.resolve()
+        if key in seen:
+            raise ValueError(f"inputs {seen[key]} and {source} would both be written to {target}")
+        seen[key] = source
+    return pairs
+
+
+def _parse_columns(text: str) -> list[str]:
+    """--columns: comma-separated names, at least three."""
+    names = [name.strip() for name in text.split(",")]
+    if len(names) < len("xyz") or not all(names):
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated column names such as x,y,z,intensity, got {text!r}"
+        )
+    return names
+
+
+def _check_estimate_arguments(args: argparse.Namespace) -> None:
+    """The checks argparse cannot make alone, before anything is read."""
+    if args.orient == "viewpoint" and args.viewpoint is None:
+        raise ValueError("--orient viewpoint needs --viewpoint X Y Z, got none")
+    if args.viewpoint is not None:
+        if args.orient != "viewpoint":
+            raise ValueError(
+                f"--viewpoint is only used with --orient viewpoint, got --orient {args.orient}"
+            )
+        if not np.isfinite(args.viewpoint).all():
+            raise ValueError(
+                f"expected a finite --viewpoint, got {' '.join(map(str, args.viewpoint))}"
+            )
+    if args.columns is not None:
+        unnamed = {".npy", ".xyz", ".txt", ".pts", ".csv"}
+        others = [name for name in args.inputs if Path(name).suffix.lower() not in unnamed]
+        if others:
+            raise ValueError(
+                f"--columns names the columns of text and .npy files only, got {others[0]}"
+            )
+
+
+def run_estimate(args: argparse.Namespace) -> int:
+    """Runs ``graphfit estimate``; returns the exit code (0)."""
+    _check_estimate_arguments(args)
+    pairs = output_paths(args.inputs, args.output, overwrite=args.overwrite)
+    model = load_model(args.checkpoint)
+    options = {
+        "batch_size": args.batch_size,
+        "num_threads": args.threads,
+        "orient": args.orient,
+        "viewpoint": args.viewpoint,
+        "progress": not args.quiet,
+        "precision": args.precision,
+        "points_per_pass": args.points_per_pass,
+        "patch_neighbors": args.patch_neighbors,
+    }
+    for source, target in pairs:
+        summary = estimate_file(
+            source,
+            target,
+            model,
+            options,
+            columns=args.columns,
+            curvatures=args.curvatures,
+            overwrite=args.overwrite,
+        )
+        if not args.quiet:
+            print(summary.line(), flush=True)
+    return 0
+
+
+ESTIMATE_HELP = """\
+Estimates the normals of point cloud files and writes each with everything it held.
+
+Formats (by extension; see the README's Formats section):
+  .las .laz             normals as extra dimensions NormalX NormalY NormalZ of the input's own
+                        file (version, point format, scales, offsets, CRS, every dimension kept)
+  .ply                  every element and property kept (faces too), normals nx ny nz in the
+                        coordinates' dtype
+  .xyz .txt .pts .csv   every line kept as written, normals added as the last three columns;
+                        headers understood (//X Y Z R G B, a PTS count, a CSV header)
+  .npy                  every column kept, normals as the last three columns
+  .off .obj .stl        meshes (read only; written as PLY with their faces)
+  .e57 .pcd             read only, with pip install "graphfit[e57]" / "graphfit[pcd]"
+With --curvatures the principal curvatures follow as k1 k2 (LAS: Curvature = (k1 + k2) / 2,
+K1, K2). Outputs are written to a temporary file and renamed: an interrupted run leaves no
+partial file. An output that is an input is refused unless --overwrite.
+
+Examples:
+  graphfit estimate scan.laz -o scan_normals.laz
+  graphfit estimate scans/*.laz -o out/          # out/<name>_normals.laz per input
+  graphfit estimate scans/ -o out/ --orient mst  # every point cloud file of a folder
+  graphfit estimate cloud.xyz -o cloud.ply --columns x,y,z,intensity --curvatures
+  graphfit estimate room.ply -o room.ply --overwrite --orient viewpoint --viewpoint 0 0 1.5
+"""
+
+
+def add_estimate_command(commands) -> None:
+    """Adds ``estimate`` to the subcommands ``commands``."""
+    estimate = commands.add_parser(
+        "estimate",
+        help="estimate the normals of point cloud files",
+        description=ESTIMATE_HELP,
+        formatter_class=FORMATTER,
+    )
+    estimate.add_argument("inputs", nargs="+", metavar="INPUT", help="point cloud files or folders")
+    estimate.add_argument(
+        "-o",
+        "--output",
+        required=True,
+        help=f"output file (one input), or folder: <stem>{OUTPUT_SUFFIX}<extension> per input",
+    )
+    estimate.add_argument(
+        "--columns",
+        type=_parse_columns,
+        metavar="NAMES",
+        help="names of the columns of text/.npy inputs, e.g. x,y,z,r,g,b or x,y,z,nx,ny,nz "
+        "(default: the file's header, else x,y,z,column4,...)",
+    )
+    estimate.add_argument(
+        "--curvatures", action="store_true", help="also write the principal curvatures k1 k2"
+    )
+    estimate.add_argument(
+        "--overwrite", action="store_true", help="allow an output to be one of the inputs"
+    )
+    estimate.add_argument("--checkpoint", help="a GraphFit checkpoint (default: the shipped model)")
+    estimate.add_argument(
+        "--threads", type=count_argument, help="torch threads (default: torch's setting, all cores)"
+    )
+    estimate.add_argument(
+        "--batch-size",
+        type=count_argument,
+        default=DEFAULT_BATCH_SIZE,
+        help="patches per network pass (default: %(default)s)",
+    )
+    estimate.add_argument(
+        "--points-per-pass",
+        type=count_argument,
+        default=1,
+        help="points one network pass serves through its fitted jet (faster, a little less "
+        "accurate; default: %(default)s)",
+    )
+    estimate.add_argument(
+        "--precision",
+        choices=["float32", "bfloat16"],
+        default="float32",
+        help="arithmetic of the network's products; bfloat16 pays only on CPUs with native "
+        "bfloat16 (AVX-512 BF16, AMX) (default: %(default)s)",
+    )
+    estimate.add_argument(
+        "--orient",
+        choices=ORIENTATIONS,
+        help="orient the normals: mst (consistent, outward on closed shapes), viewpoint (facing "
+        "--viewpoint) or direction (upward) (default: unoriented)",
+    )
+    estimate.add_argument(
+        "--viewpoint",
+        type=float,
+        nargs=3,
+        metavar=("X", "Y", "Z"),
+        help="the position the normals face, for --orient viewpoint",
+    )
+    add_patch_neighbors(estimate)
+    add_quiet(estimate)
+    estimate.set_defaults(run=run_estimate)
