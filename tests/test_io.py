@@ -563,3 +563,34 @@ def test_write_shape_errors(tmp_path):
 def test_every_readable_extension_is_listed():
     assert set(WRITABLE_EXTENSIONS) < set(SUPPORTED_EXTENSIONS)
     assert {".off", ".obj", ".stl", ".e57", ".pcd", ".csv"} <= set(SUPPORTED_EXTENSIONS)
+
+
+def test_e57_through_pye57(tmp_path, rng):
+    pye57 = pytest.importorskip("pye57")
+    points = rng.normal(size=(COUNT, 3))
+    path = tmp_path / "scan.e57"
+    writer = pye57.E57(str(path), mode="w")
+    fields = {f"cartesian{axis}": points[:, i] for i, axis in enumerate("XYZ")}
+    writer.write_scan_raw({**fields, "intensity": rng.uniform(0, 1, COUNT)})
+    writer.close()
+    cloud = read_point_cloud(path)
+    np.testing.assert_allclose(cloud.points, points, rtol=0, atol=1e-6)  # pye57 stores floats
+    assert list(cloud.attributes) == ["intensity"]
+
+
+def test_pcd_through_pypcd4(tmp_path, rng, estimates):
+    pypcd4 = pytest.importorskip("pypcd4")
+    table = np.concatenate(
+        [rng.normal(size=(COUNT, 3)), estimates[0], rng.uniform(size=(COUNT, 1))], 1
+    )
+    names = ("x", "y", "z", "normal_x", "normal_y", "normal_z", "curvature")
+    path = tmp_path / "scan.pcd"
+    pypcd4.PointCloud.from_points(table.astype(np.float32), names, (np.float32,) * 7).save(
+        str(path)
+    )
+    cloud = read_point_cloud(path)
+    np.testing.assert_array_equal(cloud.points, table[:, :3].astype(np.float32))
+    np.testing.assert_array_equal(cloud.normals, table[:, 3:6].astype(np.float32))
+    output = tmp_path / "scan.ply"
+    write_point_cloud(output, cloud, estimates[0])
+    assert "curvature" in PlyData.read(str(output))["vertex"].data.dtype.names
