@@ -594,3 +594,52 @@ def test_pcd_through_pypcd4(tmp_path, rng, estimates):
     output = tmp_path / "scan.ply"
     write_point_cloud(output, cloud, estimates[0])
     assert "curvature" in PlyData.read(str(output))["vertex"].data.dtype.names
+
+
+def _pcd(path, names, rows):
+    pypcd4 = pytest.importorskip("pypcd4")
+    table = np.zeros((rows, len(names)), np.float32)
+    pypcd4.PointCloud.from_points(table, names, (np.float32,) * len(names)).save(str(path))
+
+
+def _e57_without_scans(path):
+    pytest.importorskip("pye57").E57(str(path), mode="w").close()
+
+
+@pytest.mark.parametrize(
+    ("name", "make", "message"),
+    [
+        (
+            "empty.off",
+            lambda p: p.write_text("OFF\n0 0 0\n"),
+            r"no vertices in .*empty\.off: expected at least one$",
+        ),
+        ("none.e57", _e57_without_scans, r"not a valid E57 file: .*none\.e57 \(no scans\)$"),
+        (
+            "garbage.e57",
+            lambda p: p.write_bytes(b"garbage" * 100),
+            r"not a valid E57 file: .*garbage\.e57 \(read\(\) failed \(ErrorReadFailed\)\)$",
+        ),
+        (
+            "garbage.pcd",
+            lambda p: p.write_bytes(b"garbage\n" * 10),
+            r"not a valid PCD file: .*garbage\.pcd \([^\n]+\)$",
+        ),
+        (
+            "abc.pcd",
+            lambda p: _pcd(p, ("a", "b", "c"), 3),
+            r"expected fields x, y, z in .*abc\.pcd, got \['a', 'b', 'c'\]",
+        ),
+        (
+            "empty.pcd",
+            lambda p: _pcd(p, ("x", "y", "z"), 0),
+            r"no points in .*empty\.pcd: expected at least one",
+        ),
+    ],
+)
+def test_bad_mesh_e57_and_pcd_files(tmp_path, name, make, message):
+    """Errors of the third-party readers come as one line naming the file."""
+    path = tmp_path / name
+    make(path)
+    with pytest.raises(ValueError, match=message):
+        read_point_cloud(path)

@@ -12,6 +12,7 @@ __all__ = [
     "NORMAL_NAMES",
     "PointCloud",
     "check_estimates",
+    "error_reason",
     "find_columns",
     "normal_name_indices",
 ]
@@ -28,6 +29,13 @@ _NORMAL_SPELLINGS = (
     ("ny", "normaly"),
     ("nz", "normalz"),
 )
+
+
+def error_reason(error: BaseException) -> str:
+    """The first line of a reader's error, for the "not a valid ... file: PATH (reason)"
+    messages (third-party readers add pages of debug output)."""
+    lines = [line.strip() for line in str(error).splitlines() if line.strip()]
+    return lines[0] if lines else type(error).__name__
 
 
 def _folded(name: str) -> str:

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from graphfit.io.cloud import PointCloud
+from graphfit.io.cloud import PointCloud, error_reason
 
 __all__ = ["LAS_CURVATURE_NAMES", "LAS_NORMAL_NAMES", "read_las", "scales_and_offsets", "write_las"]
 
@@ -43,7 +43,7 @@ def read_las(path: Path) -> PointCloud:
     try:
         las = laspy.read(str(path))
     except (laspy.errors.LaspyException, ValueError, OSError, EOFError) as error:
-        raise ValueError(f"not a valid LAS/LAZ file: {path} ({error})") from None
+        raise ValueError(f"not a valid LAS/LAZ file: {path} ({error_reason(error)})") from None
     finally:
         logger.setLevel(level)
     if len(las.points) < las.header.point_count:

@@ -12,7 +12,7 @@ from types import ModuleType
 
 import numpy as np
 
-from graphfit.io.cloud import PointCloud, coordinate_indices, normal_name_indices
+from graphfit.io.cloud import PointCloud, coordinate_indices, error_reason, normal_name_indices
 
 __all__ = ["MESH_EXTENSIONS", "OPTIONAL_EXTENSIONS", "read_e57", "read_mesh", "read_pcd"]
 
@@ -44,7 +44,7 @@ def read_mesh(path: Path) -> PointCloud:
     try:
         mesh = trimesh.load(str(path), force="mesh", process=False)
     except Exception as error:  # noqa: BLE001  (trimesh raises many kinds on a bad file)
-        raise ValueError(f"not a valid mesh file: {path} ({error})") from None
+        raise ValueError(f"not a valid mesh file: {path} ({error_reason(error)})") from None
     if path.suffix.lower() == ".stl":
         mesh.merge_vertices()
     vertices = np.asarray(getattr(mesh, "vertices", np.zeros((0, 3))), dtype=np.float64)
@@ -73,7 +73,7 @@ def read_e57(path: Path) -> PointCloud:
         if not scans:
             raise ValueError("no scans")
     except Exception as error:  # noqa: BLE001  (libE57Format raises its own kinds)
-        raise ValueError(f"not a valid E57 file: {path} ({error})") from None
+        raise ValueError(f"not a valid E57 file: {path} ({error_reason(error)})") from None
     fields = {name: np.concatenate([np.asarray(s[name]) for s in scans]) for name in scans[0]}
     if len(fields[_E57_COORDINATES[0]]) == 0:
         raise ValueError(f"no points in {path}: expected at least one")
@@ -95,7 +95,7 @@ def read_pcd(path: Path) -> PointCloud:
         names = list(cloud.fields)
         table = cloud.numpy()
     except Exception as error:  # noqa: BLE001  (pypcd4 raises many kinds on a bad file)
-        raise ValueError(f"not a valid PCD file: {path} ({error})") from None
+        raise ValueError(f"not a valid PCD file: {path} ({error_reason(error)})") from None
     coordinates = coordinate_indices(names)
     if coordinates is None:
         raise ValueError(f"expected fields x, y, z in {path}, got {names}")

@@ -23,6 +23,7 @@ from graphfit.io.cloud import (
     PointCloud,
     coordinate_indices,
     curvature_name_indices,
+    error_reason,
     normal_name_indices,
 )
 
@@ -53,7 +54,7 @@ def read_npy(path: Path, columns: Sequence[str] | None = None) -> PointCloud:
     try:
         array = np.load(path, allow_pickle=False)
     except ValueError as error:
-        raise ValueError(f"not a valid .npy file: {path} ({error})") from None
+        raise ValueError(f"not a valid .npy file: {path} ({error_reason(error)})") from None
     if array.dtype.names is not None and array.ndim == 1:
         names = list(array.dtype.names)
         table = {name: array[name] for name in names}

@@ -15,6 +15,7 @@ from graphfit.io.cloud import (
     NORMAL_NAMES,
     PointCloud,
     curvature_name_indices,
+    error_reason,
     normal_name_indices,
 )
 
@@ -39,7 +40,7 @@ def read_ply(path: Path) -> PointCloud:
     try:
         data = PlyData.read(str(path))
     except Exception as error:  # noqa: BLE001  (plyfile raises many kinds on a bad file)
-        raise ValueError(f"not a valid PLY file: {path} ({error})") from None
+        raise ValueError(f"not a valid PLY file: {path} ({error_reason(error)})") from None
     if "vertex" not in data:
         raise ValueError(f"expected a 'vertex' element in {path}")
     vertex = data["vertex"].data

@@ -25,6 +25,7 @@ from graphfit.io.cloud import (
     PointCloud,
     coordinate_indices,
     curvature_name_indices,
+    error_reason,
     normal_name_indices,
 )
 
@@ -131,7 +132,7 @@ def read_text(path: Path, columns: Sequence[str] | None = None) -> PointCloud:
     try:
         text = path.read_text(encoding="utf-8")
     except UnicodeDecodeError as error:
-        raise ValueError(f"not a text point cloud: {path} ({error})") from None
+        raise ValueError(f"not a text point cloud: {path} ({error_reason(error)})") from None
     header, rows = _split(text.splitlines())
     if not rows:
         raise ValueError(f"no points in {path}: expected at least one line of numbers")
@@ -182,11 +183,11 @@ def read_text(path: Path, columns: Sequence[str] | None = None) -> PointCloud:
     )
 
 
-def _formatted(values: np.ndarray) -> list[list[str]]:
-    """Each row of ``values`` (M, C) as repr-exact strings (ints as ints)."""
+def _joined(values: np.ndarray, separator: str) -> list[str]:
+    """Each row of ``values`` (M, C) as one line of repr-exact numbers (ints as ints)."""
     if values.dtype.kind in "iub":
-        return [[str(v) for v in row] for row in values.tolist()]
-    return [[repr(v) for v in row] for row in values.astype(np.float64).tolist()]
+        return [separator.join(map(str, row)) for row in values.tolist()]
+    return [separator.join(map(repr, row)) for row in values.astype(np.float64).tolist()]
 
 
 def _estimates(
@@ -198,9 +199,7 @@ def _estimates(
 
 def _write_lines(path: Path, lines: list[str], newline: str) -> None:
     with open(path, "w", encoding="utf-8", newline="") as file:
-        for line in lines:
-            file.write(line)
-            file.write(newline)
+        file.writelines(f"{line}{newline}" for line in lines)
 
 
 _FINDERS = {NORMAL_NAMES: normal_name_indices, CURVATURE_NAMES: curvature_name_indices}
@@ -220,33 +219,32 @@ def _write_table(
     path: Path, table: TextTable, normals: np.ndarray | None, curvatures: np.ndarray | None
 ) -> None:
     """The table's lines as read, with the estimates added or written over their columns."""
-    width = len(table.names)
-    columns: dict[int, tuple[str, ...]] = {}  # column index -> its new text, row by row
+    separator = table.delimiter or " "
+    replaced: dict[int, np.ndarray] = {}  # column index -> its new values
     added_names: list[str] = []
+    added: list[np.ndarray] = []
     for names, values in _estimates(normals, curvatures):
         found = _FINDERS[names](table.names)
         if found is None:
-            start = width + len(added_names)
-            found = list(range(start, start + len(names)))
             added_names += names
-        columns.update(zip(found, zip(*_formatted(values), strict=True), strict=True))
+            added.append(values)
+        else:
+            replaced.update(zip(found, values.T, strict=True))
     header = list(table.header)
     if added_names and table.names_line is not None:
         header[table.names_line] = _named(header[table.names_line], added_names)
-    separator = table.delimiter or " "
-    inside = sorted(i for i in columns if i < width)
-    added = [columns[i] for i in sorted(columns) if i >= width]
-    lines = header
-    for index, row in enumerate(table.rows):
-        if inside:
+    rows = list(table.rows)
+    if replaced:  # rare: the file had normal columns; its rows are split and joined again
+        texts = {i: _joined(values[:, None], separator) for i, values in replaced.items()}
+        for index, row in enumerate(rows):
             tokens = row.split(table.delimiter)
-            for i in inside:
-                tokens[i] = columns[i][index]
-            row = separator.join(tokens)
-        if added:
-            row = separator.join([row, *(column[index] for column in added)])
-        lines.append(row)
-    _write_lines(path, lines, table.newline)
+            for i, text in texts.items():
+                tokens[i] = text[index]
+            rows[index] = separator.join(tokens)
+    if added:
+        suffixes = _joined(np.concatenate(added, 1), separator)
+        rows = [f"{row}{separator}{suffix}" for row, suffix in zip(rows, suffixes, strict=True)]
+    _write_lines(path, header + rows, table.newline)
 
 
 def _write_arrays(
@@ -254,11 +252,8 @@ def _write_arrays(
 ) -> None:
     """A new text file: x y z, the cloud's attributes, then the estimates, under a header
     (CSV: a names line; PTS: the point count; else CloudCompare's ``//x y z ...``)."""
-    names = ["x", "y", "z"]
-    blocks = [cloud.points]
-    for name, values in cloud.attributes.items():
-        names.append(name)
-        blocks.append(np.asarray(values)[:, None])
+    names = ["x", "y", "z", *cloud.attributes]
+    blocks = [cloud.points, *(np.asarray(values)[:, None] for values in cloud.attributes.values())]
     for estimate_names, values in _estimates(normals, curvatures):
         names += estimate_names
         blocks.append(values)
@@ -270,8 +265,8 @@ def _write_arrays(
         header = [str(len(cloud))]
     else:
         header = ["//" + " ".join(names)]
-    texts = [_formatted(block) for block in blocks]
-    rows = [separator.join(part for text in texts for part in text[i]) for i in range(len(cloud))]
+    texts = [_joined(block, separator) for block in blocks]
+    rows = [separator.join(parts) for parts in zip(*texts, strict=True)]
     _write_lines(path, header + rows, "\n")
 
 
