@@ -643,3 +643,15 @@ def test_bad_mesh_e57_and_pcd_files(tmp_path, name, make, message):
     make(path)
     with pytest.raises(ValueError, match=message):
         read_point_cloud(path)
+
+
+def test_las_from_another_format_keeps_the_attributes(tmp_path, estimates):
+    source = tmp_path / "scan.txt"
+    source.write_text("//X Y Z intensity classification R\n1 2 3 0.5 2 255\n4 5 6 0.25 6 0\n")
+    output = tmp_path / "scan.las"
+    write_point_cloud(output, read_point_cloud(source), estimates[0][:2])
+    las = laspy.read(str(output))
+    np.testing.assert_array_equal(las.classification, [2, 6])  # fits the standard dimension
+    np.testing.assert_array_equal(las["intensity_original"], [0.5, 0.25])  # uint16 cannot
+    np.testing.assert_array_equal(las["R"], [255, 0])
+    np.testing.assert_array_equal(las.xyz, [[1, 2, 3], [4, 5, 6]])

@@ -27,6 +27,8 @@ _INTEGER_STEPS = 2**30
 # The scale of a cloud without extent (one point, or all points equal): any works.
 _DEFAULT_SCALE = 1e-3
 _NEW_VERSION, _NEW_POINT_FORMAT = "1.4", 6
+# Added to an attribute's name that a standard dimension of a new file holds but cannot store.
+_RENAMED_SUFFIX = "_original"
 
 
 def read_las(path: Path) -> PointCloud:
@@ -87,13 +89,43 @@ def scales_and_offsets(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.full(3, scale), (low + high) / 2
 
 
-def _new_las(points: np.ndarray):
+def _fits(values: np.ndarray, dimension) -> bool:
+    """Whether ``values`` are stored exactly by the standard LAS ``dimension``."""
+    if dimension.kind.name == "FloatingPoint":
+        return values.dtype.kind in "fiub"
+    if values.dtype.kind not in "fiub" or not np.isfinite(values).all():
+        return False
+    return bool(
+        (values == np.round(values)).all()
+        and values.min() >= dimension.min
+        and values.max() <= dimension.max
+    )
+
+
+def _new_las(cloud: PointCloud):
+    """A LAS 1.4 file of the cloud's points and attributes: each attribute in the standard
+    dimension of its name where it holds the values exactly (intensity, classification,
+    gps_time...), else in an extra dimension of its dtype (``<name>_original`` beside a standard
+    dimension of the same name that cannot hold it)."""
     import laspy
 
     header = laspy.LasHeader(point_format=_NEW_POINT_FORMAT, version=_NEW_VERSION)
-    header.scales, header.offsets = scales_and_offsets(points)
+    header.scales, header.offsets = scales_and_offsets(cloud.points)
+    standard = {d.name: d for d in header.point_format.dimensions}
+    placed = {}
+    for name, values in cloud.attributes.items():
+        values = np.asarray(values)
+        if name in standard and _fits(values, standard[name]):
+            placed[name] = values
+            continue
+        extra = f"{name}{_RENAMED_SUFFIX}" if name in standard else name
+        dtype = np.uint8 if values.dtype == bool else values.dtype
+        header.add_extra_dims([laspy.ExtraBytesParams(name=extra, type=dtype)])
+        placed[extra] = values
     las = laspy.LasData(header)
-    las.x, las.y, las.z = points[:, 0], points[:, 1], points[:, 2]
+    las.x, las.y, las.z = cloud.points[:, 0], cloud.points[:, 1], cloud.points[:, 2]
+    for name, values in placed.items():
+        las[name] = values
     return las
 
 
@@ -115,7 +147,7 @@ def write_las(
     :func:`scales_and_offsets` (the cloud's other attributes are not written)."""
     import laspy
 
-    las = cloud.source if isinstance(cloud.source, laspy.LasData) else _new_las(cloud.points)
+    las = cloud.source if isinstance(cloud.source, laspy.LasData) else _new_las(cloud)
     if normals is not None:
         for axis, name in enumerate(LAS_NORMAL_NAMES):
             _set_extra(las, name, normals[:, axis])
