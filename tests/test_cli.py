@@ -489,3 +489,24 @@ def test_evaluate_passes_the_patch_support(tmp_path, generator, tiny_checkpoint)
     )
     written = EvaluationReport.from_json(report)
     assert written.average(MODEL_KEY).rmse == expected.average(MODEL_KEY).rmse
+
+
+@pytest.mark.parametrize(
+    ("rows", "options", "message"),
+    [
+        ("1 2 3\nnan 2 3\n4 5 6\n", (), "expected finite points, got [nan, 2.0, 3.0] at row 1"),
+        (None, ("--points-per-pass", "100000"), "expected points_per_pass in [1, "),
+    ],
+)
+def test_estimation_errors_name_the_file(
+    tmp_path, tiny_checkpoint, sphere_file, capsys, rows, options, message
+):
+    source = sphere_file
+    if rows is not None:
+        source = tmp_path / "bad.xyz"
+        source.write_text(rows)
+    output = tmp_path / "out.ply"
+    assert run_estimate(source, output, tiny_checkpoint, *options) == 1
+    error = capsys.readouterr().err
+    assert error.startswith(f"graphfit estimate: error: {source}: graphfit.") and message in error
+    assert not output.exists()

@@ -98,21 +98,30 @@ def estimate_file(
 
     Returns:
         :class:`FileSummary`.
+
+    Raises:
+        the errors of :func:`graphfit.io.read_point_cloud` and
+        :func:`graphfit.io.write_point_cloud`, and those of
+        :func:`graphfit.inference.estimate_normals` with ``source`` in front (a cloud with
+        non-finite coordinates, or too few points).
     """
     source, target = Path(source), Path(target)
     start = time.perf_counter()
     cloud = read_point_cloud(source, columns=columns)
     read_done = time.perf_counter()
     requested = options.get("patch_neighbors", "auto")
-    sampling = patch_sampling(
-        cloud.points, model=model, patch_neighbors=requested, return_curvatures=curvatures
-    )
-    result = estimate_normals(
-        cloud.points,
-        model=model,
-        return_curvatures=curvatures,
-        **{**options, "patch_neighbors": sampling},
-    )
+    try:
+        sampling = patch_sampling(
+            cloud.points, model=model, patch_neighbors=requested, return_curvatures=curvatures
+        )
+        result = estimate_normals(
+            cloud.points,
+            model=model,
+            return_curvatures=curvatures,
+            **{**options, "patch_neighbors": sampling},
+        )
+    except (TypeError, ValueError) as error:  # say which file of a run could not be done
+        raise type(error)(f"{source}: {error}") from None
     normals, curvature_values = result if curvatures else (result, None)
     estimated = time.perf_counter()
     write_point_cloud(target, cloud, normals, curvatures=curvature_values, overwrite=overwrite)
@@ -226,6 +235,15 @@ def _check_estimate_arguments(args: argparse.Namespace) -> None:
             raise ValueError(
                 f"expected a finite --viewpoint, got {' '.join(map(str, args.viewpoint))}"
             )
+    if args.direction is not None:
+        if args.orient not in ("direction", "mst"):
+            raise ValueError(
+                "--direction is only used with --orient direction or mst, got --orient "
+                f"{args.orient}"
+            )
+        if not np.isfinite(args.direction).all() or not np.any(args.direction):
+            shown = " ".join(map(str, args.direction))
+            raise ValueError(f"expected a finite non-zero --direction, got {shown}")
     if args.columns is not None:
         unnamed = {".npy", ".xyz", ".txt", ".pts", ".csv"}
         others = [name for name in args.inputs if Path(name).suffix.lower() not in unnamed]
@@ -245,6 +263,7 @@ def run_estimate(args: argparse.Namespace) -> int:
         "num_threads": args.threads,
         "orient": args.orient,
         "viewpoint": args.viewpoint,
+        "direction": args.direction,
         "progress": not args.quiet,
         "precision": args.precision,
         "points_per_pass": args.points_per_pass,
@@ -346,8 +365,9 @@ def add_estimate_command(commands) -> None:
     estimate.add_argument(
         "--orient",
         choices=ORIENTATIONS,
-        help="orient the normals: mst (consistent, outward on closed shapes), viewpoint (facing "
-        "--viewpoint) or direction (upward) (default: unoriented)",
+        help="orient the normals: mst (consistent: closed shapes outward, open surfaces such as "
+        "terrain towards --direction), viewpoint (facing --viewpoint) or direction (along "
+        "--direction) (default: unoriented)",
     )
     estimate.add_argument(
         "--viewpoint",
@@ -355,6 +375,14 @@ def add_estimate_command(commands) -> None:
         nargs=3,
         metavar=("X", "Y", "Z"),
         help="the position the normals face, for --orient viewpoint",
+    )
+    estimate.add_argument(
+        "--direction",
+        type=float,
+        nargs=3,
+        metavar=("X", "Y", "Z"),
+        help="the side the normals face, for --orient direction and for open surfaces under "
+        "--orient mst (default: 0 0 1, up)",
     )
     add_patch_neighbors(estimate)
     add_quiet(estimate)
