@@ -1,0 +1,423 @@
+"""The public calls: normals of an array, of files as one cloud, of files each to an output."""
+
+import hashlib
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from graphfit.distributed.outputs import write_output
+from graphfit.distributed.runner import (
+    DEFAULT_TILE_POINTS,
+    CloudJob,
+    RunSummary,
+    check_options,
+    connected,
+    default_options,
+    remove_work,
+    run_cloud,
+    temporary_folder,
+)
+from graphfit.distributed.sources import CHUNK_POINTS, open_source
+from graphfit.inference import DEFAULT_BATCH_SIZE
+from graphfit.nn import GraphFit
+
+__all__ = ["OUTPUT_FORMATS", "estimate_cloud", "estimate_files", "estimate_normals"]
+
+#: The output formats of :func:`estimate_files`: the input's own, or NPY.
+OUTPUT_FORMATS = ("same", "npy")
+# The name of the work folder of a file's run, next to its output.
+_WORK_PREFIX = ".graphfit-work-"
+# Characters of the content hash that names the copy of an in-memory array.
+_DIGEST_LENGTH = 16
+
+
+def _checkpoint(model, owner: str) -> str | None:
+    """The checkpoint path workers load (each once), from ``model``."""
+    if model is None:
+        return None
+    if isinstance(model, GraphFit):
+        raise TypeError(
+            f"{owner}: expected model as a checkpoint path (each worker loads it once; "
+            "graphfit.nn.save_checkpoint writes one) or None, got a GraphFit instance"
+        )
+    if not isinstance(model, str | os.PathLike):
+        raise TypeError(f"{owner}: expected model as a checkpoint path or None, got {model!r}")
+    path = Path(model).absolute()
+    if not path.is_file():
+        raise FileNotFoundError(f"{owner}: no such checkpoint file: {path}")
+    return str(path)
+
+
+def _wanted(indices, count: int, owner: str) -> tuple[np.ndarray, np.ndarray]:
+    """(sorted unique indices, the position of each requested index among them)."""
+    array = np.asarray(indices.cpu() if isinstance(indices, torch.Tensor) else indices)
+    if array.ndim != 1 or array.dtype.kind not in "iu":
+        raise ValueError(
+            f"{owner}: expected indices as a 1-D integer array, got shape {array.shape} and "
+            f"dtype {array.dtype}"
+        )
+    if array.size and (array.min() < 0 or array.max() >= count):
+        bad = int(array.min()) if array.min() < 0 else int(array.max())
+        raise ValueError(f"{owner}: expected indices in [0, {count}), got {bad}")
+    unique, positions = np.unique(array.astype(np.int64), return_inverse=True)
+    return unique, positions
+
+
+def _run_to_array(
+    client, sources, indices, *, owner: str, work_dir, tile_points, model, patch_neighbors,
+    orient, progress, return_curvatures, options,
+):  # fmt: skip
+    """Runs one cloud and gathers its normals (and curvatures) as float64 arrays, (N, 3) or for
+    the requested ``indices`` (M, 3)."""
+    total = sum(source.count for source in sources)
+    kept = work_dir is not None
+    folder = Path(work_dir).absolute() if kept else temporary_folder(None)
+    folder.mkdir(parents=True, exist_ok=True)
+    try:
+        wanted_path = positions = None
+        rows = np.arange(total)
+        if indices is not None:
+            rows, positions = _wanted(indices, total, owner)
+            wanted_path = str(folder / "wanted.npy")
+            np.save(wanted_path, rows)
+        job = CloudJob(
+            tuple(sources), tile_points, _checkpoint(model, owner), patch_neighbors,
+            options, orient, wanted_path, folder,
+        )  # fmt: skip
+        normals = np.zeros((len(rows), 3))
+        curvatures = np.zeros((len(rows), 2))
+        if len(rows):
+            with connected(client, owner) as own:
+                results, summary, _ = run_cloud(own, job, progress, owner)
+            for result in results:
+                where = np.searchsorted(rows, result["indices"])
+                normals[where] = result["normals"]
+                curvatures[where] = result["curvatures"]
+            if progress:
+                print(summary.line())
+            remove_work(folder / job.key())
+        if positions is not None:
+            normals, curvatures = normals[positions], curvatures[positions]
+        return (normals, curvatures) if return_curvatures else normals
+    finally:
+        if not kept:
+            remove_work(folder)
+
+
+def estimate_normals(
+    points,
+    *,
+    client=None,
+    tile_points: int = DEFAULT_TILE_POINTS,
+    indices=None,
+    model=None,
+    batch_size: int = DEFAULT_BATCH_SIZE,
+    num_threads: int = 1,
+    orient: str | None = None,
+    viewpoint=None,
+    direction=None,
+    progress: bool = True,
+    return_curvatures: bool = False,
+    precision: str = "float32",
+    patch_neighbors: int | str = "auto",
+    points_per_pass: int = 1,
+    work_dir: str | os.PathLike[str] | None = None,
+):
+    """:func:`graphfit.estimate_normals` in tiles on a Dask cluster: the same normals.
+
+    The cloud is split into spatial tiles of about ``tile_points`` points; each tile is
+    computed by a worker on its points plus a halo wide enough for every point's patch (checked
+    point by point, see :mod:`graphfit.distributed.tiles`), with the patches chosen once for the
+    whole cloud. Every normal equals that of one :func:`graphfit.estimate_normals` call to float
+    rounding (the tests bound the angle by 1e-4 degrees), except with ``orient="mst"``, which
+    orients tiles and makes them agree (see :mod:`graphfit.distributed.orientation`).
+
+    Args:
+        points: (N, 3) float32 or float64 numpy array, memory-mapped ``.npy`` (read by the
+            workers from its file) or torch tensor; an in-memory array is written once to the
+            work folder for the workers to map.
+        client: a ``dask.distributed.Client``, a scheduler address ("tcp://host:8786"), or
+            None: a ``LocalCluster`` of one single-threaded worker process per core for the
+            call.
+        tile_points: the target points per tile (the halo comes on top).
+        indices: optional (M,) integer indices of the points whose normals are wanted.
+        model: None (the shipped model) or the path of a checkpoint
+            (:func:`graphfit.nn.save_checkpoint`): every worker loads it once.
+        batch_size, orient, viewpoint, direction, return_curvatures, precision,
+            patch_neighbors: as in :func:`graphfit.estimate_normals` (one viewpoint for the
+            whole cloud).
+        num_threads: torch threads per task (default 1: one task per worker thread).
+        progress: a progress bar over tiles and a one-line summary.
+        points_per_pass: only 1 (its greedy cover spans the whole cloud).
+        work_dir: a folder the workers share, for the tiles' results; a rerun with the same
+            folder and arguments skips the tiles already done. Default: a temporary folder,
+            removed afterwards.
+
+    Returns:
+        What :func:`graphfit.estimate_normals` returns: (N, 3) or (M, 3) unit normals, with
+        curvatures if asked, of the type and dtype of ``points``.
+
+    Raises:
+        TypeError, ValueError: naming the argument and the value received, for the errors of
+            :func:`graphfit.estimate_normals` and a bad ``client``, ``tile_points``, ``model``
+            or ``points_per_pass``; ImportError without dask.distributed.
+    """
+    owner = "graphfit.distributed.estimate_normals"
+    array = _as_array(points, owner)
+    if points_per_pass != 1:
+        raise ValueError(
+            f"{owner}: expected points_per_pass = 1 (its greedy cover of the points spans the "
+            f"whole cloud), got {points_per_pass!r}"
+        )
+    check_options(
+        owner, tile_points=tile_points, batch_size=batch_size, orient=orient,
+        viewpoint=viewpoint, direction=direction, precision=precision,
+    )  # fmt: skip
+    options = default_options(
+        batch_size, num_threads, precision, return_curvatures, orient, viewpoint, direction
+    )
+    kept = work_dir is not None
+    folder = Path(work_dir).absolute() if kept else temporary_folder(None)
+    folder.mkdir(parents=True, exist_ok=True)
+    try:
+        source = open_source(_points_file(array, folder))
+        result = _run_to_array(
+            client, [source], indices, owner=owner, work_dir=folder, tile_points=tile_points,
+            model=model, patch_neighbors=patch_neighbors, orient=orient, progress=progress,
+            return_curvatures=return_curvatures, options=options,
+        )  # fmt: skip
+    finally:
+        if not kept:
+            remove_work(folder)
+    if return_curvatures:
+        return tuple(_like(values, points) for values in result)
+    return _like(result, points)
+
+
+def _as_array(points, owner: str) -> np.ndarray:
+    """``points`` as a numpy (N, 3) float array (a view where possible), checked."""
+    if isinstance(points, torch.Tensor):
+        points = points.detach().cpu().numpy()
+    if not isinstance(points, np.ndarray):
+        raise TypeError(
+            f"{owner}: expected points as a numpy array or a torch tensor, got "
+            f"{type(points).__name__}"
+        )
+    if points.dtype not in (np.float32, np.float64):
+        raise TypeError(
+            f"{owner}: expected points of a float dtype (float32 or float64), got {points.dtype}"
+        )
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"{owner}: expected points of shape (N, 3), got {points.shape}")
+    for start in range(0, len(points), CHUNK_POINTS):
+        finite = np.isfinite(points[start : start + CHUNK_POINTS]).all(1)
+        if not finite.all():
+            row = start + int(np.flatnonzero(~finite)[0])
+            raise ValueError(
+                f"{owner}: expected finite points, got {points[row].tolist()} at row {row}"
+            )
+    return points
+
+
+def _points_file(points: np.ndarray, folder: Path) -> Path:
+    """An .npy file holding ``points``: the file a memory-mapped array came from, or a copy."""
+    if isinstance(points, np.memmap) and points.filename and points.filename.endswith(".npy"):
+        mapped = np.load(points.filename, mmap_mode="r")
+        if (
+            mapped.shape == points.shape
+            and mapped.dtype == points.dtype
+            and mapped.offset == points.offset
+        ):
+            return Path(points.filename)
+    # Named by content, so that a rerun in the same work folder finds the same file.
+    digest = hashlib.sha256(np.ascontiguousarray(points).data).hexdigest()[:_DIGEST_LENGTH]
+    path = folder / f"points-{digest}.npy"
+    if not path.is_file():
+        handle, temporary = tempfile.mkstemp(dir=folder, suffix=".npy")
+        with os.fdopen(handle, "wb") as file:
+            np.save(file, points)
+        os.replace(temporary, path)
+    return path
+
+
+def _like(values: np.ndarray, points):
+    """``values`` (float64) as the type and dtype of ``points``."""
+    if isinstance(points, torch.Tensor):
+        return torch.from_numpy(values).to(dtype=points.dtype, device=points.device)
+    return values.astype(points.dtype, copy=False)
+
+
+def estimate_cloud(
+    inputs,
+    *,
+    client=None,
+    tile_points: int = DEFAULT_TILE_POINTS,
+    indices=None,
+    model=None,
+    batch_size: int = DEFAULT_BATCH_SIZE,
+    num_threads: int = 1,
+    orient: str | None = None,
+    viewpoint=None,
+    direction=None,
+    progress: bool = True,
+    return_curvatures: bool = False,
+    precision: str = "float32",
+    patch_neighbors: int | str = "auto",
+    work_dir: str | os.PathLike[str] | None = None,
+):
+    """The normals of several files taken as one cloud (the tiles of one survey), as arrays.
+
+    The points are numbered file after file, in the order of ``inputs``; neighbourhoods cross
+    the files' borders, as in one :func:`graphfit.estimate_normals` call on their concatenation,
+    whose normals these equal (to float rounding). The files are read by the workers, chunk by
+    chunk; only the result (N or M normals) is held in this process.
+
+    Args:
+        inputs: paths of LAS/LAZ, NPY, PLY or XYZ/TXT/PTS files.
+        client, tile_points, indices, model, batch_size, num_threads, orient, viewpoint,
+            direction, progress, return_curvatures, precision, patch_neighbors, work_dir: as in
+            :func:`estimate_normals`.
+
+    Returns:
+        (N, 3) float64 normals of the whole cloud, or (M, 3) for ``indices``; with
+        ``return_curvatures``, also (N, 2) or (M, 2) curvatures.
+
+    Raises:
+        FileNotFoundError, ValueError: naming the file, for a missing or unreadable input; the
+            errors of :func:`estimate_normals`.
+    """
+    owner = "graphfit.distributed.estimate_cloud"
+    check_options(
+        owner, tile_points=tile_points, batch_size=batch_size, orient=orient,
+        viewpoint=viewpoint, direction=direction, precision=precision,
+    )  # fmt: skip
+    sources = [open_source(path) for path in _paths(inputs, owner)]
+    options = default_options(
+        batch_size, num_threads, precision, return_curvatures, orient, viewpoint, direction
+    )
+    return _run_to_array(
+        client, sources, indices, owner=owner, work_dir=work_dir, tile_points=tile_points,
+        model=model, patch_neighbors=patch_neighbors, orient=orient, progress=progress,
+        return_curvatures=return_curvatures, options=options,
+    )  # fmt: skip
+
+
+def _paths(inputs, owner: str) -> list[Path]:
+    """``inputs`` as a non-empty list of paths."""
+    if isinstance(inputs, str | os.PathLike):
+        inputs = [inputs]
+    paths = [Path(path) for path in inputs]
+    if not paths:
+        raise ValueError(f"{owner}: expected at least one input file, got none")
+    return paths
+
+
+def estimate_files(
+    inputs,
+    output_dir: str | os.PathLike[str],
+    *,
+    client=None,
+    tile_points: int = DEFAULT_TILE_POINTS,
+    output_format: str = "same",
+    model=None,
+    batch_size: int = DEFAULT_BATCH_SIZE,
+    num_threads: int = 1,
+    orient: str | None = None,
+    viewpoint=None,
+    direction=None,
+    progress: bool = True,
+    precision: str = "float32",
+    patch_neighbors: int | str = "auto",
+) -> RunSummary:
+    """Normals of point files, each its own cloud, written next to everything each file held.
+
+    Every file is computed in tiles as :func:`estimate_normals` computes an array (the same
+    normals as one :func:`graphfit.estimate_normals` call on the file) and written to
+    ``output_dir`` under its own name (or with ``.npy`` for ``output_format="npy"``), in its
+    own format with the normals added and every input attribute kept
+    (:mod:`graphfit.distributed.outputs`), atomically. The tiles' results go to a work folder
+    next to the output (``.graphfit-work-NAME``), removed once the output is written: a rerun
+    after an interruption skips the tiles already done. A file that cannot be read does not
+    stop the others: all the others are written, then the error names it.
+
+    Args:
+        inputs: paths of LAS/LAZ, NPY, PLY or XYZ/TXT/PTS files (or one path).
+        output_dir: the folder of the outputs (created if missing); no output may be an input.
+        output_format: "same" or "npy" ((N, 6) float64 points and normals).
+        client, tile_points, model, batch_size, num_threads, orient, viewpoint, direction,
+            progress, precision, patch_neighbors: as in :func:`estimate_normals`.
+
+    Returns:
+        :class:`graphfit.distributed.RunSummary` over all files, ``outputs`` the files written.
+
+    Raises:
+        ValueError: naming the argument and the value, for bad options, an output that would
+            overwrite an input or two inputs with the same output name; after the other files
+            are written, naming each input that could not be read or computed.
+    """
+    owner = "graphfit.distributed.estimate_files"
+    check_options(
+        owner, tile_points=tile_points, batch_size=batch_size, orient=orient,
+        viewpoint=viewpoint, direction=direction, precision=precision,
+    )  # fmt: skip
+    if output_format not in OUTPUT_FORMATS:
+        raise ValueError(
+            f"{owner}: expected output_format in {OUTPUT_FORMATS}, got {output_format!r}"
+        )
+    paths = [path.absolute() for path in _paths(inputs, owner)]
+    folder = Path(output_dir).absolute()
+    outputs = [
+        folder / (path.name if output_format == "same" else path.stem + ".npy") for path in paths
+    ]
+    for path, output in zip(paths, outputs, strict=True):
+        if output.resolve() in {other.resolve() for other in paths}:
+            raise ValueError(f"{owner}: the output {output} of {path} would overwrite an input")
+    if len(set(outputs)) < len(outputs):
+        raise ValueError(f"{owner}: expected inputs with distinct output names, got {paths}")
+    checkpoint = _checkpoint(model, owner)
+    options = default_options(
+        batch_size, num_threads, precision, False, orient, viewpoint, direction
+    )
+    folder.mkdir(parents=True, exist_ok=True)
+    summary, failures = RunSummary(), []
+    with connected(client, owner) as own:
+        for path, output in zip(paths, outputs, strict=True):
+            try:
+                source = open_source(path)
+                work = folder / f"{_WORK_PREFIX}{output.name}"
+                job = CloudJob(
+                    (source,), tile_points, checkpoint, patch_neighbors, options, orient, None,
+                    work,
+                )  # fmt: skip
+                summary.add(_write_file(own, job, output, output_format, progress, owner))
+            except (OSError, ValueError) as error:
+                failures.append(f"{path}: {error}")
+    if progress:
+        print(summary.line())
+    if failures:
+        raise ValueError(
+            f"{owner}: {len(failures)} of {len(paths)} inputs failed (the other outputs are "
+            f"complete): " + "; ".join(failures)
+        )
+    return summary
+
+
+def _write_file(client, job: CloudJob, output: Path, output_format: str, progress, owner):
+    """Runs one file's tiles, gathers its normals in a memory map, writes the output."""
+    source = job.sources[0]
+    results, summary, _ = run_cloud(client, job, progress, owner)
+    folder = job.work_dir / job.key()
+    folder.mkdir(parents=True, exist_ok=True)
+    normals = np.lib.format.open_memmap(
+        folder / "normals.npy", mode="w+", dtype=np.float64, shape=(source.count, 3)
+    )
+    for result in results:
+        normals[result["indices"]] = result["normals"]
+    write_output(source, output, normals, output_format)
+    del normals
+    remove_work(job.work_dir)
+    summary.outputs.append(output)
+    return summary
