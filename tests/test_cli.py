@@ -435,7 +435,7 @@ def test_evaluate_pcpnet_names_and_a_list_inside_data(tmp_path, generator, capsy
         ),
         (
             ["--json", "{tmp}/report.txt"],
-            "cannot write point cloud format '.txt' of {tmp}/report.txt; expected one of .json",
+            "cannot write report format '.txt' of {tmp}/report.txt; expected one of .json",
         ),
         (["--list", "absent.txt"], "shape list not found: absent.txt (nor {tmp}/absent.txt)"),
         (["--max-eval-points", "0"], "argument --max-eval-points: expected an int >= 1, got '0'"),
@@ -510,3 +510,14 @@ def test_estimation_errors_name_the_file(
     error = capsys.readouterr().err
     assert error.startswith(f"graphfit estimate: error: {source}: graphfit.") and message in error
     assert not output.exists()
+
+
+def test_columns_refused_for_a_folder_of_ply_files(
+    tmp_path, tiny_checkpoint, sphere_points, capsys, no_work
+):
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    write_point_cloud(scans / "a.ply", sphere_points)
+    assert run_estimate(scans, f"{tmp_path}/", tiny_checkpoint, "--columns", "x,y,z") == 1
+    message = f"--columns names the columns of text and .npy files only, got {scans / 'a.ply'}"
+    assert message in capsys.readouterr().err

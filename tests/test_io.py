@@ -367,7 +367,7 @@ def test_a_failing_write_leaves_the_old_file_and_no_partial_one(fault, tmp_path,
     assert [p.name for p in tmp_path.iterdir()] == ["out.npy"]
 
 
-def test_atomic_path_gives_a_normal_file(tmp_path):
+def test_atomic_path_gives_a_readable_file(tmp_path):
     target = tmp_path / "new.txt"
     with atomic_path(target) as temporary:
         assert temporary.parent == tmp_path and temporary.suffix == ".txt"
@@ -655,3 +655,20 @@ def test_las_from_another_format_keeps_the_attributes(tmp_path, estimates):
     np.testing.assert_array_equal(las["intensity_original"], [0.5, 0.25])  # uint16 cannot
     np.testing.assert_array_equal(las["R"], [255, 0])
     np.testing.assert_array_equal(las.xyz, [[1, 2, 3], [4, 5, 6]])
+
+
+def test_atomic_path_keeps_the_permissions_it_replaces(tmp_path):
+    target = tmp_path / "old.txt"
+    target.write_text("old")
+    target.chmod(0o640)
+    with atomic_path(target) as temporary:
+        temporary.write_text("new")
+    assert target.read_text() == "new" and target.stat().st_mode & 0o777 == 0o640
+
+
+def test_semicolon_text_with_decimal_points(tmp_path):
+    path = tmp_path / "export.csv"
+    path.write_text("x;y;z;intensity\n1.5;2.5;3.5;7\n")
+    cloud = read_point_cloud(path)
+    np.testing.assert_array_equal(cloud.points, [[1.5, 2.5, 3.5]])
+    assert list(cloud.attributes) == ["intensity"]

@@ -24,6 +24,7 @@ from graphfit.cli.common import (
 from graphfit.inference import DEFAULT_BATCH_SIZE, estimate_normals, patch_sampling
 from graphfit.io import (
     SUPPORTED_EXTENSIONS,
+    TEXT_EXTENSIONS,
     WRITABLE_EXTENSIONS,
     check_output_path,
     read_point_cloud,
@@ -47,6 +48,8 @@ __all__ = [
 OUTPUT_SUFFIX = "_normals"
 # Inputs whose own format cannot be written (meshes, E57, PCD) are written as PLY.
 _FALLBACK_EXTENSION = ".ply"
+# Inputs whose columns --columns may name.
+_UNNAMED_COLUMNS = (*TEXT_EXTENSIONS, ".npy")
 
 
 class FileSummary(NamedTuple):
@@ -244,19 +247,22 @@ def _check_estimate_arguments(args: argparse.Namespace) -> None:
         if not np.isfinite(args.direction).all() or not np.any(args.direction):
             shown = " ".join(map(str, args.direction))
             raise ValueError(f"expected a finite non-zero --direction, got {shown}")
-    if args.columns is not None:
-        unnamed = {".npy", ".xyz", ".txt", ".pts", ".csv"}
-        others = [name for name in args.inputs if Path(name).suffix.lower() not in unnamed]
-        if others:
-            raise ValueError(
-                f"--columns names the columns of text and .npy files only, got {others[0]}"
-            )
+
+
+def _check_columns(columns: list[str] | None, sources: Sequence[Path]) -> None:
+    """--columns only for inputs whose columns may have no names (folders expanded first)."""
+    others = [source for source in sources if source.suffix.lower() not in _UNNAMED_COLUMNS]
+    if columns is not None and others:
+        raise ValueError(
+            f"--columns names the columns of text and .npy files only, got {others[0]}"
+        )
 
 
 def run_estimate(args: argparse.Namespace) -> int:
     """Runs ``graphfit estimate``; returns the exit code (0)."""
     _check_estimate_arguments(args)
     pairs = output_paths(args.inputs, args.output, overwrite=args.overwrite)
+    _check_columns(args.columns, [source for source, _ in pairs])
     model = load_model(args.checkpoint)
     options = {
         "batch_size": args.batch_size,

@@ -33,7 +33,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
     """Runs ``graphfit evaluate``; returns the exit code (0)."""
     shape_list = shape_list_path(args.list, args.data)
     if args.json is not None:
-        check_output_path(args.json, [shape_list], extensions=_REPORT_EXTENSIONS)
+        check_output_path(args.json, [shape_list], extensions=_REPORT_EXTENSIONS, kind="report")
     model = load_model(args.checkpoint) if args.checkpoint else None
     report = evaluate(
         args.data,

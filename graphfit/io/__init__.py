@@ -44,6 +44,7 @@ __all__ = [
     "NORMAL_NAMES",
     "PointCloud",
     "SUPPORTED_EXTENSIONS",
+    "TEXT_EXTENSIONS",
     "WRITABLE_EXTENSIONS",
     "atomic_path",
     "check_output_path",
@@ -76,11 +77,11 @@ SUPPORTED_EXTENSIONS = tuple(_READERS)
 WRITABLE_EXTENSIONS = tuple(_WRITERS)
 
 
-def _extension(path: Path, known: Sequence[str], verb: str) -> str:
+def _extension(path: Path, known: Sequence[str], verb: str, kind: str = "point cloud") -> str:
     extension = path.suffix.lower()
     if extension not in known:
         raise ValueError(
-            f"cannot {verb} point cloud format {path.suffix or '(no extension)'!r} of {path}; "
+            f"cannot {verb} {kind} format {path.suffix or '(no extension)'!r} of {path}; "
             f"expected one of {', '.join(known)}"
         )
     return extension
@@ -127,6 +128,7 @@ def check_output_path(
     *,
     overwrite: bool = False,
     extensions: Sequence[str] = WRITABLE_EXTENSIONS,
+    kind: str = "point cloud",
 ) -> Path:
     """Checks, before any work, that :func:`write_point_cloud` (or another writer of one of
     ``extensions``) can write ``path``.
@@ -136,6 +138,7 @@ def check_output_path(
         inputs: files that must not be written over (the inputs of the run).
         overwrite: allow ``path`` to be one of ``inputs``.
         extensions: the extensions the writer knows.
+        kind: what the file holds, for the message about an unknown extension.
 
     Returns:
         ``path`` as a Path.
@@ -147,7 +150,7 @@ def check_output_path(
         PermissionError: the folder is not writable.
     """
     path = Path(path)
-    _extension(path, extensions, "write")
+    _extension(path, extensions, "write", kind)
     if path.is_dir():
         raise ValueError(f"expected an output file, got the folder {path}")
     folder = path.parent

@@ -7,6 +7,7 @@ as it was and removes the temporary one.
 
 import contextlib
 import os
+import stat
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -17,10 +18,14 @@ __all__ = ["atomic_path"]
 _NEW_FILE_MODE = 0o666
 
 
-def _umask() -> int:
+def _new_file_mode(target: Path) -> int:
+    """The permissions of ``target`` if it exists, else those open() would give a new file
+    (the umask can only be read by setting it)."""
+    if target.exists():
+        return stat.S_IMODE(target.stat().st_mode)
     mask = os.umask(0)
     os.umask(mask)
-    return mask
+    return _NEW_FILE_MODE & ~mask
 
 
 @contextlib.contextmanager
@@ -28,8 +33,8 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
     """Yields a temporary path beside ``path`` to write; on a clean exit it replaces ``path``.
 
     The temporary name is hidden (a leading dot) and keeps the target's extension, so writers
-    that choose a format from it (numpy, laspy) see the right one. The new file gets the
-    permissions ``open()`` would give it.
+    that choose a format from it (numpy, laspy) see the right one. The new file keeps the
+    permissions of the file it replaces, or gets those ``open()`` would give it.
 
     Args:
         path: the file to write; its folder must exist.
@@ -46,7 +51,7 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
     os.close(descriptor)
     temporary = Path(name)
     try:
-        os.chmod(temporary, _NEW_FILE_MODE & ~_umask())
+        os.chmod(temporary, _new_file_mode(target))
         yield temporary
         os.replace(temporary, target)
     except BaseException:

@@ -102,7 +102,7 @@ def _split(lines: list[str]) -> tuple[list[str], list[str]]:
 
 
 def _delimiter(row: str) -> str | None:
-    for candidate in (",", ";"):
+    for candidate in (";", ","):  # ";" first: its fields may hold decimal commas
         if candidate in row:
             return candidate
     return None
