@@ -6,7 +6,7 @@ from pathlib import Path
 
 import torch
 
-from graphfit.inference import load_pretrained
+from graphfit.inference import PATCH_NEIGHBOR_CHOICES, load_pretrained
 from graphfit.nn import GraphFit
 
 __all__ = [
@@ -60,15 +60,15 @@ def count_argument(text: str) -> int:
     try:
         value = int(text)
     except ValueError:
-        value = 0
-    if value < 1:
+        value = None
+    if value is None or value < 1:
         raise argparse.ArgumentTypeError(f"expected an int >= 1, got {text!r}")
     return value
 
 
 def patch_neighbors_argument(text: str) -> int | str:
     """--patch-neighbors: "auto", "model" or an int K >= 1 (estimate_normals checks K)."""
-    if text in ("auto", "model"):
+    if text in PATCH_NEIGHBOR_CHOICES:
         return text
     try:
         return count_argument(text)
@@ -79,6 +79,7 @@ def patch_neighbors_argument(text: str) -> int | str:
 
 
 def add_patch_neighbors(command: argparse.ArgumentParser) -> None:
+    """Adds --patch-neighbors (estimate_normals' ``patch_neighbors``) to ``command``."""
     command.add_argument(
         "--patch-neighbors",
         type=patch_neighbors_argument,
@@ -91,6 +92,7 @@ def add_patch_neighbors(command: argparse.ArgumentParser) -> None:
 
 
 def add_quiet(command: argparse.ArgumentParser) -> None:
+    """Adds -q/--quiet to ``command``."""
     command.add_argument(
         "-q", "--quiet", action="store_true", help="no progress bars and no summary lines"
     )
