@@ -14,7 +14,7 @@ from graphfit.evaluation import Scores
 from graphfit.inference import estimate_normals, load_pretrained, patch_sampling
 from graphfit.io import write_point_cloud
 from graphfit.metrics import angle_errors_deg
-from graphfit.render import render_panels, write_png
+from graphfit.render import render_error_panels
 
 __all__ = ["DemoCloud", "load_demo_cloud", "run_demo"]
 
@@ -97,13 +97,20 @@ def run_demo(output_dir: str | Path = "graphfit-demo", *, progress: bool = True)
     best_classical = min(
         (name for name in results if "best k" in name), key=lambda name: results[name][0].rmse
     )
-    errors = [
-        angle_errors_deg(results[name][2], truth)
+    panels = [
+        (f"{name}: RMSE {results[name][0].rmse:.2f} deg", angle_errors_deg(results[name][2], truth))
         for name in ("GraphFit (shipped model)", best_classical)
     ]
-    write_png(output / "angle_error.png", render_panels(points, errors, _PICTURE_MAX_ERROR_DEG))
+    picture = render_error_panels(
+        output / "angle_error.png",
+        points,
+        panels,
+        _PICTURE_MAX_ERROR_DEG,
+        title=f"Normal angle error on {DEMO_MESH} ({len(cloud):,} points, noise 0.125% of the "
+        f"diagonal), at {len(indices):,} of them",
+    )
     print(
-        f"wrote {output / 'normals.ply'} and {output / 'angle_error.png'} (left: GraphFit, "
-        f"right: {best_classical}; colour 0 to {_PICTURE_MAX_ERROR_DEG:.0f} degrees)"
+        f"wrote {output / 'normals.ply'} and {picture} (left: GraphFit, right: "
+        f"{best_classical}; colour 0 to {_PICTURE_MAX_ERROR_DEG:.0f} degrees)"
     )
     return {name: scores for name, (scores, _, _) in results.items()}

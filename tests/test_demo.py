@@ -1,6 +1,7 @@
 """The README's main job: the demo on the shipped cloud with the shipped model."""
 
 import numpy as np
+from matplotlib.image import imread
 
 from graphfit.demo import load_demo_cloud, run_demo
 
@@ -25,4 +26,5 @@ def test_demo_writes_its_files_and_scores(tmp_path):
     assert model.rmse < DEMO_MODEL_RMSE_DEG
     assert all(0 < value.rmse < 90 for value in scores.values())
     assert (tmp_path / "normals.ply").stat().st_size > 5000 * 24
-    assert (tmp_path / "angle_error.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    picture = imread(tmp_path / "angle_error.png")
+    assert picture.shape[1] > picture.shape[0] > 300  # two panels and a colour bar

@@ -7,7 +7,9 @@ Commands:
   graphfit prepare-data MESHES OUT --validation NAME ...
                                           a PCPNet-format dataset from meshes, with splits
   graphfit train --config FILE [--set KEY=VALUE ...] [--resume STATE]
-  graphfit evaluate --data ROOT --list FILE [--checkpoint PATH] [--json OUT]
+  graphfit evaluate --data ROOT --list FILE [--checkpoint PATH] [--json OUT] [--plot OUT.png]
+  graphfit render CLOUD -o VIEW.png [--style shade|glyphs]
+                                          a picture of the normals stored in a file
 
 Errors are one line on stderr with exit code 1 (usage errors too); Ctrl-C stops with one line
 and exit code 130, leaving no partial output file. "graphfit COMMAND --help" shows a
@@ -23,6 +25,7 @@ from graphfit import __version__
 from graphfit.cli.common import FORMATTER, add_quiet
 from graphfit.cli.estimate import add_estimate_command
 from graphfit.cli.evaluate import add_evaluate_command
+from graphfit.cli.render import add_render_command
 
 __all__ = ["ERROR_EXIT_CODE", "INTERRUPTED_EXIT_CODE", "ArgumentParser", "build_parser", "main"]
 
@@ -125,6 +128,7 @@ def build_parser() -> argparse.ArgumentParser:
     train.set_defaults(run=_train)
 
     add_evaluate_command(commands)
+    add_render_command(commands)
     return parser
 
 

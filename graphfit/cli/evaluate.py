@@ -12,6 +12,8 @@ from graphfit.cli.common import (
 )
 from graphfit.evaluation import evaluate
 from graphfit.io import atomic_path, check_output_path
+from graphfit.plots import plot_evaluation
+from graphfit.render import check_picture_path
 
 __all__ = ["add_evaluate_command", "run_evaluate", "shape_list_path"]
 
@@ -34,6 +36,8 @@ def run_evaluate(args: argparse.Namespace) -> int:
     shape_list = shape_list_path(args.list, args.data)
     if args.json is not None:
         check_output_path(args.json, [shape_list], extensions=_REPORT_EXTENSIONS, kind="report")
+    if args.plot is not None:
+        check_picture_path(args.plot, "--plot")
     model = load_model(args.checkpoint) if args.checkpoint else None
     report = evaluate(
         args.data,
@@ -47,6 +51,8 @@ def run_evaluate(args: argparse.Namespace) -> int:
     if args.json:
         with atomic_path(args.json) as temporary:
             report.to_json(temporary)
+    if args.plot:
+        plot_evaluation(report, args.plot)
     return 0
 
 
@@ -60,7 +66,7 @@ def add_evaluate_command(commands) -> None:
         "_noise_low, ... as prepare-data writes them, or the PCPNet dataset's own names\n"
         "(fandisk100k, _noise_white_1.00e-02, _ddist_minmax, _ddist_minmax_layers).\n\n"
         "Example:\n  graphfit evaluate --data pcpnet --list testset_all.txt --checkpoint "
-        "runs/small/best.pt --json eval.json",
+        "runs/small/best.pt --json eval.json --plot eval.png",
         formatter_class=FORMATTER,
     )
     evaluation.add_argument("--data", required=True, help="PCPNet-format dataset folder")
@@ -69,6 +75,12 @@ def add_evaluate_command(commands) -> None:
     )
     evaluation.add_argument("--checkpoint", help="model to evaluate (default: classical only)")
     evaluation.add_argument("--json", help="write the full report as JSON here")
+    evaluation.add_argument(
+        "--plot",
+        metavar="OUT.png",
+        help="draw per-setting bar charts of the RMSE (the model against each classical method "
+        "at its best k) here (.png, .pdf or .svg)",
+    )
     evaluation.add_argument(
         "--max-eval-points",
         type=count_argument,
