@@ -2,6 +2,8 @@
 atomic writes, and one test per error message."""
 
 import errno
+import subprocess
+import sys
 
 import laspy
 import numpy as np
@@ -326,7 +328,7 @@ def test_meshes_through_trimesh(extension, tmp_path, estimates):
 
 @pytest.mark.parametrize(("extension", "package"), [(".e57", "pye57"), (".pcd", "pypcd4")])
 def test_optional_formats_name_their_extra(extension, package, tmp_path, monkeypatch):
-    monkeypatch.setitem(__import__("sys").modules, package, None)  # as if not installed
+    monkeypatch.setitem(sys.modules, package, None)  # as if not installed
     path = tmp_path / f"scan{extension}"
     path.write_bytes(b"not read")
     extra = extension[1:]
@@ -672,3 +674,21 @@ def test_semicolon_text_with_decimal_points(tmp_path):
     cloud = read_point_cloud(path)
     np.testing.assert_array_equal(cloud.points, [[1.5, 2.5, 3.5]])
     assert list(cloud.attributes) == ["intensity"]
+
+
+def test_a_link_to_the_input_is_the_input(tmp_path):
+    source = tmp_path / "scan.txt"
+    source.write_text(CLOUDCOMPARE)
+    link = tmp_path / "link.txt"
+    link.symlink_to(source)
+    with pytest.raises(ValueError, match=r"output .*link\.txt is the input .*scan\.txt"):
+        check_output_path(link, [source])
+    assert check_output_path(link, [source], overwrite=True) == link
+
+
+def test_optional_readers_are_not_imported_with_graphfit():
+    code = "import sys, graphfit.io; print(sorted({'laspy', 'plyfile', 'pye57', 'pypcd4'} & set(sys.modules)))"
+    completed = subprocess.run(
+        [sys.executable, "-P", "-c", code], capture_output=True, text=True, check=True
+    )
+    assert completed.stdout.strip() == "[]"
