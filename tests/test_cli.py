@@ -1,12 +1,14 @@
 """The graphfit command line: subcommands end to end, checks before any work, one-line errors
 with exit code 1, Ctrl-C with exit code 130, and outputs that never lose data."""
 
+import re
 import subprocess
 import sys
 
 import numpy as np
 import pytest
 import torch
+import trimesh
 
 import graphfit.cli.estimate
 import graphfit.cli.evaluate
@@ -198,8 +200,6 @@ def test_many_inputs_and_folders(tmp_path, tiny_checkpoint, sphere_points, capsy
     scans.mkdir()
     write_point_cloud(scans / "a.xyz", sphere_points)
     write_point_cloud(scans / "b.laz", sphere_points)
-    import trimesh
-
     mesh = trimesh.creation.icosphere(subdivisions=3)
     mesh.export(str(tmp_path / "ball.off"))
     out = tmp_path / "out"
@@ -309,7 +309,7 @@ def test_bad_checkpoints(tmp_path, tiny_checkpoint, sphere_file, capsys, damage,
     assert run_estimate(sphere_file, tmp_path / "o.ply", tiny_checkpoint) == 1
     error = capsys.readouterr().err
     assert error.count("\n") == 1 and "weights_only" not in error
-    assert __import__("re").search(message, error), error
+    assert re.search(message, error), error
 
 
 def test_estimate_with_orientation(tmp_path, tiny_checkpoint, sphere_file):
