@@ -692,3 +692,13 @@ def test_optional_readers_are_not_imported_with_graphfit():
         [sys.executable, "-P", "-c", code], capture_output=True, text=True, check=True
     )
     assert completed.stdout.strip() == "[]"
+
+
+def test_writing_twice_leaves_the_cloud_as_read(tmp_path, rng, estimates):
+    source = tmp_path / "scan.las"
+    _las_with_every_dimension(rng).write(str(source))
+    cloud = read_point_cloud(source)
+    write_point_cloud(tmp_path / "with.las", cloud, estimates[0], curvatures=estimates[1])
+    write_point_cloud(tmp_path / "without.las", cloud, estimates[0])
+    assert "Curvature" not in laspy.read(str(tmp_path / "without.las")).point_format.dimension_names
+    assert "NormalX" not in cloud.source.point_format.dimension_names

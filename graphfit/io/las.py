@@ -3,10 +3,11 @@
 A cloud read from a LAS/LAZ file keeps its ``laspy.LasData``; writing it back adds the normals
 (``NormalX``, ``NormalY``, ``NormalZ``, PDAL's names, float32) and, when asked, curvatures
 (``Curvature``, PDAL's name, here the jet's mean curvature (k1 + k2) / 2, and the principal
-curvatures ``K1``, ``K2``) as extra dimensions of that same data: version, point format, scales,
-offsets, VLRs (CRS included) and every dimension stay as they were.
+curvatures ``K1``, ``K2``) as extra dimensions of (a copy of) that same data: version, point
+format, scales, offsets, VLRs (CRS included) and every dimension stay as they were.
 """
 
+import copy
 import logging
 from pathlib import Path
 
@@ -142,12 +143,16 @@ def write_las(
     path: Path, cloud: PointCloud, normals: np.ndarray | None, curvatures: np.ndarray | None
 ) -> None:
     """Writes ``cloud`` with normals (N, 3) and curvatures (N, 2), each optional, to ``path``
-    (compressed if it ends in .laz): into the cloud's own ``LasData`` if it came from a LAS/LAZ
-    file (which gains the extra dimensions), else a new LAS 1.4 point format 6 file with
-    :func:`scales_and_offsets` (the cloud's other attributes are not written)."""
+    (compressed if it ends in .laz): into a copy of the cloud's own ``LasData`` if it came from
+    a LAS/LAZ file, else a new LAS 1.4 point format 6 file with :func:`scales_and_offsets`
+    and the cloud's attributes (see :func:`_new_las`)."""
     import laspy
 
-    las = cloud.source if isinstance(cloud.source, laspy.LasData) else _new_las(cloud)
+    if isinstance(cloud.source, laspy.LasData):  # a copy: the cloud itself stays as read
+        source = cloud.source
+        las = laspy.LasData(header=copy.deepcopy(source.header), points=source.points.copy())
+    else:
+        las = _new_las(cloud)
     if normals is not None:
         for axis, name in enumerate(LAS_NORMAL_NAMES):
             _set_extra(las, name, normals[:, axis])
