@@ -109,9 +109,9 @@ def test_the_cloud_is_split_into_at_least_eight_tiles_and_summarised(
     path = tmp_path / "cloud.npy"
     np.save(path, ellipsoid(3000))
     summary = gd.estimate_files([path], tmp_path / "out", client=client, tile_points=TILE_POINTS,
-                                model=checkpoint, output_format="npy")  # fmt: skip
+                                model=checkpoint, output_format="npy", progress=True)  # fmt: skip
     assert summary.tiles >= 8 and summary.points == 3000 and summary.tiles_reused == 0
-    assert summary.region_points > summary.points  # halos
+    assert summary.tile_points == 3000 and 0 < summary.halo_overhead < 10  # halos
     line = capsys.readouterr().out.strip().splitlines()[-1]
     assert line.startswith("graphfit.distributed: 3,000 points, ") and "normals/s" in line
 

@@ -2,6 +2,7 @@
 
 import hashlib
 import os
+import sys
 import tempfile
 from pathlib import Path
 
@@ -119,7 +120,7 @@ def estimate_normals(
     orient: str | None = None,
     viewpoint=None,
     direction=None,
-    progress: bool = True,
+    progress: bool | None = None,
     return_curvatures: bool = False,
     precision: str = "float32",
     patch_neighbors: int | str = "auto",
@@ -150,7 +151,8 @@ def estimate_normals(
             patch_neighbors: as in :func:`graphfit.estimate_normals` (one viewpoint for the
             whole cloud).
         num_threads: torch threads per task (default 1: one task per worker thread).
-        progress: a progress bar over tiles and a one-line summary.
+        progress: a progress bar over tiles and a one-line summary (points, tiles, seconds,
+            normals/s); default None: only when stderr is a terminal.
         points_per_pass: only 1 (its greedy cover spans the whole cloud).
         work_dir: a folder the workers share, for the tiles' results; a rerun with the same
             folder and arguments skips the tiles already done. Default: a temporary folder,
@@ -166,6 +168,7 @@ def estimate_normals(
             or ``points_per_pass``; ImportError without dask.distributed.
     """
     owner = "graphfit.distributed.estimate_normals"
+    progress = sys.stderr.isatty() if progress is None else bool(progress)
     array = _as_array(points, owner)
     if points_per_pass != 1:
         raise ValueError(
@@ -262,7 +265,7 @@ def estimate_cloud(
     orient: str | None = None,
     viewpoint=None,
     direction=None,
-    progress: bool = True,
+    progress: bool | None = None,
     return_curvatures: bool = False,
     precision: str = "float32",
     patch_neighbors: int | str = "auto",
@@ -290,6 +293,7 @@ def estimate_cloud(
             errors of :func:`estimate_normals`.
     """
     owner = "graphfit.distributed.estimate_cloud"
+    progress = sys.stderr.isatty() if progress is None else bool(progress)
     check_options(
         owner, tile_points=tile_points, batch_size=batch_size, orient=orient,
         viewpoint=viewpoint, direction=direction, precision=precision,
@@ -328,7 +332,7 @@ def estimate_files(
     orient: str | None = None,
     viewpoint=None,
     direction=None,
-    progress: bool = True,
+    progress: bool | None = None,
     precision: str = "float32",
     patch_neighbors: int | str = "auto",
 ) -> RunSummary:
@@ -359,6 +363,7 @@ def estimate_files(
             are written, naming each input that could not be read or computed.
     """
     owner = "graphfit.distributed.estimate_files"
+    progress = sys.stderr.isatty() if progress is None else bool(progress)
     check_options(
         owner, tile_points=tile_points, batch_size=batch_size, orient=orient,
         viewpoint=viewpoint, direction=direction, precision=precision,

@@ -104,6 +104,7 @@ class RunSummary:
     Attributes:
         points: normals computed (or reused).
         tiles: tiles of the run; ``tiles_reused`` of them were done by an earlier run.
+        tile_points: the tiles' own points (the cloud's).
         region_points: points read and searched by the tiles, halos and retries included.
         recomputed: points whose first halo was too narrow.
         seconds: wall time.
@@ -113,6 +114,7 @@ class RunSummary:
     points: int = 0
     tiles: int = 0
     tiles_reused: int = 0
+    tile_points: int = 0
     region_points: int = 0
     recomputed: int = 0
     seconds: float = 0.0
@@ -120,14 +122,16 @@ class RunSummary:
 
     @property
     def halo_overhead(self) -> float:
-        """Extra points read and searched per normal: region_points / points - 1."""
-        return self.region_points / self.points - 1 if self.points else 0.0
+        """Extra points read and searched per point of a tile (halos, and wider halos for the
+        points that needed one): region_points / tile_points - 1."""
+        return self.region_points / self.tile_points - 1 if self.tile_points else 0.0
 
     def add(self, other: "RunSummary") -> None:
         """Adds ``other``'s counts (and outputs) to these."""
         self.points += other.points
         self.tiles += other.tiles
         self.tiles_reused += other.tiles_reused
+        self.tile_points += other.tile_points
         self.region_points += other.region_points
         self.recomputed += other.recomputed
         self.seconds += other.seconds
@@ -301,6 +305,7 @@ def run_cloud(client, job: CloudJob, progress: bool, owner: str):
     try:
         for stats in _progress(client, futures, progress, owner):
             summary.points += stats.points
+            summary.tile_points += stats.tile_points
             summary.region_points += stats.region_points
             summary.recomputed += stats.recomputed
             summary.tiles_reused += stats.reused

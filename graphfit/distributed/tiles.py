@@ -99,11 +99,12 @@ class TileJob:
 
 @dataclass(frozen=True)
 class TileStats:
-    """What a tile cost: ``points`` normals, ``region_points`` points read and searched over all
-    rounds (its points, halos included), ``recomputed`` points that needed a wider halo,
-    ``reused`` whether the result was already there."""
+    """What a tile cost: ``points`` normals, ``tile_points`` points of its own, ``region_points``
+    points read and searched over all rounds (its own, halos included), ``recomputed`` points
+    that needed a wider halo, ``reused`` whether the result was already there."""
 
     points: int
+    tile_points: int
     region_points: int
     recomputed: int
     reused: bool
@@ -119,7 +120,7 @@ def tile_normals(job: TileJob) -> TileStats:
     if os.path.exists(job.result):
         with np.load(job.result) as done:
             stats = done["stats"]
-        return TileStats(int(stats[0]), int(stats[1]), int(stats[2]), reused=True)
+        return TileStats(*(int(value) for value in stats), reused=True)
     previous = torch.get_num_threads()
     torch.set_num_threads(job.options.get("num_threads", 1))  # the kd-trees' threads too
     try:
@@ -170,9 +171,9 @@ def _compute(job: TileJob) -> TileStats:
     arrays = {"indices": indices, "normals": normals, "curvatures": curvatures}
     if job.mst and len(indices):
         arrays.update(_mst_within(last_region, indices, normals, curvatures, job))
-    arrays["stats"] = np.array([len(indices), region_points, recomputed])
+    arrays["stats"] = np.array([len(indices), job.tile.count, region_points, recomputed])
     _save_atomically(job.result, arrays)
-    return TileStats(len(indices), region_points, recomputed, reused=False)
+    return TileStats(len(indices), job.tile.count, region_points, recomputed, reused=False)
 
 
 def _requested(job: TileJob, indices: np.ndarray) -> np.ndarray:
