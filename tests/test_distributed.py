@@ -294,6 +294,24 @@ def test_an_unreadable_file_is_named_and_the_others_are_written(client, checkpoi
     assert not (tmp_path / "out" / "broken.laz").exists()
 
 
+def test_named_outputs_of_another_las_flavour_or_npy(client, checkpoint, model, tmp_path):
+    points = ellipsoid(1000, seed=11)
+    write_las(tmp_path / "scan.las", points)
+    pairs = [(tmp_path / "scan.las", tmp_path / "scan_normals.laz")]
+    summary = gd.estimate_file_pairs(pairs, client=client, tile_points=TILE_POINTS,
+                                     model=checkpoint, progress=False)  # fmt: skip
+    assert summary.outputs == [tmp_path / "scan_normals.laz"] and summary.tiles >= 2
+    las, _, normals = read_las(tmp_path / "scan_normals.laz")
+    assert las.header.are_points_compressed
+    expected = single_call(read_las_points(tmp_path / "scan.las"), model)
+    assert angle_errors_deg(normals, expected).max() <= 1e-3
+    gd.estimate_file_pairs([(tmp_path / "scan.las", tmp_path / "scan.npy")], client=client,
+                           tile_points=TILE_POINTS, model=checkpoint, progress=False)  # fmt: skip
+    table = np.load(tmp_path / "scan.npy")
+    np.testing.assert_array_equal(table[:, :3], read_las_points(tmp_path / "scan.las"))
+    assert angle_errors_deg(table[:, 3:], expected).max() <= 1e-3
+
+
 def test_npy_outputs_keep_every_column(client, checkpoint, tmp_path):
     table = np.column_stack([ellipsoid(1000, seed=9), np.arange(1000.0)])  # x y z + a column
     np.save(tmp_path / "wide.npy", table)
@@ -339,88 +357,33 @@ def test_a_missing_dask_is_named(monkeypatch):
 ARRAY = ellipsoid(500)
 
 
+# fmt: off
 @pytest.mark.parametrize(
     "points, kwargs, error, message",
     [
-        (
-            [[0.0, 0.0, 0.0]],
-            {},
-            TypeError,
-            "expected points as a numpy array or a torch tensor, got list",
-        ),
-        (
-            ARRAY.astype(np.int64),
-            {},
-            TypeError,
-            r"expected points of a float dtype \(float32 or float64\), got int64",
-        ),
+        ([[0.0, 0.0, 0.0]], {}, TypeError, "expected points as a numpy array or a torch tensor, got list"),
+        (ARRAY.astype(np.int64), {}, TypeError, r"expected points of a float dtype \(float32 or float64\), got int64"),
         (ARRAY[:, :2], {}, ValueError, r"expected points of shape \(N, 3\), got \(500, 2\)"),
-        (
-            np.vstack([ARRAY, [[np.nan, 0, 0]]]),
-            {},
-            ValueError,
-            r"expected finite points, got \[nan, 0.0, 0.0\] at row 500",
-        ),
-        (
-            ARRAY,
-            {"points_per_pass": 4},
-            ValueError,
-            r"expected points_per_pass = 1 \(its greedy cover .*\), got 4",
-        ),
+        (np.vstack([ARRAY, [[np.nan, 0, 0]]]), {}, ValueError, r"expected finite points, got \[nan, 0.0, 0.0\] at row 500"),
+        (ARRAY, {"points_per_pass": 4}, ValueError, r"expected points_per_pass = 1 \(its greedy cover .*\), got 4"),
         (ARRAY, {"tile_points": 0}, ValueError, "expected tile_points as an int >= 1, got 0"),
         (ARRAY, {"batch_size": 0}, ValueError, "expected batch_size >= 1, got 0"),
-        (
-            ARRAY,
-            {"orient": "up"},
-            ValueError,
-            r"expected orient None or one of \('viewpoint', 'direction', 'mst'\), got 'up'",
-        ),
-        (
-            ARRAY,
-            {"orient": "viewpoint"},
-            ValueError,
-            r"orient='viewpoint' needs viewpoint=\(x, y, z\), got None",
-        ),
-        (
-            ARRAY,
-            {"viewpoint": (0, 0, 1)},
-            ValueError,
-            "viewpoint is only used with orient='viewpoint', got orient=None",
-        ),
-        (
-            ARRAY,
-            {"precision": "half"},
-            ValueError,
-            r"expected precision in \('float32', 'bfloat16'\), got 'half'",
-        ),
-        (
-            ARRAY,
-            {"client": 3},
-            TypeError,
-            "expected client as None, a dask.distributed.Client or a scheduler address such as 'tcp://host:8786', got int",
-        ),
-        (
-            ARRAY,
-            {"model": GraphFit(GraphFitConfig.tiny())},
-            TypeError,
-            r"expected model as a checkpoint path \(each worker loads it once; .*\) or None, got a GraphFit instance",
-        ),
+        (ARRAY, {"orient": "up"}, ValueError, r"expected orient None or one of \('viewpoint', 'direction', 'mst'\), got 'up'"),
+        (ARRAY, {"orient": "viewpoint"}, ValueError, r"orient='viewpoint' needs viewpoint=\(x, y, z\), got None"),
+        (ARRAY, {"viewpoint": (0, 0, 1)}, ValueError, "viewpoint is only used with orient='viewpoint', got orient=None"),
+        (ARRAY, {"orient": "viewpoint", "viewpoint": np.zeros((500, 3))}, ValueError, r"expected one viewpoint of shape \(3,\) \(tiles take no per-point viewpoints\), got shape \(500, 3\)"),
+        (ARRAY, {"orient": "direction", "direction": (0, 0, 0)}, ValueError, r"expected a finite non-zero direction, got \[0.0, 0.0, 0.0\]"),
+        (ARRAY, {"precision": "half"}, ValueError, r"expected precision in \('float32', 'bfloat16'\), got 'half'"),
+        (ARRAY, {"client": 2.0}, TypeError, "expected client as None, a number of local workers, a dask.distributed.Client or a scheduler address such as 'tcp://host:8786', got float"),
+        (ARRAY, {"client": 0}, ValueError, "expected at least 1 local worker, got client=0"),
+        (ARRAY, {"model": GraphFit(GraphFitConfig.tiny())}, TypeError, r"expected model as a checkpoint path \(each worker loads it once; .*\) or None, got a GraphFit instance"),
         (ARRAY, {"model": 3}, TypeError, "expected model as a checkpoint path or None, got 3"),
-        (
-            ARRAY,
-            {"model": "/nonexistent/model.pt"},
-            FileNotFoundError,
-            "no such checkpoint file: /nonexistent/model.pt",
-        ),
-        (
-            ARRAY,
-            {"indices": np.zeros((2, 2), dtype=int)},
-            ValueError,
-            r"expected indices as a 1-D integer array, got shape \(2, 2\) and dtype int64",
-        ),
+        (ARRAY, {"model": "/nonexistent/model.pt"}, FileNotFoundError, "no such checkpoint file: /nonexistent/model.pt"),
+        (ARRAY, {"indices": np.zeros((2, 2), dtype=int)}, ValueError, r"expected indices as a 1-D integer array, got shape \(2, 2\) and dtype int64"),
         (ARRAY, {"indices": [0, 500]}, ValueError, r"expected indices in \[0, 500\), got 500"),
     ],
 )
+# fmt: on
 def test_estimate_normals_errors(client, points, kwargs, error, message):
     kwargs.setdefault("client", client)
     with pytest.raises(error, match="graphfit.distributed.estimate_normals: " + message):
@@ -446,10 +409,12 @@ def test_file_errors(client, tmp_path):
         )
     with pytest.raises(ValueError, match=owner + "expected at least one input file, got none"):
         gd.estimate_files([], tmp_path / "out", client=client)
-    with pytest.raises(
-        ValueError,
-        match="graphfit.distributed.estimate_cloud: expected tile_points as an int >= 1, got 2.5",
-    ):
+    pairs = "graphfit.distributed.estimate_file_pairs: "
+    with pytest.raises(ValueError, match=pairs + r"expected the output .*a.ply of .*a.npy in the input's format or .npy, got '.ply'"):  # fmt: skip
+        gd.estimate_file_pairs([(tmp_path / "a.npy", tmp_path / "a.ply")], client=client)
+    with pytest.raises(ValueError, match=pairs + "expected at least one input file, got none"):
+        gd.estimate_file_pairs([], client=client)
+    with pytest.raises(ValueError, match="graphfit.distributed.estimate_cloud: expected tile_points as an int >= 1, got 2.5"):  # fmt: skip
         gd.estimate_cloud([tmp_path / "a.npy"], client=client, tile_points=2.5)
 
 

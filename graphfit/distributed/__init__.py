@@ -13,6 +13,7 @@ not import this package or Dask.
 from graphfit.distributed.estimate import (
     OUTPUT_FORMATS,
     estimate_cloud,
+    estimate_file_pairs,
     estimate_files,
     estimate_normals,
 )
@@ -23,6 +24,7 @@ __all__ = [
     "OUTPUT_FORMATS",
     "RunSummary",
     "estimate_cloud",
+    "estimate_file_pairs",
     "estimate_files",
     "estimate_normals",
 ]

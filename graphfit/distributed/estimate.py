@@ -25,7 +25,13 @@ from graphfit.distributed.sources import CHUNK_POINTS, open_source
 from graphfit.inference import DEFAULT_BATCH_SIZE
 from graphfit.nn import GraphFit
 
-__all__ = ["OUTPUT_FORMATS", "estimate_cloud", "estimate_files", "estimate_normals"]
+__all__ = [
+    "OUTPUT_FORMATS",
+    "estimate_cloud",
+    "estimate_file_pairs",
+    "estimate_files",
+    "estimate_normals",
+]
 
 #: The output formats of :func:`estimate_files`: the input's own, or NPY.
 OUTPUT_FORMATS = ("same", "npy")
@@ -140,9 +146,9 @@ def estimate_normals(
         points: (N, 3) float32 or float64 numpy array, memory-mapped ``.npy`` (read by the
             workers from its file) or torch tensor; an in-memory array is written once to the
             work folder for the workers to map.
-        client: a ``dask.distributed.Client``, a scheduler address ("tcp://host:8786"), or
-            None: a ``LocalCluster`` of one single-threaded worker process per core for the
-            call.
+        client: a ``dask.distributed.Client``, a scheduler address ("tcp://host:8786"), a
+            number of local workers, or None: a ``LocalCluster`` of one single-threaded worker
+            process per core for the call.
         tile_points: the target points per tile (the halo comes on top).
         indices: optional (M,) integer indices of the points whose normals are wanted.
         model: None (the shipped model) or the path of a checkpoint
@@ -377,22 +383,96 @@ def estimate_files(
     outputs = [
         folder / (path.name if output_format == "same" else path.stem + ".npy") for path in paths
     ]
-    for path, output in zip(paths, outputs, strict=True):
-        if output.resolve() in {other.resolve() for other in paths}:
-            raise ValueError(f"{owner}: the output {output} of {path} would overwrite an input")
     if len(set(outputs)) < len(outputs):
         raise ValueError(f"{owner}: expected inputs with distinct output names, got {paths}")
+    folder.mkdir(parents=True, exist_ok=True)
+    return _estimate_pairs(
+        list(zip(paths, outputs, strict=True)), owner, client=client, tile_points=tile_points,
+        model=model, batch_size=batch_size, num_threads=num_threads, orient=orient,
+        viewpoint=viewpoint, direction=direction, progress=progress, precision=precision,
+        patch_neighbors=patch_neighbors,
+    )  # fmt: skip
+
+
+def estimate_file_pairs(
+    pairs,
+    *,
+    client=None,
+    tile_points: int = DEFAULT_TILE_POINTS,
+    model=None,
+    batch_size: int = DEFAULT_BATCH_SIZE,
+    num_threads: int = 1,
+    orient: str | None = None,
+    viewpoint=None,
+    direction=None,
+    progress: bool | None = None,
+    precision: str = "float32",
+    patch_neighbors: int | str = "auto",
+) -> RunSummary:
+    """:func:`estimate_files` with every output named: ``pairs`` of (input, output) paths
+    (what ``graphfit estimate`` computes from its arguments). An output in the input's format
+    (.las and .laz alike) keeps everything the input held; an ``.npy`` output gets (N, 6)
+    points and normals.
+
+    Raises:
+        ValueError: for an output in another format, and the errors of
+            :func:`estimate_files`.
+    """
+    owner = "graphfit.distributed.estimate_file_pairs"
+    progress = sys.stderr.isatty() if progress is None else bool(progress)
+    check_options(
+        owner, tile_points=tile_points, batch_size=batch_size, orient=orient,
+        viewpoint=viewpoint, direction=direction, precision=precision,
+    )  # fmt: skip
+    pairs = [(Path(source).absolute(), Path(target).absolute()) for source, target in pairs]
+    if not pairs:
+        raise ValueError(f"{owner}: expected at least one input file, got none")
+    return _estimate_pairs(
+        pairs, owner, client=client, tile_points=tile_points, model=model,
+        batch_size=batch_size, num_threads=num_threads, orient=orient, viewpoint=viewpoint,
+        direction=direction, progress=progress, precision=precision,
+        patch_neighbors=patch_neighbors,
+    )  # fmt: skip
+
+
+def _output_format(source: Path, target: Path, owner: str) -> str:
+    """ "same" or "npy" for writing ``target`` from ``source``."""
+    las = (".las", ".laz")
+    same = source.suffix.lower() == target.suffix.lower() or (
+        source.suffix.lower() in las and target.suffix.lower() in las
+    )
+    if same:
+        return "same"
+    if target.suffix.lower() == ".npy":
+        return "npy"
+    raise ValueError(
+        f"{owner}: expected the output {target} of {source} in the input's format or .npy, got "
+        f"{target.suffix!r}"
+    )
+
+
+def _estimate_pairs(
+    pairs, owner: str, *, client, tile_points, model, batch_size, num_threads, orient,
+    viewpoint, direction, progress, precision, patch_neighbors,
+):  # fmt: skip
+    """Checks every output, then runs the files one after the other; a file that fails is
+    reported after the others are written."""
+    sources = {source.resolve() for source, _ in pairs}
+    formats = []
+    for source, target in pairs:
+        if target.resolve() in sources:
+            raise ValueError(f"{owner}: the output {target} of {source} would overwrite an input")
+        formats.append(_output_format(source, target, owner))
     checkpoint = _checkpoint(model, owner)
     options = default_options(
         batch_size, num_threads, precision, False, orient, viewpoint, direction
     )
-    folder.mkdir(parents=True, exist_ok=True)
     summary, failures = RunSummary(), []
     with connected(client, owner) as own:
-        for path, output in zip(paths, outputs, strict=True):
+        for (path, output), output_format in zip(pairs, formats, strict=True):
             try:
                 source = open_source(path)
-                work = folder / f"{_WORK_PREFIX}{output.name}"
+                work = output.parent / f"{_WORK_PREFIX}{output.name}"
                 job = CloudJob(
                     (source,), tile_points, checkpoint, patch_neighbors, options, orient, None,
                     work,
@@ -404,7 +484,7 @@ def estimate_files(
         print(summary.line())
     if failures:
         raise ValueError(
-            f"{owner}: {len(failures)} of {len(paths)} inputs failed (the other outputs are "
+            f"{owner}: {len(failures)} of {len(pairs)} inputs failed (the other outputs are "
             f"complete): " + "; ".join(failures)
         )
     return summary

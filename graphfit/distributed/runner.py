@@ -66,12 +66,12 @@ def _require_dask():
 @contextlib.contextmanager
 def connected(client, owner: str) -> Iterator:
     """A ``dask.distributed.Client`` for the block: ``client`` itself, a new client of the
-    scheduler at ``client`` (an address such as "tcp://host:8786"), or for None a
-    ``LocalCluster`` with one single-threaded worker process per core. What it started, it
-    closes.
+    scheduler at ``client`` (an address such as "tcp://host:8786"), for an int a
+    ``LocalCluster`` of that many single-threaded worker processes, for None one per core.
+    What it started, it closes.
 
     Raises:
-        TypeError: ``client`` is none of those.
+        TypeError, ValueError: ``client`` is none of those, or an int < 1.
     """
     distributed = _require_dask()
     if isinstance(client, distributed.Client):
@@ -81,13 +81,16 @@ def connected(client, owner: str) -> Iterator:
         with distributed.Client(client) as own:
             yield own
         return
-    if client is not None:
+    if client is not None and (isinstance(client, bool) or not isinstance(client, int)):
         raise TypeError(
-            f"{owner}: expected client as None, a dask.distributed.Client or a scheduler address "
-            f"such as 'tcp://host:8786', got {type(client).__name__}"
+            f"{owner}: expected client as None, a number of local workers, a "
+            f"dask.distributed.Client or a scheduler address such as 'tcp://host:8786', got "
+            f"{type(client).__name__}"
         )
+    if client is not None and client < 1:
+        raise ValueError(f"{owner}: expected at least 1 local worker, got client={client}")
     cluster = distributed.LocalCluster(
-        n_workers=os.cpu_count() or 1,
+        n_workers=client or os.cpu_count() or 1,
         threads_per_worker=1,
         processes=True,
         dashboard_address=None,
