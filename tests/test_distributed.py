@@ -443,3 +443,27 @@ def test_source_errors(tmp_path):
         match=r"graphfit.distributed: could not read .*nan.npy: expected finite points, got \[0.0, inf, 0.0\] at row 500",
     ):
         open_source(tmp_path / "nan.npy")
+
+
+def test_cli_estimate_in_tiles_on_a_scheduler(client, checkpoint, model, tmp_path, capsys):
+    from graphfit.cli import main
+
+    points = ellipsoid(2000, seed=12)
+    np.save(tmp_path / "scan.npy", points)
+    (tmp_path / "out").mkdir()
+    address = client.scheduler.address
+    code = main(["estimate", str(tmp_path / "scan.npy"), "-o", str(tmp_path / "out") + "/",
+                 "--scheduler", address, "--tile-points", str(TILE_POINTS),
+                 "--checkpoint", str(checkpoint)])  # fmt: skip
+    assert code == 0
+    assert "graphfit.distributed: 2,000 points, " in capsys.readouterr().out
+    table = np.load(tmp_path / "out" / "scan_normals.npy")
+    np.testing.assert_array_equal(table[:, :3], points)
+    assert angle_errors_deg(table[:, 3:], single_call(points, model)).max() <= SAME_NORMAL_DEG
+    code = main(["estimate", str(tmp_path / "scan.npy"), "-o", str(tmp_path / "out") + "/",
+                 "--overwrite", "--workers", "2", "--curvatures", "--points-per-pass", "4"])  # fmt: skip
+    assert code == 1
+    assert capsys.readouterr().err.strip() == (
+        "graphfit estimate: error: --workers, --scheduler and --tile-points take no "
+        "--curvatures, --points-per-pass 4"
+    )

@@ -258,11 +258,49 @@ def _check_columns(columns: list[str] | None, sources: Sequence[Path]) -> None:
         )
 
 
+def _run_tiled(args: argparse.Namespace, pairs: list[tuple[Path, Path]]) -> int:
+    """--workers, --scheduler or --tile-points: every file in tiles on a Dask cluster
+    (:func:`graphfit.distributed.estimate_file_pairs`), with a progress bar over tiles and a
+    one-line summary."""
+    unsupported = [
+        flag
+        for flag, given in (
+            ("--curvatures", args.curvatures),
+            ("--columns", args.columns is not None),
+            (f"--points-per-pass {args.points_per_pass}", args.points_per_pass != 1),
+        )
+        if given
+    ]
+    if unsupported:
+        raise ValueError(
+            f"--workers, --scheduler and --tile-points take no {', '.join(unsupported)}"
+        )
+    from graphfit.distributed import DEFAULT_TILE_POINTS, estimate_file_pairs
+
+    estimate_file_pairs(
+        pairs,
+        client=args.scheduler or args.workers,
+        tile_points=args.tile_points or DEFAULT_TILE_POINTS,
+        model=args.checkpoint,
+        batch_size=args.batch_size,
+        num_threads=args.threads or 1,
+        orient=args.orient,
+        viewpoint=args.viewpoint,
+        direction=args.direction,
+        progress=not args.quiet,
+        precision=args.precision,
+        patch_neighbors=args.patch_neighbors,
+    )
+    return 0
+
+
 def run_estimate(args: argparse.Namespace) -> int:
     """Runs ``graphfit estimate``; returns the exit code (0)."""
     _check_estimate_arguments(args)
     pairs = output_paths(args.inputs, args.output, overwrite=args.overwrite)
     _check_columns(args.columns, [source for source, _ in pairs])
+    if args.workers or args.scheduler or args.tile_points:
+        return _run_tiled(args, pairs)
     model = load_model(args.checkpoint)
     options = {
         "batch_size": args.batch_size,
@@ -313,6 +351,8 @@ Examples:
   graphfit estimate scans/ -o out/ --orient mst  # every point cloud file of a folder
   graphfit estimate cloud.xyz -o cloud.ply --columns x,y,z,intensity --curvatures
   graphfit estimate room.ply -o room.ply --overwrite --orient viewpoint --viewpoint 0 0 1.5
+  graphfit estimate survey/ -o out/ --workers 16  # in tiles on Dask, out of core
+  graphfit estimate survey/ -o out/ --scheduler tcp://host:8786 --tile-points 500000
 """
 
 
@@ -389,6 +429,26 @@ def add_estimate_command(commands) -> None:
         metavar=("X", "Y", "Z"),
         help="the side the normals face, for --orient direction and for open surfaces under "
         "--orient mst (default: 0 0 1, up)",
+    )
+    tiled = estimate.add_mutually_exclusive_group()
+    tiled.add_argument(
+        "--workers",
+        type=count_argument,
+        metavar="N",
+        help="compute in tiles on a local Dask cluster of N single-threaded worker processes "
+        '(graphfit.distributed; pip install "graphfit[distributed]")',
+    )
+    tiled.add_argument(
+        "--scheduler",
+        metavar="tcp://HOST:PORT",
+        help="compute in tiles on the Dask cluster of this scheduler",
+    )
+    estimate.add_argument(
+        "--tile-points",
+        type=count_argument,
+        metavar="M",
+        help="points per tile (default 200,000); alone: tiles on a local cluster of one worker "
+        "per core",
     )
     add_patch_neighbors(estimate)
     add_quiet(estimate)
