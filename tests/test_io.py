@@ -243,6 +243,7 @@ def test_cloudcompare_text_round_trip_is_bit_exact(tmp_path, estimates):
             ["intensity", "r", "g", "b"],
         ),
         ("table.csv", "x,y,z,intensity\n1,2,3,9\n4,5,6,8\n", None, ["intensity"]),
+        ("quoted.csv", '"x","y","z","intensity"\n1,2,3,9\n4,5,6,8\n', None, ["intensity"]),
         ("comment.xyz", "# scanned today\n1 2 3 0.5\n4 5 6 0.25\n", None, ["column4"]),
         ("named.xyz", "1 2 3 0.5\n4 5 6 0.25\n", ["x", "y", "z", "reflectance"], ["reflectance"]),
         ("semicolons.txt", "1;2;3\n4;5;6\n", None, []),
@@ -259,7 +260,7 @@ def test_text_headers_and_column_names(tmp_path, name, text, names, attributes, 
     lines = output.read_text().splitlines()
     assert lines[-2].startswith(text.splitlines()[-2])  # every row kept as written
     # Only the CSV header names its columns; the others are named by hand.
-    reread = None if name == "table.csv" else ["x", "y", "z", *attributes, "nx", "ny", "nz"]
+    reread = None if name.endswith(".csv") else ["x", "y", "z", *attributes, "nx", "ny", "nz"]
     again = read_point_cloud(output, columns=reread)
     np.testing.assert_array_equal(again.normals, estimates[0][:2])
 

@@ -76,6 +76,7 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``graphfit`` parser with every subcommand; each sets ``run``, its handler."""
     parser = ArgumentParser(prog="graphfit", description=__doc__, formatter_class=FORMATTER)
     parser.add_argument("--version", action="version", version=f"graphfit {__version__}")
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")

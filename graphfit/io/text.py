@@ -34,6 +34,8 @@ __all__ = ["TEXT_EXTENSIONS", "TextTable", "read_text", "write_text"]
 TEXT_EXTENSIONS = (".xyz", ".txt", ".pts", ".csv")
 _COMMENT_MARKERS = ("//", "#")
 _SEPARATORS = re.compile(r"[\s,;]+")
+# Quotes around header names ("x","y","z"), as spreadsheets write them.
+_QUOTES = "\"'"
 _MIN_COLUMNS = 3
 # Leica PTS columns after x y z, by column count.
 _PTS_COLUMNS = {4: ("intensity",), 7: ("intensity", "r", "g", "b")}
@@ -75,7 +77,8 @@ def _tokens(line: str) -> list[str]:
         if text.startswith(marker):
             text = text[len(marker) :]
             break
-    return [token for token in _SEPARATORS.split(text.strip()) if token]
+    tokens = (token.strip(_QUOTES) for token in _SEPARATORS.split(text.strip()))
+    return [token for token in tokens if token]
 
 
 def _is_header(line: str, seen_header: bool) -> bool:
