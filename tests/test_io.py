@@ -703,3 +703,12 @@ def test_writing_twice_leaves_the_cloud_as_read(tmp_path, rng, estimates):
     write_point_cloud(tmp_path / "without.las", cloud, estimates[0])
     assert "Curvature" not in laspy.read(str(tmp_path / "without.las")).point_format.dimension_names
     assert "NormalX" not in cloud.source.point_format.dimension_names
+
+
+def test_windows_line_ends_are_kept(tmp_path, estimates):
+    source = tmp_path / "scan.xyz"
+    source.write_bytes(b"//X Y Z\r\n1 2 3\r\n4 5 6\r\n")
+    output = tmp_path / "out.xyz"
+    write_point_cloud(output, read_point_cloud(source), estimates[0][:2])
+    lines = output.read_bytes().split(b"\r\n")
+    assert lines[0] == b"//X Y Z Nx Ny Nz" and lines[1].startswith(b"1 2 3 ") and lines[-1] == b""
