@@ -133,7 +133,8 @@ def read_text(path: Path, columns: Sequence[str] | None = None) -> PointCloud:
             count.
     """
     try:
-        text = path.read_text(encoding="utf-8")
+        with open(path, encoding="utf-8", newline="") as file:  # keep "\r\n" to write it back
+            text = file.read()
     except UnicodeDecodeError as error:
         raise ValueError(f"not a text point cloud: {path} ({error_reason(error)})") from None
     header, rows = _split(text.splitlines())
