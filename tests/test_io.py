@@ -309,6 +309,11 @@ def test_npy_structured_fields(tmp_path, rng, estimates):
     assert written.dtype.names == ("x", "y", "z", "label", "nx", "ny", "nz")
     np.testing.assert_array_equal(written["label"], array["label"])
     np.testing.assert_array_equal(read_point_cloud(output).normals, estimates[0])
+    with pytest.raises(
+        ValueError,
+        match=r"columns name the columns of a plain array, but .*labelled\.npy is a structured array with the fields \['x', 'y', 'z', 'label'\]; got columns=\['a', 'b', 'c', 'd'\]",
+    ):
+        read_point_cloud(path, columns=["a", "b", "c", "d"])
 
 
 @pytest.mark.parametrize("extension", [".off", ".obj", ".stl"])

@@ -49,7 +49,8 @@ def read_npy(path: Path, columns: Sequence[str] | None = None) -> PointCloud:
 
     Raises:
         ValueError: not an .npy file, an array of objects, a shape other than (N, C >= 3) (or
-            (N,) structured), no points, or names without x, y, z.
+            (N,) structured), no points, names without x, y, z, or ``columns`` for a
+            structured array.
     """
     try:
         array = np.load(path, allow_pickle=False)
@@ -57,6 +58,11 @@ def read_npy(path: Path, columns: Sequence[str] | None = None) -> PointCloud:
         raise ValueError(f"not a valid .npy file: {path} ({error_reason(error)})") from None
     if array.dtype.names is not None and array.ndim == 1:
         names = list(array.dtype.names)
+        if columns is not None:
+            raise ValueError(
+                f"columns name the columns of a plain array, but {path} is a structured array "
+                f"with the fields {names}; got columns={list(columns)}"
+            )
         table = {name: array[name] for name in names}
     elif array.ndim == 2 and array.shape[1] >= _MIN_COLUMNS and array.dtype.kind in "fiub":
         names = _plain_names(path, array.shape[1], columns)
