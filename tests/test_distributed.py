@@ -20,10 +20,9 @@ distributed = pytest.importorskip("dask.distributed")
 import graphfit.distributed as gd  # noqa: E402  (after the skip: it needs dask)
 from graphfit.distributed.sources import open_source  # noqa: E402
 
-# Bound on the angle between tiled and single-call normals, degrees. The issue asks for 1e-4;
-# a tile's own centring rounds its float32 coordinates differently from the single call's (the
-# tiles' worst on these clouds measured 8e-5 to 1.7e-4 with the tiny model; README).
-SAME_NORMAL_DEG = 1e-3
+# The issue's bound on the angle between tiled and single-call normals, degrees (tiles round
+# their coordinates as the single call does: measured <= 1e-5 on smooth clouds).
+SAME_NORMAL_DEG = 1e-4
 # Points per tile of the small test clouds: >= 8 tiles each.
 TILE_POINTS = 300
 
@@ -114,6 +113,38 @@ def test_the_cloud_is_split_into_at_least_eight_tiles_and_summarised(
     assert summary.tile_points == 3000 and 0 < summary.halo_overhead < 10  # halos
     line = capsys.readouterr().out.strip().splitlines()[-1]
     assert line.startswith("graphfit.distributed: 3,000 points, ") and "normals/s" in line
+
+
+def quantised_sheet(steps: int) -> np.ndarray:
+    """3000 points of a wavy sheet 1 unit across, on a grid of 1/steps (as LAS scales make
+    coordinates), far from the origin."""
+    rng = np.random.default_rng(1)
+    xy = rng.uniform(0, 1, (3000, 2))
+    points = np.column_stack([xy, 0.1 * np.sin(3 * xy[:, 0])])
+    return np.round(points * steps) / steps + np.array([512.0, 256.0, 0.0])
+
+
+def test_las_like_quantised_coordinates_equal_one_call(client, checkpoint, model):
+    """A 1/8192 grid: about 150 steps between neighbours, like millimetres in an aerial scan."""
+    points = quantised_sheet(8192)
+    normals = gd.estimate_normals(points, client=client, tile_points=TILE_POINTS, model=checkpoint,
+                                  progress=False)  # fmt: skip
+    assert angle_errors_deg(normals, single_call(points, model)).max() <= SAME_NORMAL_DEG
+
+
+@pytest.mark.xfail(strict=True, reason="csrc kNN: ties at the K-th distance follow the tree")
+def test_ties_at_the_kth_distance_follow_the_kd_tree(client, checkpoint, model):
+    """Two grid steps between neighbours: a third of the nearest distances tie. A tie at a
+    patch's K-th distance is decided by the kd-tree's traversal in the C++ kNN (nanoflann passes
+    a leaf point to the result set only if strictly nearer than the worst one kept), and a
+    tile's tree is not the whole cloud's, so some patches differ (0.1-50 degrees measured). The
+    xfail is strict: a kNN that breaks every tie by index makes this pass, and shows here."""
+    points = quantised_sheet(128)
+    nearest = np.sort(np.linalg.norm(points[:200, None] - points[None], axis=-1), axis=1)[:, :32]
+    assert (np.diff(nearest, axis=1) == 0).mean() > 0.3
+    normals = gd.estimate_normals(points, client=client, tile_points=TILE_POINTS, model=checkpoint,
+                                  progress=False)  # fmt: skip
+    assert angle_errors_deg(normals, single_call(points, model)).max() <= SAME_NORMAL_DEG
 
 
 def test_viewpoint_and_direction_orientation_are_exact_in_tiles(client, checkpoint, model):

@@ -30,7 +30,7 @@ from graphfit.distributed.tiles import (
     read_tile_result,
     tile_normals,
 )
-from graphfit.distributed.tiling import cell_counts, make_grid, plan_tiles
+from graphfit.distributed.tiling import cell_counts, make_grid, plan_tiles, running_sum
 from graphfit.inference import DEFAULT_BATCH_SIZE, PRECISIONS
 from graphfit.orient import check_orientation
 
@@ -270,10 +270,11 @@ def run_cloud(client, job: CloudJob, progress: bool, owner: str):
         return [], RunSummary(seconds=time.perf_counter() - started), 0
     grid = make_grid(sources, job.tile_points)
     histograms = client.map(cell_counts, sources, grid=grid, pure=False)
-    statistics = client.gather(histograms)
-    counts = np.sum([counted for counted, _ in statistics], axis=0)
-    # The mean the single call centres the cloud on, so that tiles round as it does.
-    centre = np.sum([total for _, total in statistics], axis=0) / total_points
+    total = None  # the sum, source after source in order: the single call's mean exactly
+    for source in sources:
+        total = client.submit(running_sum, source, total, pure=False)
+    counts = np.sum(client.gather(histograms), axis=0)
+    centre = total.result() / total_points
     tiles = plan_tiles(counts, grid, job.tile_points)
     folder = job.work_dir / job.key()
     folder.mkdir(parents=True, exist_ok=True)

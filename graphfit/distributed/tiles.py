@@ -27,6 +27,7 @@ from graphfit.orient import DEFAULT_ORIENTATION_NEIGHBORS, orient_normals
 from graphfit.support import PatchSampling
 
 __all__ = [
+    "ANCHOR_REACH",
     "HALO_GROWTH",
     "HALO_SLACK",
     "ORIENTATION_SAMPLE",
@@ -47,6 +48,9 @@ HALO_SLACK = 1e-4
 HALO_GROWTH = 2.0
 #: Points the automatic patch choice is made from (whole tiles, at the cloud's density).
 SAMPLE_POINTS = 50_000
+#: Distance, in units of the tile's largest centred coordinate, beyond which its two anchor
+#: points lie (see _estimate): 4 puts them at least 3 tile diameters from every tile point.
+ANCHOR_REACH = 4.0
 #: Points per tile (with its extremes) that decide the overall sign of MST-oriented tiles.
 ORIENTATION_SAMPLE = 256
 # The quantile of the sample's K-th neighbour distances that sizes the first halo.
@@ -203,22 +207,32 @@ def _distance_to_boundary(points: np.ndarray, box) -> np.ndarray:
 def _estimate(points: np.ndarray, rows: np.ndarray, job: TileJob):
     """Normals (n, 3) and curvatures (n, 2) (zeros unless asked) of ``rows`` of ``points``.
 
-    The single call rounds the cloud to float32 around the cloud's mean (the kd-tree's
-    coordinates); the tile is given those same float32 values, so that its own centring moves
-    them by one translation. That translation still rounds (by up to half a float32 step of the
-    tile's extent, a step of the whole cloud's otherwise), and rounding can swap near-equal
-    distances in the network's feature-space graphs: what is left of the difference from one
-    call (README, "Tiled estimation on Dask"). Viewpoint and direction orientation use the float64
-    points.
+    :func:`graphfit.estimate_normals` centres a cloud on its mean (then scales it by powers of
+    two) before rounding it to float32 for its kd-tree and patches. A tile centred on its own
+    mean would round differently from the single call, and rounding alone can swap near-equal
+    distances (ties of gridded coordinates, the network's feature-space graphs): up to 0.2
+    degrees on 0.1% of the points was measured that way. So the tile is given its points
+    minus the whole cloud's mean (``job.centre``, the single call's to the last bit), plus two
+    anchor points far outside it whose sum cancels theirs: its mean is then that of the whole
+    cloud (to 1e-16 of it), its float32 coordinates are the single call's (times a power of
+    two), and so are its patches and normals. The anchors are never among a tile point's
+    neighbours, nor asked for. Viewpoint and direction orientation use the float64 points.
     """
     options = dict(job.options)
     curvatures_wanted = options.pop("return_curvatures", False)
     viewpoint = options.pop("viewpoint", None)
     options_direction = options.pop("direction", None)
     orient = options.pop("orient", None)
-    rounded = (points - np.asarray(job.centre)).astype(np.float32).astype(np.float64)
+    centred = points - np.asarray(job.centre)
+    total = np.add.reduce(centred, axis=0)
+    reach = float(np.abs(centred).max()) or 1.0  # 1: every point at the centre, any unit does
+    # The anchors are >= ANCHOR_REACH reaches from the origin, so farther from every tile point
+    # than any two tile points are from each other.
+    distance = 2 * (float(np.abs(total).max()) + ANCHOR_REACH * reach)
+    first = np.array([distance, 0.0, 0.0])
+    anchored = np.vstack([centred, first, -total - first])
     result = estimate_normals(
-        rounded,
+        anchored,
         indices=rows,
         model=worker_model(job.checkpoint),
         patch_neighbors=job.sampling,

@@ -1,7 +1,7 @@
 """Splitting a cloud into spatial tiles of about a target number of points.
 
 One pass over the points counts them on a regular grid of cells (:func:`cell_counts`, one
-histogram per source, added up, with the sums that give the cloud's mean); the grid is then
+histogram per source, added up; :func:`running_sum` gives the cloud's mean); the grid is then
 split like a kd-tree, each box along its longest side at the median of its points, until every
 box holds at most the target (:func:`plan_tiles`). A point belongs to the tile whose box of
 cells holds its cell, so every point is in exactly one tile whatever rounding its coordinates
@@ -16,7 +16,16 @@ import numpy as np
 
 from graphfit.distributed.sources import Box, Source, iterate_chunks
 
-__all__ = ["CELLS_PER_TILE", "MAX_CELLS", "Grid", "Tile", "cell_counts", "make_grid", "plan_tiles"]
+__all__ = [
+    "CELLS_PER_TILE",
+    "MAX_CELLS",
+    "Grid",
+    "Tile",
+    "cell_counts",
+    "make_grid",
+    "plan_tiles",
+    "running_sum",
+]
 
 #: Histogram cells per expected tile: the median splits land within about 1/this of a tile.
 CELLS_PER_TILE = 64
@@ -89,15 +98,22 @@ def make_grid(sources: list[Source], tile_points: int) -> Grid:
     return Grid(tuple(map(float, lower)), tuple(map(float, size)), tuple(map(int, shape)))
 
 
-def cell_counts(source: Source, grid: Grid) -> tuple[np.ndarray, np.ndarray]:
-    """How many points of ``source`` fall in each cell, (prod(grid.shape),) int64, and the
-    (3,) float64 sum of its points (for the cloud's mean)."""
+def cell_counts(source: Source, grid: Grid) -> np.ndarray:
+    """(prod(grid.shape),) int64: how many points of ``source`` fall in each cell."""
     counts = np.zeros(int(np.prod(grid.shape)), dtype=np.int64)
-    total = np.zeros(3)
     for _, points in iterate_chunks(source):
         counts += np.bincount(grid.flat_cells(points), minlength=counts.shape[0])
-        total += points.sum(0)
-    return counts, total
+    return counts
+
+
+def running_sum(source: Source, previous: np.ndarray | None = None) -> np.ndarray:
+    """(3,) float64: ``previous`` (the sum of the sources before, None for none) plus the
+    points of ``source``, added row after row as numpy's ``points.mean(0)`` adds them, so that
+    a chain of these over a cloud's sources gives the single call's mean to the last bit."""
+    total = np.zeros(3) if previous is None else previous
+    for _, points in iterate_chunks(source):
+        total = np.add.reduce(np.vstack([total[None], points]), axis=0)
+    return total
 
 
 def plan_tiles(counts: np.ndarray, grid: Grid, tile_points: int) -> list[Tile]:
