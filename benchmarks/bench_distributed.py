@@ -104,7 +104,7 @@ def main() -> None:
 
     # The workers start first, from a small process, so that their peak RSS is their own.
     with (
-        LocalCluster(n_workers=WORKERS, threads_per_worker=1, dashboard_address=None) as cluster,
+        LocalCluster(n_workers=WORKERS, threads_per_worker=1, dashboard_address=":0") as cluster,
         Client(cluster) as client,
         tempfile.TemporaryDirectory(prefix="bench-distributed-") as folder,
     ):

@@ -31,7 +31,7 @@ TILE_POINTS = 300
 def client():
     with (
         distributed.LocalCluster(
-            n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
+            n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0"
         ) as cluster,
         distributed.Client(cluster) as own,
     ):
@@ -241,6 +241,17 @@ def restore_tile_normals():
     import graphfit.distributed.tiles as tiles
 
     runner.tile_normals = tiles.tile_normals
+
+
+def test_duplicated_points_whose_neighbours_coincide_grow_a_halo_of_zero(client, checkpoint, model):
+    """Every point 40 times: the first halo (a percentile of K-th neighbour distances) is 0,
+    and still the tiles finish with the single call's normals."""
+    points = np.repeat(ellipsoid(100, seed=13), 40, axis=0)
+    normals = gd.estimate_normals(points, client=client, tile_points=TILE_POINTS, model=checkpoint,
+                                  progress=False, patch_neighbors=16)  # fmt: skip
+    assert angle_errors_deg(normals, single_call(points, model, patch_neighbors=16)).max() <= (
+        SAME_NORMAL_DEG
+    )
 
 
 def test_a_killed_worker_is_replaced_and_its_tile_recomputed(client, checkpoint, model, tmp_path):

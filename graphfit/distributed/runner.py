@@ -93,7 +93,7 @@ def connected(client, owner: str) -> Iterator:
         n_workers=client or os.cpu_count() or 1,
         threads_per_worker=1,
         processes=True,
-        dashboard_address=None,
+        dashboard_address=":0",
         silence_logs=logging.ERROR,
     )
     with cluster, distributed.Client(cluster) as own:

@@ -44,7 +44,8 @@ __all__ = [
 #: A point's K-th neighbour distance must be below its distance to the region's boundary by
 #: this relative margin: the whole-cloud call ranks distances in float32 from another centre.
 HALO_SLACK = 1e-4
-#: A failed point's halo is regrown to at least this many times the previous one.
+#: A failed point's halo is regrown to at least this many times the previous one (and at least
+#: one grid cell wider).
 HALO_GROWTH = 2.0
 #: Points the automatic patch choice is made from (whole tiles, at the cloud's density).
 SAMPLE_POINTS = 50_000
@@ -152,8 +153,10 @@ def _compute(job: TileJob) -> TileStats:
             recomputed += pending.size
         region_points += len(points)
         last_region = (points, indices)
+        # The least a halo grows by: a cell, so that a halo of 0 (duplicates) grows too.
+        growth = max(halo * HALO_GROWTH, job.grid.step)
         if len(points) < neighbors:  # not even one patch: widen and read again
-            halo *= HALO_GROWTH
+            halo = growth
             continue
         wanted = np.searchsorted(indices, pending)  # region rows of the pending points
         distances = _kth_neighbor_distances(points, wanted, neighbors)
@@ -166,7 +169,7 @@ def _compute(job: TileJob) -> TileStats:
         if not safe.all():
             # The K-th neighbour found is no nearer than the true one: a halo that wide holds
             # the whole neighbourhood of every failed point of the tile.
-            halo = max(halo * HALO_GROWTH, float(distances[~safe].max()) * (1 + HALO_SLACK) * 2)
+            halo = max(growth, float(distances[~safe].max()) * (1 + HALO_SLACK) * 2)
         pending = pending[~safe]
     order = np.argsort(np.concatenate(indices_parts))
     indices = np.concatenate(indices_parts)[order]

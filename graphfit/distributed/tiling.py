@@ -49,6 +49,12 @@ class Grid:
         position = (points - np.asarray(self.origin)) / np.asarray(self.size)
         return np.clip(np.floor(position), 0, np.asarray(self.shape) - 1).astype(np.int64)
 
+    @property
+    def step(self) -> float:
+        """The smallest side of a cell, over the axes split into several (1 if none is)."""
+        sides = [size for size, count in zip(self.size, self.shape, strict=True) if count > 1]
+        return min(sides, default=1.0)
+
     def flat_cells(self, points: np.ndarray) -> np.ndarray:
         """(n,) int64 flat (C-order) cell numbers of ``points``."""
         return np.ravel_multi_index(tuple(self.cells(points).T), self.shape)
