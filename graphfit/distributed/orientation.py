@@ -12,6 +12,8 @@ to a sample of its points that includes their extremes. Agreement with one MST o
 cloud is measured in tests/test_distributed.py and reported in the README.
 """
 
+from collections.abc import Sequence
+
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import breadth_first_order, connected_components, minimum_spanning_tree
@@ -22,13 +24,17 @@ __all__ = ["tile_signs"]
 
 # Added to the confidence of every tile edge so that scipy keeps edges whose votes cancel.
 _CONFIDENCE_FLOOR = 1e-9
+# Points of a group's samples that its overall sign is decided from (one MST over them).
+_GROUP_SAMPLE_POINTS = 100_000
+# The lowest and highest point of a tile along each axis.
+_EXTREMES = 6
 
 
-def tile_signs(results: list[dict], cell_tiles: np.ndarray, direction=None) -> np.ndarray:
+def tile_signs(results: Sequence[dict], cell_tiles: np.ndarray, direction=None) -> np.ndarray:
     """(T,) +-1: the sign each tile's MST-oriented normals are multiplied by.
 
     Args:
-        results: per tile, the arrays its task wrote (indices, normals, pair_indices,
+        results: per tile (by index), the arrays its task wrote (indices, normals, pair_indices,
             pair_other_indices, pair_other_cells, pair_offsets, sample_positions,
             sample_points).
         cell_tiles: (cells,) the tile that owns each grid cell.
@@ -81,10 +87,12 @@ def _overall_vote(results: list[dict], members: np.ndarray, signs: np.ndarray, d
     (closed shapes outward, open surfaces towards ``direction``): that rule applied by
     :func:`graphfit.orient.orient_normals` to the tiles' samples (their extremes included),
     compared with the signs they have."""
-    points = np.concatenate([results[tile]["sample_points"] for tile in members])
+    # Each tile's extremes come first in its sample: a share of at least those per tile.
+    share = max(_EXTREMES, _GROUP_SAMPLE_POINTS // len(members))
+    points = np.concatenate([results[tile]["sample_points"][:share] for tile in members])
     normals = np.concatenate(
         [
-            signs[tile] * results[tile]["normals"][results[tile]["sample_positions"]]
+            signs[tile] * results[tile]["normals"][results[tile]["sample_positions"][:share]]
             for tile in members
         ]
     )

@@ -7,6 +7,7 @@ through the scheduler: every task reads its own.
 """
 
 import contextlib
+import functools
 import hashlib
 import logging
 import os
@@ -38,6 +39,7 @@ __all__ = [
     "DEFAULT_TILE_POINTS",
     "CloudJob",
     "RunSummary",
+    "TileResults",
     "check_options",
     "connected",
     "default_options",
@@ -51,6 +53,8 @@ __all__ = [
 DEFAULT_TILE_POINTS = 200_000
 # Characters of the job hash that names a work folder.
 _KEY_LENGTH = 16
+# Tile results kept in memory while a run's are read back (MST looks up neighbouring tiles).
+_CACHED_RESULTS = 64
 
 
 def _require_dask():
@@ -260,14 +264,14 @@ def run_cloud(client, job: CloudJob, progress: bool, owner: str):
     """Runs every tile of ``job`` on ``client`` (skipping those a previous run finished).
 
     Returns:
-        ``(results, summary, total)``: the tiles' result arrays (each with its final signs
-        applied, in tile order), the :class:`RunSummary` and the cloud's number of points.
+        ``(results, summary, total)``: the tiles' :class:`TileResults`, the
+        :class:`RunSummary` and the cloud's number of points.
     """
     started = time.perf_counter()
     sources = list(job.sources)
     total_points = sum(source.count for source in sources)
     if total_points == 0:
-        return [], RunSummary(seconds=time.perf_counter() - started), 0
+        return TileResults([]), RunSummary(seconds=time.perf_counter() - started), 0
     grid = make_grid(sources, job.tile_points)
     histograms = client.map(cell_counts, sources, grid=grid, pure=False)
     total = None  # the sum, source after source in order: the single call's mean exactly
@@ -316,7 +320,7 @@ def run_cloud(client, job: CloudJob, progress: bool, owner: str):
     except BaseException:
         client.cancel(futures)
         raise
-    results = [read_tile_result(tile_job.result) for tile_job in jobs]
+    results = TileResults([tile_job.result for tile_job in jobs])
     if job.orient == "mst":
         cell_tiles = np.full(counts.shape[0], -1, dtype=np.int64)
         cells = cell_tiles.reshape(grid.shape)
@@ -324,15 +328,42 @@ def run_cloud(client, job: CloudJob, progress: bool, owner: str):
             cells[tuple(slice(lo, hi) for lo, hi in zip(tile.lower, tile.upper, strict=True))] = (
                 tile.number
             )
-        signs = tile_signs(results, cell_tiles, job.options.get("direction"))
-        for sign, result in zip(signs, results, strict=True):
-            if sign < 0:
-                result["normals"] = -result["normals"]
-                result["curvatures"] = flip_curvatures(
-                    result["curvatures"], np.ones(len(result["normals"]), dtype=bool)
-                )
+        results.signs = tile_signs(results, cell_tiles, job.options.get("direction"))
     summary.seconds = time.perf_counter() - started
     return results, summary, total_points
+
+
+class TileResults:
+    """The result files of a run's tiles (:func:`graphfit.distributed.tiles.tile_normals`), read
+    back one at a time with the last few kept, so that gathering a cloud's normals holds a few
+    tiles, not the cloud.
+
+    Attributes:
+        paths: the files, in tile order.
+        signs: (T,) +-1 per tile, from MST orientation across tiles (all 1 otherwise).
+    """
+
+    def __init__(self, paths: list[str]) -> None:
+        self.paths = paths
+        self.signs = np.ones(len(paths))
+        self._read = functools.lru_cache(maxsize=_CACHED_RESULTS)(read_tile_result)
+
+    def __len__(self) -> int:
+        return len(self.paths)
+
+    def __getitem__(self, tile: int) -> dict:
+        """Tile ``tile``'s arrays as it wrote them (not to be changed in place)."""
+        return self._read(self.paths[tile])
+
+    def __iter__(self) -> Iterator[dict]:
+        """Every tile's arrays, in order, with its sign applied to normals and curvatures."""
+        for tile, sign in enumerate(self.signs):
+            result = dict(self[tile])
+            if sign < 0:
+                result["normals"] = -result["normals"]
+                flipped = np.ones(len(result["normals"]), dtype=bool)
+                result["curvatures"] = flip_curvatures(result["curvatures"], flipped)
+            yield result
 
 
 def _progress(client, futures, progress: bool, owner: str) -> Iterator[TileStats]:

@@ -284,12 +284,13 @@ def _mst_within(region, indices, normals, curvatures, job: TileJob) -> dict:
     others = nearest[foreign]
     offsets = points[others] - points[rows][own_position]
     offsets /= np.maximum(np.linalg.norm(offsets, axis=1, keepdims=True), np.finfo(float).tiny)
-    # The points that decide a group of tiles' overall sign: a fixed sample and the extremes.
+    # The points that decide a group of tiles' overall sign: the extremes first (every group
+    # keeps them), then a fixed random sample.
+    extremes = np.unique(np.concatenate([np.argmin(points[rows], 0), np.argmax(points[rows], 0)]))
     sample = np.random.default_rng(_SAMPLE_SEED).choice(
         len(rows), min(ORIENTATION_SAMPLE, len(rows)), replace=False
     )
-    extremes = np.concatenate([np.argmin(points[rows], 0), np.argmax(points[rows], 0)])
-    sample = np.union1d(sample, extremes)
+    sample = np.concatenate([extremes, sample[~np.isin(sample, extremes)]])
     return {
         "pair_indices": indices[own_position],
         "pair_other_indices": region_indices[others],
