@@ -62,6 +62,7 @@ from graphfit.nn.config import (
     _check_int,
 )
 from graphfit.nn.model import GraphFit, save_checkpoint
+from graphfit.nn.precision import autocast_for, resolve_precision
 from graphfit.ops import KDTree
 
 __all__ = [
@@ -70,6 +71,7 @@ __all__ = [
     "LOG_FILE",
     "MESH_EXTENSIONS",
     "MODEL_PRESETS",
+    "LR_SCHEDULES",
     "RUN_CONTROL_FIELDS",
     "STATE_FILE",
     "TRAINING_SETTINGS",
@@ -119,10 +121,18 @@ RUN_CONTROL_FIELDS = (
     "validate_every",
     "max_hours",
     "max_steps",
+    "precision",
+    "compile",
 )
 
-#: The settings PCPNet trains on: clean and the three noise levels (no density variants).
-TRAINING_SETTINGS = ("clean", "noise_low", "noise_med", "noise_high")
+#: The settings of the training shapes: all six benchmark settings. PCPNet trains on clean and
+#: noisy shapes only; the density variants (gradient, striped) are where a model trained so lost
+#: to the classical estimators, so they are trained on too.
+TRAINING_SETTINGS = SETTINGS
+
+#: Learning-rate schedules: "step" (x lr_gamma at each of lr_milestones) or "cosine" (cosine
+#: annealing to lr_min with warm restarts, SGDR).
+LR_SCHEDULES = ("step", "cosine")
 
 #: Mesh file types that :func:`prepare_dataset` picks up from a folder.
 MESH_EXTENSIONS = (".off", ".ply", ".obj", ".stl")
@@ -296,6 +306,23 @@ class TrainConfig(SerializableConfig):
             rate is multiplied by ``lr_gamma``; rounded to steps, so the schedule scales with
             the run's length. Paper: (1/3, 5/6) (epochs 200 and 500 of 600).
         lr_gamma: factor applied at each milestone, in (0, 1]. Paper: 0.1.
+        lr_schedule: "step" (the milestones above, the paper's) or "cosine": cosine annealing
+            from ``learning_rate`` to ``lr_min`` over cycles of ``lr_cycle_epochs`` epochs, each
+            ``lr_cycle_mult`` times longer than the one before, restarting at
+            ``learning_rate`` (SGDR; every cycle ends at a low rate, with weights worth
+            shipping). The milestones are then unused.
+        lr_cycle_epochs: epochs of the first cosine cycle; None: one cycle over the whole run.
+        lr_cycle_mult: growth of each cosine cycle over the previous one, an int >= 1.
+        lr_min: the rate at the end of each cosine cycle, >= 0.
+        precision: arithmetic of the network's products in the forward pass: "auto" (the
+            default: bfloat16 autocast where the CPU multiplies bfloat16 natively, float32
+            elsewhere), "float32" or "bfloat16". The weights, the loss, the jet fit and the
+            optimizer stay in float32. A run may be resumed with another precision.
+        compile: train through ``torch.compile(model)`` (default True): TorchInductor fuses
+            the BatchNorms, activations, gathers and poolings around the matrix products into
+            generated loops, forward and backward, about twice the eager speed on CPUs; the
+            first step pays the compilation (a minute or two, cached on disk afterwards).
+            Validation runs the model uncompiled (eval mode, the fused inference kernels).
         seed: seeds the model's initialisation and the training patch sampler (independent
             streams).
         num_threads: torch intra-op threads during the run (restored afterwards); None leaves
@@ -338,6 +365,12 @@ class TrainConfig(SerializableConfig):
     learning_rate: float = 1e-3
     lr_milestones: tuple[float, ...] = (1 / 3, 5 / 6)
     lr_gamma: float = 0.1
+    lr_schedule: str = "step"
+    lr_cycle_epochs: int | None = None
+    lr_cycle_mult: int = 2
+    lr_min: float = 0.0
+    precision: str = "auto"
+    compile: bool = True
     seed: int = 0
     num_threads: int | None = None
     device: str = "cpu"
@@ -367,6 +400,18 @@ class TrainConfig(SerializableConfig):
         if self.lr_gamma > 1:
             raise ValueError(f"{_OWNER}: expected lr_gamma <= 1, got lr_gamma={self.lr_gamma}")
         set_field(self, "lr_milestones", self._checked_milestones())
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(
+                f"{_OWNER}: expected lr_schedule in {LR_SCHEDULES}, got {self.lr_schedule!r}"
+            )
+        _check_optional(
+            "lr_cycle_epochs", self.lr_cycle_epochs, lambda o, n, v: _check_int(o, n, v, 1)
+        )
+        _check_int(_OWNER, "lr_cycle_mult", self.lr_cycle_mult, 1)
+        _check_float(_OWNER, "lr_min", self.lr_min, positive=False)
+        resolve_precision(_OWNER, self.precision)
+        if not isinstance(self.compile, bool):
+            raise TypeError(f"{_OWNER}: expected compile to be a bool, got {self.compile!r}")
         _check_optional("num_threads", self.num_threads, lambda o, n, v: _check_int(o, n, v, 1))
         _check_optional("max_steps", self.max_steps, lambda o, n, v: _check_int(o, n, v, 1))
         _check_optional(
@@ -701,15 +746,21 @@ class PatchSampler:
 
 
 def training_step(
-    model: GraphFit, optimizer: torch.optim.Optimizer, batch: PatchBatch, loss: LossConfig
+    model: torch.nn.Module,
+    optimizer: torch.optim.Optimizer,
+    batch: PatchBatch,
+    loss: LossConfig,
+    precision: str = "float32",
 ) -> dict[str, float]:
     """One optimisation step on a batch: forward, :func:`graphfit_loss`, backward, update.
 
     Args:
-        model: the network (put in training mode).
+        model: the network (put in training mode), or its ``torch.compile`` wrapper.
         optimizer: over the model's parameters.
         batch: on the model's device.
         loss: the loss weights.
+        precision: "float32", or "bfloat16" for the forward pass's network products under
+            autocast (the loss, the jet fit and the float32 weights untouched).
 
     Returns:
         ``{"loss": total, "normal": ..., "consistency": ..., "input_transform": ...,
@@ -720,7 +771,8 @@ def training_step(
     """
     model.train()
     optimizer.zero_grad(set_to_none=True)
-    output = model(batch.points)
+    with autocast_for(precision, batch.points.device):
+        output = model(batch.points)
     total, terms = graphfit_loss(output, batch.gt_normal, batch.gt_neighbor_normals, loss)
     values = {"loss": total.item(), **{name: term.item() for name, term in terms.items()}}
     if not math.isfinite(values["loss"]):
@@ -800,8 +852,9 @@ def train(
 ) -> Path:
     """Trains a GraphFit model as ``config`` says; returns the path of the final checkpoint.
 
-    Adam at ``learning_rate``, multiplied by ``lr_gamma`` at the ``lr_milestones`` (a
-    MultiStepLR stepped per step), :func:`graphfit.losses.graphfit_loss`, batches from a
+    Adam at ``learning_rate`` on ``lr_schedule`` (stepped per step: the milestones' drops, or
+    cosine cycles with warm restarts), :func:`graphfit.losses.graphfit_loss` with the forward
+    pass in ``precision``, batches from a
     :class:`PatchSampler` over the training list. The model is validated on a fixed set of
     patches from the validation list (:func:`validate`) every ``validate_every`` and at the end;
     checkpoints are written every ``checkpoint_every`` and at the end (see the module docstring
@@ -853,6 +906,23 @@ def train(
             return _Run(config, device, state, interrupt).run(progress)
     finally:
         torch.set_num_threads(previous_threads)
+
+
+def _lr_scheduler(
+    optimizer: torch.optim.Optimizer, config: TrainConfig, length: RunLength
+) -> torch.optim.lr_scheduler.LRScheduler:
+    """The run's learning-rate schedule, stepped once per training step."""
+    if config.lr_schedule == "step":
+        return torch.optim.lr_scheduler.MultiStepLR(
+            optimizer, list(length.milestone_steps), gamma=config.lr_gamma
+        )
+    cycle_epochs = config.lr_cycle_epochs or config.epochs
+    return torch.optim.lr_scheduler.CosineAnnealingWarmRestarts(
+        optimizer,
+        T_0=cycle_epochs * length.steps_per_epoch,
+        T_mult=config.lr_cycle_mult,
+        eta_min=config.lr_min,
+    )
 
 
 def _resolve_device(name: str) -> torch.device:
@@ -1031,9 +1101,10 @@ class _Run:
         length = run_length(config, len(train_names))
         self.steps_per_epoch, self.total_steps = length.steps_per_epoch, length.total_steps
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=config.learning_rate)
-        self.scheduler = torch.optim.lr_scheduler.MultiStepLR(
-            self.optimizer, list(length.milestone_steps), gamma=config.lr_gamma
-        )
+        self.scheduler = _lr_scheduler(self.optimizer, config, length)
+        self.precision = resolve_precision(_OWNER, config.precision)
+        # The compiled wrapper shares the model's parameters; validation uses the model itself.
+        self.trained = torch.compile(self.model) if config.compile else self.model
         self.step = 0
         self.patches_seen = 0
         self.hours_before = 0.0  # training time of earlier calls (resume)
@@ -1080,7 +1151,9 @@ class _Run:
                 began = time.perf_counter()
                 lr = self.optimizer.param_groups[0]["lr"]
                 batch = self.sampler.sample(self.config.batch_size).to(self.device)
-                terms = training_step(self.model, self.optimizer, batch, self.config.loss)
+                terms = training_step(
+                    self.trained, self.optimizer, batch, self.config.loss, self.precision
+                )
                 self.scheduler.step()
                 self.step += 1
                 self.patches_seen += self.config.batch_size

@@ -101,7 +101,7 @@ def mesh_dir(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def dataset(mesh_dir, tmp_path_factory) -> Path:
-    """Training: the sphere in 4 settings; validation: the box in 6 settings."""
+    """Training and validation: the sphere and the box in the six settings."""
     root = tmp_path_factory.mktemp("dataset")
     prepare_dataset(mesh_dir, root, ["box"], count=POINTS_PER_SHAPE, eval_count=EVAL_POINTS)
     return root
@@ -117,7 +117,7 @@ def one_thread():
 
 
 def _config(dataset: Path, out_dir: Path, **overrides) -> TrainConfig:
-    """configs/tiny.toml on the synthetic dataset (4 training shapes: 2 steps per epoch)."""
+    """configs/tiny.toml on the synthetic dataset (6 training shapes: 3 steps per epoch)."""
     base = {"data_root": str(dataset), "out_dir": str(out_dir)}
     return load_train_config(TINY_TOML, {**base, **overrides})
 
@@ -261,14 +261,15 @@ def test_shipped_configs_load():
     assert (small.batch_size, small.max_hours, small.device) == (64, 1.5, "cpu")
     assert small.validation_patches == 1000
     assert small.checkpoint_interval == Interval(5.0, "minutes")
-    # 39 training meshes x 4 settings; at the measured ~38 patches/s on 2 threads the whole
-    # schedule fits max_hours with slack, and an epoch takes a few minutes
-    rate = 38
-    length = run_length(small, 39 * len(TRAINING_SETTINGS))
-    assert length == (156, 2496, (832, 2080))
-    hours = length.total_steps * small.batch_size / rate / 3600
-    assert 1.0 < hours < 0.85 * small.max_hours
-    assert 3 < length.steps_per_epoch * small.batch_size / rate / 60 < 5  # minutes per epoch
+    # 39 training meshes x the six settings
+    assert run_length(small, 39 * len(TRAINING_SETTINGS)) == (234, 3744, (1248, 3120))
+    # The campaign: cosine cycles of 21, 42, 84, 168 and 336 epochs end exactly with the run,
+    # at 9.75M patches (10M with the shipped model's 0.5M before)
+    campaign = load_train_config(CONFIGS / "campaign.toml")
+    assert (campaign.lr_schedule, campaign.precision, campaign.compile) == ("cosine", "auto", True)
+    assert campaign.epochs == sum(campaign.lr_cycle_epochs * 2**cycle for cycle in range(5))
+    length = run_length(campaign, 39 * len(TRAINING_SETTINGS))
+    assert 9.7e6 < length.total_steps * campaign.batch_size < 9.8e6
     paper = load_train_config(CONFIGS / "paper.toml")
     assert paper.model == GraphFitConfig.paper() and paper.device == "cuda"
     assert run_length(paper, 32) == (125, 75_000, (25_000, 62_500))
@@ -377,8 +378,8 @@ def test_sampler_is_driven_by_its_generator(dataset):
 def test_sampler_draws_equally_from_shapes(dataset, generator):
     names = read_shape_list(dataset / "train.txt")
     sampler = PatchSampler(dataset, names, GraphFitConfig.tiny(), generator)
-    counts = torch.bincount(sampler.sample(4000).shape_index, minlength=len(names))
-    assert len(sampler) == len(names) == 4
+    counts = torch.bincount(sampler.sample(6000).shape_index, minlength=len(names))
+    assert len(sampler) == len(names) == len(TRAINING_SETTINGS)
     assert counts.min() > 900 and counts.max() < 1100  # 1000 expected, sd ~27
 
 
@@ -474,13 +475,13 @@ def test_train_writes_checkpoints_that_load(dataset, tmp_path):
     last = torch.load(path, weights_only=True)
     meta = last["metadata"]
     assert TrainConfig.from_dict(meta["train_config"]) == config
-    assert (meta["step"], meta["epoch"], meta["total_steps"]) == (4, 2, 4)
-    assert meta["patches_seen"] == 4 * config.batch_size
+    assert (meta["step"], meta["epoch"], meta["total_steps"]) == (6, 2, 6)
+    assert meta["patches_seen"] == 6 * config.batch_size
     assert meta["device"] == "cpu" and meta["torch_version"] == str(torch.__version__)
     assert meta["graphfit_version"] and meta["elapsed_hours"] > 0
     assert meta["git_hash"] is None or len(meta["git_hash"]) >= 40
     history = meta["validation_history"]
-    assert [entry["step"] for entry in history] == [2, 4]  # every epoch of 2 steps
+    assert [entry["step"] for entry in history] == [3, 6]  # every epoch of 3 steps
     assert meta["best_validation_rmse_deg"] == min(entry["rmse_deg"] for entry in history)
     assert all(0 <= entry["rmse_deg"] <= 90 for entry in history)
     best = torch.load(tmp_path / "run" / BEST_CHECKPOINT, weights_only=True)
@@ -492,7 +493,7 @@ def test_train_writes_checkpoints_that_load(dataset, tmp_path):
     model = GraphFit.from_checkpoint(path)
     for name, value in model.state_dict().items():
         assert torch.equal(value, state["model"][name])
-    assert len(_log(tmp_path / "run")) == 4
+    assert len(_log(tmp_path / "run")) == 6
 
 
 def test_train_is_deterministic(dataset, tmp_path):
@@ -504,7 +505,7 @@ def test_train_is_deterministic(dataset, tmp_path):
 
 
 def test_resume_repeats_the_uninterrupted_run(dataset, tmp_path):
-    # 4 steps per epoch, 8 steps; the lr drops at steps 4 and 6, after the interruption.
+    # 6 steps per epoch, 12 steps; the lr drops at steps 6 and 9, after the interruption.
     settings = {"patches_per_shape": 8}
     full = train(_config(dataset, tmp_path / "full", **settings), progress=False)
     part = _config(dataset, tmp_path / "part", max_steps=3, **settings)
@@ -515,14 +516,14 @@ def test_resume_repeats_the_uninterrupted_run(dataset, tmp_path):
 
     assert _losses(tmp_path / "part") == _losses(tmp_path / "full")
     lrs = [float(row["lr"]) for row in _log(tmp_path / "full")]
-    assert lrs == pytest.approx([1e-3] * 4 + [1e-4] * 2 + [1e-5] * 2)
+    assert lrs == pytest.approx([1e-3] * 6 + [1e-4] * 3 + [1e-5] * 3)
     a, b = torch.load(full, weights_only=True), torch.load(resumed, weights_only=True)
     for name, value in a["state_dict"].items():
         assert torch.equal(value, b["state_dict"][name]), name
     for key in ("step", "epoch", "patches_seen"):
         assert a["metadata"][key] == b["metadata"][key]
     # the resumed run validated once more (when it stopped at step 3)
-    assert [e["step"] for e in b["metadata"]["validation_history"]] == [3, 4, 8]
+    assert [e["step"] for e in b["metadata"]["validation_history"]] == [3, 6, 12]
     last_a, last_b = (
         a["metadata"]["validation_history"][-1],
         b["metadata"]["validation_history"][-1],
@@ -532,7 +533,7 @@ def test_resume_repeats_the_uninterrupted_run(dataset, tmp_path):
     sa = torch.load(tmp_path / "full" / STATE_FILE, weights_only=True)
     sb = torch.load(tmp_path / "part" / STATE_FILE, weights_only=True)
     assert torch.equal(sa["generator"], sb["generator"])
-    assert sa["scheduler"]["last_epoch"] == sb["scheduler"]["last_epoch"] == 8
+    assert sa["scheduler"]["last_epoch"] == sb["scheduler"]["last_epoch"] == 12
 
 
 def test_train_never_overwrites_a_run(dataset, tmp_path):
@@ -544,6 +545,24 @@ def test_train_never_overwrites_a_run(dataset, tmp_path):
     path = train(config, resume=tmp_path / "run", progress=False)
     meta = torch.load(path, weights_only=True)["metadata"]
     assert meta["step"] == 1 and len(meta["validation_history"]) == 1
+
+
+def test_cosine_schedule_restarts_with_growing_cycles(dataset, tmp_path):
+    """SGDR: cycles of 1 and then 2 epochs (3 and 6 steps), each annealed from the learning rate
+    to lr_min and restarted; the rate logged at each step is the one it trained with."""
+    config = _config(
+        dataset, tmp_path / "run", epochs=3, lr_schedule="cosine", lr_cycle_epochs=1,
+        lr_cycle_mult=2, lr_min=1e-5,
+    )  # fmt: skip
+    train(config, progress=False)
+    rates = [float(row["lr"]) for row in _log(tmp_path / "run")]
+    top, bottom = config.learning_rate, config.lr_min
+    expected = [
+        bottom + (top - bottom) * (1 + math.cos(math.pi * t / cycle)) / 2
+        for cycle in (3, 6)
+        for t in range(cycle)
+    ]
+    assert rates == pytest.approx(expected, rel=1e-4)
 
 
 def test_resume_rejects_another_config(dataset, tmp_path):

@@ -121,7 +121,7 @@ class PointConv(nn.Sequential):
             or _autocast_enabled(features.device)
             or decreasing  # the activation would not commute with the max
         ):
-            return self(features).amax(1)
+            return self(features).max(1).values
         weight, bias = _affine(self)
         batch, points, channels = features.shape
         per_chunk = max(1, _POOLING_ROWS // points)
@@ -341,14 +341,14 @@ class MultiScaleGraphLayer(nn.Module):
     def _forward_decomposed(self, features: Tensor, idx: Tensor) -> Tensor:
         """Linear maps before the gathers; BatchNorm and activations on the edges."""
         large = after_first_conv(self.large, _first_edge_conv(self.large, features, idx))
-        large = large.amax(2)  # (B, P, C)
+        large = large.max(2).values  # (B, P, C)
         small = _first_edge_conv(self.small, features, idx[..., : self.k2])
         small = after_first_conv(self.small, small)  # (B, P, k2, C)
         fuse_weight = self.fuse[0].matrix  # (C, 2C): [small part | large part]
         half = small.shape[-1]
         per_point = F.linear(large, fuse_weight[:, half:], self.fuse[0].bias)  # (B, P, C)
         fused = F.linear(small, fuse_weight[:, :half]) + per_point[:, :, None]
-        return after_first_conv(nn.Sequential(self.fuse), fused).amax(2)  # (B, P, C)
+        return after_first_conv(nn.Sequential(self.fuse), fused).max(2).values  # (B, P, C)
 
     def _forward_fused(self, features: Tensor, idx: Tensor) -> Tensor:
         """The decomposed form with BatchNorm folded, the per-edge work in ``edge_mlp_max``."""
