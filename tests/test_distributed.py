@@ -379,6 +379,25 @@ def test_one_cloud_from_several_files_equals_one_call_on_their_concatenation(
     assert angle_errors_deg(normals, expected).max() <= SAME_NORMAL_DEG
 
 
+def test_survey_tiles_as_one_cloud_are_written_each_from_its_part(
+    client, checkpoint, model, tmp_path
+):
+    """Two LAS files that split one scan: with one_cloud, each output has the normals of one
+    call on the whole scan, its border points included (neighbours across the files)."""
+    points = ellipsoid(3000, seed=14)
+    order = np.argsort(points[:, 0])
+    paths = [tmp_path / "west.las", tmp_path / "east.las"]
+    write_las(paths[0], points[order[:1500]])
+    write_las(paths[1], points[order[1500:]])
+    scan = np.concatenate([read_las_points(path) for path in paths])
+    summary = gd.estimate_files(paths, tmp_path / "out", client=client, tile_points=TILE_POINTS,
+                                model=checkpoint, progress=False, one_cloud=True)  # fmt: skip
+    assert summary.points == 3000 and summary.tiles >= 8
+    normals = np.concatenate([read_las(tmp_path / "out" / path.name)[2] for path in paths])
+    assert angle_errors_deg(normals, single_call(scan, model)).max() <= 1e-3  # float32 in LAS
+    assert not any(name.startswith(".graphfit-work") for name in os.listdir(tmp_path / "out"))
+
+
 def test_import_graphfit_does_not_import_dask():
     code = "import sys, graphfit; sys.exit('dask' in sys.modules or 'graphfit.distributed' in sys.modules)"
     assert os.system(f'{sys.executable} -P -c "{code}"') == 0
@@ -496,7 +515,7 @@ def test_cli_estimate_in_tiles_on_a_scheduler(client, checkpoint, model, tmp_pat
     address = client.scheduler.address
     code = main(["estimate", str(tmp_path / "scan.npy"), "-o", str(tmp_path / "out") + "/",
                  "--scheduler", address, "--tile-points", str(TILE_POINTS),
-                 "--checkpoint", str(checkpoint)])  # fmt: skip
+                 "--checkpoint", str(checkpoint), "--one-cloud"])  # fmt: skip
     assert code == 0
     assert "graphfit.distributed: 2,000 points, " in capsys.readouterr().out
     table = np.load(tmp_path / "out" / "scan_normals.npy")
@@ -506,6 +525,6 @@ def test_cli_estimate_in_tiles_on_a_scheduler(client, checkpoint, model, tmp_pat
                  "--overwrite", "--workers", "2", "--curvatures", "--points-per-pass", "4"])  # fmt: skip
     assert code == 1
     assert capsys.readouterr().err.strip() == (
-        "graphfit estimate: error: --workers, --scheduler and --tile-points take no "
-        "--curvatures, --points-per-pass 4"
+        "graphfit estimate: error: --workers, --scheduler, --tile-points and --one-cloud take "
+        "no --curvatures, --points-per-pass 4"
     )

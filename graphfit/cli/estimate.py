@@ -259,7 +259,7 @@ def _check_columns(columns: list[str] | None, sources: Sequence[Path]) -> None:
 
 
 def _run_tiled(args: argparse.Namespace, pairs: list[tuple[Path, Path]]) -> int:
-    """--workers, --scheduler or --tile-points: every file in tiles on a Dask cluster
+    """--workers, --scheduler, --tile-points or --one-cloud: the files in tiles on a Dask cluster
     (:func:`graphfit.distributed.estimate_file_pairs`), with a progress bar over tiles and a
     one-line summary."""
     unsupported = [
@@ -273,7 +273,8 @@ def _run_tiled(args: argparse.Namespace, pairs: list[tuple[Path, Path]]) -> int:
     ]
     if unsupported:
         raise ValueError(
-            f"--workers, --scheduler and --tile-points take no {', '.join(unsupported)}"
+            f"--workers, --scheduler, --tile-points and --one-cloud take no "
+            f"{', '.join(unsupported)}"
         )
     from graphfit.distributed import DEFAULT_TILE_POINTS, estimate_file_pairs
 
@@ -290,6 +291,7 @@ def _run_tiled(args: argparse.Namespace, pairs: list[tuple[Path, Path]]) -> int:
         progress=not args.quiet,
         precision=args.precision,
         patch_neighbors=args.patch_neighbors,
+        one_cloud=args.one_cloud,
     )
     return 0
 
@@ -299,7 +301,7 @@ def run_estimate(args: argparse.Namespace) -> int:
     _check_estimate_arguments(args)
     pairs = output_paths(args.inputs, args.output, overwrite=args.overwrite)
     _check_columns(args.columns, [source for source, _ in pairs])
-    if args.workers or args.scheduler or args.tile_points:
+    if args.workers or args.scheduler or args.tile_points or args.one_cloud:
         return _run_tiled(args, pairs)
     model = load_model(args.checkpoint)
     options = {
@@ -449,6 +451,12 @@ def add_estimate_command(commands) -> None:
         metavar="M",
         help="points per tile (default 200,000); alone: tiles on a local cluster of one worker "
         "per core",
+    )
+    estimate.add_argument(
+        "--one-cloud",
+        action="store_true",
+        help="in tiles, the inputs as one cloud (the tiles of one survey: neighbourhoods cross "
+        "their borders), each written from its part",
     )
     add_patch_neighbors(estimate)
     add_quiet(estimate)

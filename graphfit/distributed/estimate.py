@@ -341,6 +341,7 @@ def estimate_files(
     progress: bool | None = None,
     precision: str = "float32",
     patch_neighbors: int | str = "auto",
+    one_cloud: bool = False,
 ) -> RunSummary:
     """Normals of point files, each its own cloud, written next to everything each file held.
 
@@ -357,6 +358,9 @@ def estimate_files(
         inputs: paths of LAS/LAZ, NPY, PLY or XYZ/TXT/PTS files (or one path).
         output_dir: the folder of the outputs (created if missing); no output may be an input.
         output_format: "same" or "npy" ((N, 6) float64 points and normals).
+        one_cloud: take the files as one cloud (the tiles of one survey: neighbourhoods cross
+            their borders, as :func:`estimate_cloud` does), each written from its part; a file
+            that cannot be read then stops the run. Default: each file is its own cloud.
         client, tile_points, model, batch_size, num_threads, orient, viewpoint, direction,
             progress, precision, patch_neighbors: as in :func:`estimate_normals`.
 
@@ -390,7 +394,7 @@ def estimate_files(
         list(zip(paths, outputs, strict=True)), owner, client=client, tile_points=tile_points,
         model=model, batch_size=batch_size, num_threads=num_threads, orient=orient,
         viewpoint=viewpoint, direction=direction, progress=progress, precision=precision,
-        patch_neighbors=patch_neighbors,
+        patch_neighbors=patch_neighbors, one_cloud=one_cloud,
     )  # fmt: skip
 
 
@@ -408,11 +412,12 @@ def estimate_file_pairs(
     progress: bool | None = None,
     precision: str = "float32",
     patch_neighbors: int | str = "auto",
+    one_cloud: bool = False,
 ) -> RunSummary:
     """:func:`estimate_files` with every output named: ``pairs`` of (input, output) paths
     (what ``graphfit estimate`` computes from its arguments). An output in the input's format
     (.las and .laz alike) keeps everything the input held; an ``.npy`` output gets (N, 6)
-    points and normals.
+    points and normals. ``one_cloud`` and the other arguments: as in :func:`estimate_files`.
 
     Raises:
         ValueError: for an output in another format, and the errors of
@@ -431,7 +436,7 @@ def estimate_file_pairs(
         pairs, owner, client=client, tile_points=tile_points, model=model,
         batch_size=batch_size, num_threads=num_threads, orient=orient, viewpoint=viewpoint,
         direction=direction, progress=progress, precision=precision,
-        patch_neighbors=patch_neighbors,
+        patch_neighbors=patch_neighbors, one_cloud=one_cloud,
     )  # fmt: skip
 
 
@@ -453,10 +458,10 @@ def _output_format(source: Path, target: Path, owner: str) -> str:
 
 def _estimate_pairs(
     pairs, owner: str, *, client, tile_points, model, batch_size, num_threads, orient,
-    viewpoint, direction, progress, precision, patch_neighbors,
+    viewpoint, direction, progress, precision, patch_neighbors, one_cloud,
 ):  # fmt: skip
-    """Checks every output, then runs the files one after the other; a file that fails is
-    reported after the others are written."""
+    """Checks every output, then runs the files one after the other (a file that fails is
+    reported after the others are written), or all of them as one cloud."""
     sources = {source.resolve() for source, _ in pairs}
     formats = []
     for source, target in pairs:
@@ -467,6 +472,18 @@ def _estimate_pairs(
     options = default_options(
         batch_size, num_threads, precision, False, orient, viewpoint, direction
     )
+    if one_cloud:
+        sources = [open_source(path) for path, _ in pairs]
+        work = pairs[0][1].parent / f"{_WORK_PREFIX}cloud-{pairs[0][1].name}"
+        job = CloudJob(
+            tuple(sources), tile_points, checkpoint, patch_neighbors, options, orient, None, work
+        )  # fmt: skip
+        with connected(client, owner) as own:
+            summary = _write_files(own, job, [output for _, output in pairs], formats, progress,
+                                   owner)  # fmt: skip
+        if progress:
+            print(summary.line())
+        return summary
     summary, failures = RunSummary(), []
     with connected(client, owner) as own:
         for (path, output), output_format in zip(pairs, formats, strict=True):
@@ -477,7 +494,7 @@ def _estimate_pairs(
                     (source,), tile_points, checkpoint, patch_neighbors, options, orient, None,
                     work,
                 )  # fmt: skip
-                summary.add(_write_file(own, job, output, output_format, progress, owner))
+                summary.add(_write_files(own, job, [output], [output_format], progress, owner))
             except (OSError, ValueError) as error:
                 failures.append(f"{path}: {error}")
     if progress:
@@ -490,19 +507,22 @@ def _estimate_pairs(
     return summary
 
 
-def _write_file(client, job: CloudJob, output: Path, output_format: str, progress, owner):
-    """Runs one file's tiles, gathers its normals in a memory map, writes the output."""
-    source = job.sources[0]
-    results, summary, _ = run_cloud(client, job, progress, owner)
+def _write_files(client, job: CloudJob, outputs: list[Path], formats: list[str], progress, owner):
+    """Runs one cloud's tiles, gathers its normals in a memory map (a few tiles at a time),
+    writes each of its files' outputs from its slice."""
+    results, summary, total = run_cloud(client, job, progress, owner)
     folder = job.work_dir / job.key()
     folder.mkdir(parents=True, exist_ok=True)
     normals = np.lib.format.open_memmap(
-        folder / "normals.npy", mode="w+", dtype=np.float64, shape=(source.count, 3)
+        folder / "normals.npy", mode="w+", dtype=np.float64, shape=(total, 3)
     )
     for result in results:
         normals[result["indices"]] = result["normals"]
-    write_output(source, output, normals, output_format)
+    offset = 0
+    for source, output, output_format in zip(job.sources, outputs, formats, strict=True):
+        write_output(source, output, normals[offset : offset + source.count], output_format)
+        offset += source.count
+        summary.outputs.append(output)
     del normals
     remove_work(job.work_dir)
-    summary.outputs.append(output)
     return summary
