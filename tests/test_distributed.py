@@ -180,6 +180,23 @@ def test_mst_orientation_agrees_with_one_mst(client, checkpoint, model):
     assert outward >= 0.99
 
 
+def test_mst_orientation_of_an_open_terrain_agrees_with_one_mst(client, checkpoint, model):
+    """An open height field: one MST orients it upwards (towards the default direction), the
+    tiles agree with it, and with an explicit direction too."""
+    rng = np.random.default_rng(3)
+    xy = rng.uniform(0, 1, (3000, 2))
+    points = np.column_stack([xy, 0.1 * np.sin(4 * xy[:, 0]) * np.cos(3 * xy[:, 1])])
+    for direction in (None, (0.0, 0.0, -1.0)):
+        expected = single_call(points, model, orient="mst", direction=direction)
+        normals = gd.estimate_normals(
+            points, client=client, tile_points=TILE_POINTS, model=checkpoint, progress=False,
+            orient="mst", direction=direction,
+        )  # fmt: skip
+        assert ((normals * expected).sum(1) > 0).mean() >= 0.99
+        facing = normals[:, 2] if direction is None else -normals[:, 2]
+        assert (facing > 0).mean() >= 0.99
+
+
 def test_two_files_equal_one_call_each_and_keep_their_attributes(
     client, checkpoint, model, tmp_path
 ):
