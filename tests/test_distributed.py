@@ -371,6 +371,25 @@ def test_named_outputs_of_another_las_flavour_or_npy(client, checkpoint, model, 
     assert angle_errors_deg(table[:, 3:], expected).max() <= 1e-3
 
 
+def test_a_file_corrupt_after_its_header_is_named_and_the_others_are_written(
+    client, checkpoint, tmp_path
+):
+    write_las(tmp_path / "whole.las", ellipsoid(1000, seed=15))
+    write_las(tmp_path / "cut.las", ellipsoid(1000, seed=16))
+    data = (tmp_path / "cut.las").read_bytes()
+    (tmp_path / "cut.las").write_bytes(data[: len(data) // 2])  # the header promises 1000 points
+    with pytest.raises(
+        ValueError,
+        match=r"estimate_files: 1 of 2 inputs failed \(the other outputs are complete\): "
+        r".*cut.las: graphfit.distributed: could not read .*cut.las: ",
+    ):
+        gd.estimate_files([tmp_path / "cut.las", tmp_path / "whole.las"], tmp_path / "out",
+                          client=client, tile_points=TILE_POINTS, model=checkpoint,
+                          progress=False)  # fmt: skip
+    assert read_las(tmp_path / "out" / "whole.las")[1].shape == (1000, 3)
+    assert not (tmp_path / "out" / "cut.las").exists()
+
+
 def test_npy_outputs_keep_every_column(client, checkpoint, tmp_path):
     table = np.column_stack([ellipsoid(1000, seed=9), np.arange(1000.0)])  # x y z + a column
     np.save(tmp_path / "wide.npy", table)

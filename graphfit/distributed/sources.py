@@ -123,8 +123,21 @@ def iterate_chunks(source: Source) -> Iterator[tuple[int, np.ndarray]]:
     :data:`CHUNK_POINTS` points, ``start`` the position of the chunk's first point in the file.
 
     Raises:
-        ValueError: an NPY file that does not hold an (N, 3) or wider float array.
+        ValueError: an NPY file that does not hold an (N, 3) or wider float array; naming the
+            file, any failure of a LAS/LAZ or PLY/XYZ reader (a file truncated or corrupt
+            after its header), so that a task's error says which input it was.
     """
+    if source.kind == "npy":
+        yield from _chunks(source)
+        return
+    try:
+        yield from _chunks(source)
+    except Exception as error:  # laspy, lazrs and plyfile raise their own types
+        raise ValueError(f"{_OWNER}: could not read {source.path}: {error!r}") from error
+
+
+def _chunks(source: Source) -> Iterator[tuple[int, np.ndarray]]:
+    """:func:`iterate_chunks` without its error wrapping."""
     if source.kind == "las":
         import laspy
 
