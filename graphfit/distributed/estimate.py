@@ -13,6 +13,7 @@ from graphfit.distributed.outputs import write_output
 from graphfit.distributed.runner import (
     DEFAULT_TILE_POINTS,
     CloudJob,
+    CloudRun,
     RunSummary,
     check_options,
     connected,
@@ -20,6 +21,7 @@ from graphfit.distributed.runner import (
     remove_work,
     run_cloud,
     temporary_folder,
+    wait_for_tiles,
 )
 from graphfit.distributed.sources import CHUNK_POINTS, open_source
 from graphfit.inference import DEFAULT_BATCH_SIZE
@@ -137,10 +139,14 @@ def estimate_normals(
 
     The cloud is split into spatial tiles of about ``tile_points`` points; each tile is
     computed by a worker on its points plus a halo wide enough for every point's patch (checked
-    point by point, see :mod:`graphfit.distributed.tiles`), with the patches chosen once for the
-    whole cloud. Every normal equals that of one :func:`graphfit.estimate_normals` call to float
-    rounding (the tests bound the angle by 1e-4 degrees), except with ``orient="mst"``, which
-    orients tiles and makes them agree (see :mod:`graphfit.distributed.orientation`).
+    point by point, see :mod:`graphfit.distributed.tiles`), on the single call's float32
+    coordinates, with the patches chosen once for the whole cloud (``"auto"``: from whole tiles
+    of up to :data:`graphfit.distributed.tiles.SAMPLE_POINTS` points, all of a smaller cloud).
+    Every normal equals that of one :func:`graphfit.estimate_normals` call to float rounding
+    (measured within 1e-5 degrees; the tests bound 1e-4), except where a tie at a patch's K-th
+    distance is decided by the kd-tree's traversal (gridded coordinates; README) and with
+    ``orient="mst"``, which orients the tiles and makes them agree
+    (:mod:`graphfit.distributed.orientation`).
 
     Args:
         points: (N, 3) float32 or float64 numpy array, memory-mapped ``.npy`` (read by the
@@ -460,8 +466,9 @@ def _estimate_pairs(
     pairs, owner: str, *, client, tile_points, model, batch_size, num_threads, orient,
     viewpoint, direction, progress, precision, patch_neighbors, one_cloud,
 ):  # fmt: skip
-    """Checks every output, then runs the files one after the other (a file that fails is
-    reported after the others are written), or all of them as one cloud."""
+    """Checks every output, then runs the files each as its own cloud, their tasks together on
+    the cluster (a file that fails is reported after the others are written), or all of them
+    as one cloud."""
     sources = {source.resolve() for source, _ in pairs}
     formats = []
     for source, target in pairs:
@@ -479,13 +486,19 @@ def _estimate_pairs(
             tuple(sources), tile_points, checkpoint, patch_neighbors, options, orient, None, work
         )  # fmt: skip
         with connected(client, owner) as own:
-            summary = _write_files(own, job, [output for _, output in pairs], formats, progress,
-                                   owner)  # fmt: skip
+            run = CloudRun(own, job)
+            for stage in (CloudRun.submit_plan, CloudRun.submit_sampling, CloudRun.submit_tiles):
+                stage(run)
+            wait_for_tiles(own, [run], progress, owner)
+            if run.error is not None:
+                raise run.error
+            summary = _write_files(run, [output for _, output in pairs], formats)
         if progress:
             print(summary.line())
         return summary
     summary, failures = RunSummary(), []
     with connected(client, owner) as own:
+        runs = []  # (run, output, format) of the files still going
         for (path, output), output_format in zip(pairs, formats, strict=True):
             try:
                 source = open_source(path)
@@ -494,9 +507,29 @@ def _estimate_pairs(
                     (source,), tile_points, checkpoint, patch_neighbors, options, orient, None,
                     work,
                 )  # fmt: skip
-                summary.add(_write_files(own, job, [output], [output_format], progress, owner))
+                run = CloudRun(own, job)
+                run.submit_plan()
+                runs.append((run, output, output_format))
             except (OSError, ValueError) as error:
                 failures.append(f"{path}: {error}")
+        # Every file's stage before any file's next one, so that the files share the cluster.
+        for stage in (CloudRun.submit_sampling, CloudRun.submit_tiles):
+            going = []
+            for run, output, output_format in runs:
+                try:
+                    stage(run)
+                    going.append((run, output, output_format))
+                except (OSError, ValueError) as error:
+                    failures.append(f"{run.job.sources[0].path}: {error}")
+            runs = going
+        wait_for_tiles(own, [run for run, _, _ in runs], progress, owner)
+        for run, output, output_format in runs:
+            try:
+                if run.error is not None:
+                    raise run.error
+                summary.add(_write_files(run, [output], [output_format]))
+            except (OSError, ValueError) as error:
+                failures.append(f"{run.job.sources[0].path}: {error}")
     if progress:
         print(summary.line())
     if failures:
@@ -507,10 +540,11 @@ def _estimate_pairs(
     return summary
 
 
-def _write_files(client, job: CloudJob, outputs: list[Path], formats: list[str], progress, owner):
-    """Runs one cloud's tiles, gathers its normals in a memory map (a few tiles at a time),
-    writes each of its files' outputs from its slice."""
-    results, summary, total = run_cloud(client, job, progress, owner)
+def _write_files(run: CloudRun, outputs: list[Path], formats: list[str]) -> RunSummary:
+    """Gathers a finished run's normals in a memory map (a few tiles at a time) and writes
+    each of its files' outputs from its slice."""
+    results, summary, total = run.finish()
+    job = run.job
     folder = job.work_dir / job.key()
     folder.mkdir(parents=True, exist_ok=True)
     normals = np.lib.format.open_memmap(

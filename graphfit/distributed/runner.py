@@ -38,6 +38,7 @@ from graphfit.orient import check_orientation
 __all__ = [
     "DEFAULT_TILE_POINTS",
     "CloudJob",
+    "CloudRun",
     "RunSummary",
     "TileResults",
     "check_options",
@@ -46,6 +47,7 @@ __all__ = [
     "remove_work",
     "run_cloud",
     "temporary_folder",
+    "wait_for_tiles",
 ]
 
 #: Points per tile by default. The network runs on a tile's own points only; the halo costs
@@ -260,77 +262,143 @@ def _run_tile(job: TileJob) -> TileStats:
     return tile_normals(job)
 
 
+class CloudRun:
+    """One cloud's run in stages, so that the tasks of several clouds (files) share the cluster:
+    :meth:`submit_plan` (the histogram and mean passes), :meth:`submit_sampling` (the tiles and
+    the patch choice), :meth:`submit_tiles`, then :func:`wait_for_tiles` over all runs and
+    :meth:`finish`. Each stage waits only for what the one before submitted.
+
+    Attributes:
+        job: the :class:`CloudJob`.
+        error: the OSError or ValueError a task of the run raised, None if none did.
+    """
+
+    def __init__(self, client, job: CloudJob) -> None:
+        self.client, self.job = client, job
+        self.started = time.perf_counter()
+        self.total_points = sum(source.count for source in job.sources)
+        self.futures: list = []
+        self.summary = RunSummary()
+        self.error: BaseException | None = None
+        self._paths: list[str] = []
+
+    def submit_plan(self) -> None:
+        """Submits the histogram of every source and the chain of sums that gives the mean."""
+        if not self.total_points:
+            return
+        sources = list(self.job.sources)
+        self.grid = make_grid(sources, self.job.tile_points)
+        self._histograms = self.client.map(cell_counts, sources, grid=self.grid, pure=False)
+        self._total = None  # the sum, source after source in order: the single call's mean
+        for source in sources:
+            self._total = self.client.submit(running_sum, source, self._total, pure=False)
+
+    def submit_sampling(self) -> None:
+        """Plans the tiles (waits for the histograms) and submits the patch choice."""
+        if not self.total_points:
+            return
+        self.counts = np.sum(self.client.gather(self._histograms), axis=0)
+        self.centre = self._total.result() / self.total_points
+        self.tiles = plan_tiles(self.counts, self.grid, self.job.tile_points)
+        self.folder = self.job.work_dir / self.job.key()
+        self.folder.mkdir(parents=True, exist_ok=True)
+        curvatures = bool(self.job.options.get("return_curvatures", False))
+        self._sampling = self.client.submit(
+            choose_sampling, self.job.sources, self.grid, self.tiles, self.job.checkpoint,
+            self.job.patch_neighbors, curvatures, pure=False,
+        )  # fmt: skip
+
+    def submit_tiles(self) -> None:
+        """Submits one task per tile (waits for the patch choice)."""
+        if not self.total_points:
+            return
+        sampling, halo = self._sampling.result()
+        job = self.job
+        jobs = [
+            TileJob(
+                job.sources,
+                self.grid,
+                tile,
+                halo,
+                sampling,
+                job.checkpoint,
+                job.options,
+                mst=job.orient == "mst",
+                result=str(self.folder / f"tile-{tile.number:06d}.npz"),
+                wanted=job.wanted,
+                centre=tuple(map(float, self.centre)),
+            )  # fmt: skip
+            for tile in self.tiles
+        ]
+        self._paths = [tile_job.result for tile_job in jobs]
+        self.summary.tiles = len(jobs)
+        self.futures = self.client.map(_run_tile, jobs, pure=False)
+
+    def finish(self) -> tuple["TileResults", RunSummary, int]:
+        """``(results, summary, total)`` once every tile is done: the tiles'
+        :class:`TileResults` (with their MST signs), the :class:`RunSummary`, the points."""
+        results = TileResults(self._paths)
+        if self.job.orient == "mst" and self._paths:
+            cell_tiles = np.full(self.counts.shape[0], -1, dtype=np.int64)
+            cells = cell_tiles.reshape(self.grid.shape)
+            for tile in self.tiles:
+                box = tuple(slice(lo, hi) for lo, hi in zip(tile.lower, tile.upper, strict=True))
+                cells[box] = tile.number
+            results.signs = tile_signs(results, cell_tiles, self.job.options.get("direction"))
+        self.summary.seconds = time.perf_counter() - self.started
+        return results, self.summary, self.total_points
+
+
+def wait_for_tiles(client, runs: list[CloudRun], progress: bool, owner: str) -> None:
+    """Waits for the tiles of all ``runs``, with one progress bar over them, adding each tile's
+    stats to its run's summary. A tile that raises an OSError or ValueError (an input that
+    cannot be read) stops its own run (``run.error``); any other error stops them all."""
+    distributed = _require_dask()
+    owners = {future.key: run for run in runs for future in run.futures}
+    futures = [future for run in runs for future in run.futures]
+    done = distributed.as_completed(futures)
+    if progress:
+        from tqdm import tqdm
+
+        done = tqdm(done, total=len(futures), desc=owner, unit="tile")
+    try:
+        for future in done:
+            run = owners[future.key]
+            if future.status == "error":
+                error = future.exception()
+                if not isinstance(error, OSError | ValueError):
+                    raise error
+                run.error = run.error or error
+                client.cancel(run.futures)
+            elif future.status == "finished":
+                stats = future.result()
+                run.summary.points += stats.points
+                run.summary.tile_points += stats.tile_points
+                run.summary.region_points += stats.region_points
+                run.summary.recomputed += stats.recomputed
+                run.summary.tiles_reused += stats.reused
+    except BaseException:
+        client.cancel(futures)
+        raise
+
+
 def run_cloud(client, job: CloudJob, progress: bool, owner: str):
     """Runs every tile of ``job`` on ``client`` (skipping those a previous run finished).
 
     Returns:
-        ``(results, summary, total)``: the tiles' :class:`TileResults`, the
-        :class:`RunSummary` and the cloud's number of points.
+        ``(results, summary, total)``: see :meth:`CloudRun.finish`.
+
+    Raises:
+        the first error of a task.
     """
-    started = time.perf_counter()
-    sources = list(job.sources)
-    total_points = sum(source.count for source in sources)
-    if total_points == 0:
-        return TileResults([]), RunSummary(seconds=time.perf_counter() - started), 0
-    grid = make_grid(sources, job.tile_points)
-    histograms = client.map(cell_counts, sources, grid=grid, pure=False)
-    total = None  # the sum, source after source in order: the single call's mean exactly
-    for source in sources:
-        total = client.submit(running_sum, source, total, pure=False)
-    counts = np.sum(client.gather(histograms), axis=0)
-    centre = total.result() / total_points
-    tiles = plan_tiles(counts, grid, job.tile_points)
-    folder = job.work_dir / job.key()
-    folder.mkdir(parents=True, exist_ok=True)
-    sampling, halo = client.submit(
-        choose_sampling,
-        job.sources,
-        grid,
-        tiles,
-        job.checkpoint,
-        job.patch_neighbors,
-        bool(job.options.get("return_curvatures", False)),
-        pure=False,
-    ).result()
-    jobs = [
-        TileJob(
-            job.sources,
-            grid,
-            tile,
-            halo,
-            sampling,
-            job.checkpoint,
-            job.options,
-            mst=job.orient == "mst",
-            result=str(folder / f"tile-{tile.number:06d}.npz"),
-            wanted=job.wanted,
-            centre=tuple(map(float, centre)),
-        )
-        for tile in tiles
-    ]
-    futures = client.map(_run_tile, jobs, pure=False)
-    summary = RunSummary(tiles=len(tiles))
-    try:
-        for stats in _progress(client, futures, progress, owner):
-            summary.points += stats.points
-            summary.tile_points += stats.tile_points
-            summary.region_points += stats.region_points
-            summary.recomputed += stats.recomputed
-            summary.tiles_reused += stats.reused
-    except BaseException:
-        client.cancel(futures)
-        raise
-    results = TileResults([tile_job.result for tile_job in jobs])
-    if job.orient == "mst":
-        cell_tiles = np.full(counts.shape[0], -1, dtype=np.int64)
-        cells = cell_tiles.reshape(grid.shape)
-        for tile in tiles:
-            cells[tuple(slice(lo, hi) for lo, hi in zip(tile.lower, tile.upper, strict=True))] = (
-                tile.number
-            )
-        results.signs = tile_signs(results, cell_tiles, job.options.get("direction"))
-    summary.seconds = time.perf_counter() - started
-    return results, summary, total_points
+    run = CloudRun(client, job)
+    run.submit_plan()
+    run.submit_sampling()
+    run.submit_tiles()
+    wait_for_tiles(client, [run], progress, owner)
+    if run.error is not None:
+        raise run.error
+    return run.finish()
 
 
 class TileResults:
@@ -364,18 +432,6 @@ class TileResults:
                 flipped = np.ones(len(result["normals"]), dtype=bool)
                 result["curvatures"] = flip_curvatures(result["curvatures"], flipped)
             yield result
-
-
-def _progress(client, futures, progress: bool, owner: str) -> Iterator[TileStats]:
-    """Each tile's stats as it completes, with a progress bar over tiles if asked."""
-    distributed = _require_dask()
-    done = distributed.as_completed(futures, with_results=True)
-    if progress:
-        from tqdm import tqdm
-
-        done = tqdm(done, total=len(futures), desc=owner, unit="tile")
-    for _, stats in done:
-        yield stats
 
 
 def remove_work(folder: Path) -> None:
