@@ -4,6 +4,7 @@ import hashlib
 import os
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -496,6 +497,7 @@ def _estimate_pairs(
         if progress:
             print(summary.line())
         return summary
+    started = time.perf_counter()
     summary, failures = RunSummary(), []
     with connected(client, owner) as own:
         runs = []  # (run, output, format) of the files still going
@@ -530,6 +532,7 @@ def _estimate_pairs(
                 summary.add(_write_files(run, [output], [output_format]))
             except (OSError, ValueError) as error:
                 failures.append(f"{run.job.sources[0].path}: {error}")
+    summary.seconds = time.perf_counter() - started  # the files ran together: the wall time
     if progress:
         print(summary.line())
     if failures:
