@@ -147,6 +147,27 @@ def test_ties_at_the_kth_distance_follow_the_kd_tree(client, checkpoint, model):
     assert angle_errors_deg(normals, single_call(points, model)).max() <= SAME_NORMAL_DEG
 
 
+def test_a_work_folder_resumes_an_array_and_is_left_empty(client, checkpoint, model, tmp_path):
+    """estimate_normals with work_dir: the tiles of a finished run, then nothing, are left."""
+    points = ellipsoid(1500, seed=17)
+    work = tmp_path / "work"
+    normals = gd.estimate_normals(points, client=client, tile_points=TILE_POINTS,
+                                  model=checkpoint, progress=False, work_dir=work)  # fmt: skip
+    assert angle_errors_deg(normals, single_call(points, model)).max() <= SAME_NORMAL_DEG
+    assert list(work.iterdir()) == []
+    mapped_path = tmp_path / "mapped.npy"
+    np.save(mapped_path, points)
+    mapped = np.load(mapped_path, mmap_mode="r")
+    again = gd.estimate_normals(mapped, client=client, tile_points=TILE_POINTS,
+                                model=checkpoint, progress=False, work_dir=work)  # fmt: skip
+    np.testing.assert_array_equal(again, normals)
+    assert list(work.iterdir()) == []
+    from graphfit.distributed.estimate import _points_file
+
+    assert _points_file(mapped, work) == mapped_path  # the workers map the file, no copy
+    assert _points_file(np.load(mapped_path), work).parent == work  # in memory: a copy
+
+
 def test_viewpoint_and_direction_orientation_are_exact_in_tiles(client, checkpoint, model):
     points = ellipsoid(2000, seed=1)
     viewpoint = np.array([4.2e3, -7e2, 40.0])

@@ -199,12 +199,15 @@ def estimate_normals(
     folder = Path(work_dir).absolute() if kept else temporary_folder(None)
     folder.mkdir(parents=True, exist_ok=True)
     try:
-        source = open_source(_points_file(array, folder))
+        points_file = _points_file(array, folder)
+        source = open_source(points_file)
         result = _run_to_array(
             client, [source], indices, owner=owner, work_dir=folder, tile_points=tile_points,
             model=model, patch_neighbors=patch_neighbors, orient=orient, progress=progress,
             return_curvatures=return_curvatures, options=options,
         )  # fmt: skip
+        if points_file.parent == folder:  # the copy is not needed once the run is done
+            points_file.unlink()
     finally:
         if not kept:
             remove_work(folder)
@@ -240,14 +243,16 @@ def _as_array(points, owner: str) -> np.ndarray:
 
 def _points_file(points: np.ndarray, folder: Path) -> Path:
     """An .npy file holding ``points``: the file a memory-mapped array came from, or a copy."""
-    if isinstance(points, np.memmap) and points.filename and points.filename.endswith(".npy"):
-        mapped = np.load(points.filename, mmap_mode="r")
+    filename = getattr(points, "filename", None)
+    if isinstance(points, np.memmap) and filename and str(filename).endswith(".npy"):
+        mapped = np.load(filename, mmap_mode="r")
         if (
             mapped.shape == points.shape
             and mapped.dtype == points.dtype
             and mapped.offset == points.offset
+            and mapped.strides == points.strides
         ):
-            return Path(points.filename)
+            return Path(filename)
     # Named by content, so that a rerun in the same work folder finds the same file.
     digest = hashlib.sha256(np.ascontiguousarray(points).data).hexdigest()[:_DIGEST_LENGTH]
     path = folder / f"points-{digest}.npy"
