@@ -6,6 +6,8 @@
 
 #include <Eigen/Core>
 #include <algorithm>
+#include <bit>
+#include <cstdint>
 #include <cmath>
 #include <string>
 
@@ -141,11 +143,141 @@ void run(const at::Tensor& per_neighbor, const at::Tensor& per_center, const at:
   });
 }
 
+// bfloat16 <-> float32 on the raw bits, written so that gcc vectorises the loops around them
+// (c10::BFloat16's conversions branch per value). Rounding is to nearest even; NaN stays NaN.
+inline float widen(uint16_t value) { return std::bit_cast<float>(static_cast<uint32_t>(value) << 16); }
+
+inline uint16_t narrow(float value) {
+  const uint32_t bits = std::bit_cast<uint32_t>(value);
+  const uint32_t rounded = bits + 0x7FFFu + ((bits >> 16) & 1u);
+  return value != value ? uint16_t{0x7FC0} : static_cast<uint16_t>(rounded >> 16);
+}
+
+inline float leaky(float value, float negative_slope) {
+  return std::max(value, 0.0f) + negative_slope * std::min(value, 0.0f);
+}
+
+// bfloat16: the products run in at::mm (oneDNN: AMX tiles or AVX-512 BF16 where the CPU has
+// them) on (block points * k, C) bfloat16 buffers that stay in cache; the gathers, sums,
+// activations and maxima run in float32 in vectorised loops between them. A block is larger than
+// in float32 so that each product has thousands of rows, enough for oneDNN to run near its peak.
+constexpr int64_t kBfloat16PointsPerBlock = 256;
+
+void run_bfloat16(const at::Tensor& per_neighbor, const at::Tensor& per_center,
+                  const at::Tensor& idx, const std::vector<at::Tensor>& weights,
+                  const std::vector<at::Tensor>& shifts, float negative_slope, at::Tensor& out) {
+  const int64_t batch = idx.size(0);
+  const int64_t points = idx.size(1);
+  const int64_t k = idx.size(2);
+  const int64_t layers = static_cast<int64_t>(weights.size());
+  std::vector<int64_t> widths = {per_neighbor.size(2)};
+  std::vector<at::Tensor> transposed;  // (C_l, C_{l+1}) views: the right factors of the products
+  for (const at::Tensor& weight : weights) {
+    widths.push_back(weight.size(0));
+    transposed.push_back(weight.t());
+  }
+  const int64_t widest = *std::max_element(widths.begin(), widths.end());
+  const auto bits = [](const at::Tensor& tensor) {
+    return PointRows<uint16_t>{reinterpret_cast<const uint16_t*>(tensor.data_ptr()),
+                               tensor.stride(0), tensor.stride(1)};
+  };
+  const PointRows<uint16_t> neighbor = bits(per_neighbor);
+  const PointRows<uint16_t> center = bits(per_center);
+  std::vector<PointRows<uint16_t>> shift_rows;
+  for (const at::Tensor& shift : shifts) shift_rows.push_back(bits(shift));
+  const int64_t* idx_data = idx.data_ptr<int64_t>();
+  uint16_t* out_data = reinterpret_cast<uint16_t*>(out.data_ptr());
+  const int64_t out_width = widths.back();
+  const bool pool_last_product = layers > 0 && negative_slope >= 0;
+
+  at::parallel_for(0, batch * points, kBfloat16PointsPerBlock, [&](int64_t begin, int64_t end) {
+    const at::Tensor input_buffer =
+        at::empty({kBfloat16PointsPerBlock * k * widest}, per_neighbor.options());
+    const at::Tensor product_buffer = at::empty_like(input_buffer);
+    std::vector<float> pooled(widest);
+    for (int64_t first = begin; first < end; first += kBfloat16PointsPerBlock) {
+      const int64_t count = std::min(kBfloat16PointsPerBlock, end - first);
+      const int64_t rows = count * k;
+      // A (rows, width) contiguous view of a buffer, and its bits.
+      const auto block = [rows](const at::Tensor& buffer, int64_t width) {
+        return buffer.narrow(0, 0, rows * width).view({rows, width});
+      };
+      const auto data = [](const at::Tensor& tensor) {
+        return reinterpret_cast<uint16_t*>(tensor.data_ptr());
+      };
+      const auto point_row = [&](const PointRows<uint16_t>& tensor, int64_t point) {
+        return tensor.row((first + point) / points, (first + point) % points);
+      };
+      at::Tensor input = block(input_buffer, widths[0]);
+      uint16_t* activations = data(input);
+      for (int64_t p = 0; p < count; ++p) {
+        const uint16_t* c = point_row(center, p);
+        const int64_t b = (first + p) / points;
+        const int64_t* neighbors = idx_data + (first + p) * k;
+        for (int64_t n = 0; n < k; ++n) {
+          const uint16_t* f = neighbor.row(b, neighbors[n]);
+          uint16_t* row = activations + (p * k + n) * widths[0];
+          for (int64_t ch = 0; ch < widths[0]; ++ch) {
+            row[ch] = narrow(leaky(widen(f[ch]) + widen(c[ch]), negative_slope));
+          }
+        }
+      }
+      int64_t width = widths[0];
+      for (int64_t l = 0; l < layers; ++l) {
+        width = widths[l + 1];
+        at::Tensor product = block(product_buffer, width);
+        at::mm_out(product, input, transposed[l]);
+        const uint16_t* values = data(product);
+        if (pool_last_product && l == layers - 1) {  // as in run(): pool, then shift and activate
+          for (int64_t p = 0; p < count; ++p) {
+            std::fill(pooled.begin(), pooled.begin() + width, -INFINITY);
+            for (int64_t n = 0; n < k; ++n) {
+              const uint16_t* row = values + (p * k + n) * width;
+              for (int64_t ch = 0; ch < width; ++ch) pooled[ch] = std::max(pooled[ch], widen(row[ch]));
+            }
+            const uint16_t* shift = point_row(shift_rows[l], p);
+            uint16_t* target = out_data + (first + p) * out_width;
+            for (int64_t ch = 0; ch < width; ++ch) {
+              target[ch] = narrow(leaky(pooled[ch] + widen(shift[ch]), negative_slope));
+            }
+          }
+          break;
+        }
+        input = block(input_buffer, width);
+        activations = data(input);
+        for (int64_t p = 0; p < count; ++p) {
+          const uint16_t* shift = point_row(shift_rows[l], p);
+          for (int64_t n = 0; n < k; ++n) {
+            const int64_t offset = (p * k + n) * width;
+            for (int64_t ch = 0; ch < width; ++ch) {
+              activations[offset + ch] =
+                  narrow(leaky(widen(values[offset + ch]) + widen(shift[ch]), negative_slope));
+            }
+          }
+        }
+      }
+      if (pool_last_product) continue;
+      for (int64_t p = 0; p < count; ++p) {
+        std::fill(pooled.begin(), pooled.begin() + width, -INFINITY);
+        for (int64_t n = 0; n < k; ++n) {
+          const uint16_t* row = activations + (p * k + n) * width;
+          for (int64_t ch = 0; ch < width; ++ch) pooled[ch] = std::max(pooled[ch], widen(row[ch]));
+        }
+        uint16_t* target = out_data + (first + p) * out_width;
+        for (int64_t ch = 0; ch < width; ++ch) target[ch] = narrow(pooled[ch]);
+      }
+    }
+  });
+}
+
 void check_inputs(const at::Tensor& per_neighbor, const at::Tensor& per_center,
                   const at::Tensor& idx, at::TensorList weights, at::TensorList shifts,
                   double negative_slope) {
   using detail::kAnySize;
-  detail::check_floating(per_neighbor, kOp, "per_neighbor");
+  TORCH_CHECK(per_neighbor.scalar_type() == at::kFloat || per_neighbor.scalar_type() == at::kDouble ||
+                  per_neighbor.scalar_type() == at::kBFloat16,
+              "graphfit::", kOp, ": expected per_neighbor of dtype float32, float64 or bfloat16, got ",
+              per_neighbor.scalar_type());
   detail::check_shape(per_neighbor, kOp, "per_neighbor", {kAnySize, kAnySize, kAnySize},
                       "(B, P, C)");
   const int64_t batch = per_neighbor.size(0);
@@ -207,6 +339,11 @@ at::Tensor edge_mlp_max_cpu(const at::Tensor& per_neighbor, const at::Tensor& pe
   for (size_t l = 0; l < weights.size(); ++l) {
     weight_list.push_back(weights[l].contiguous());
     shift_list.push_back(with_contiguous_channels(shifts[l]));
+  }
+  if (per_neighbor.scalar_type() == at::kBFloat16) {
+    run_bfloat16(neighbor, center, neighbors, weight_list, shift_list,
+                 static_cast<float>(negative_slope), out);
+    return out;
   }
   AT_DISPATCH_FLOATING_TYPES(per_neighbor.scalar_type(), kOp, [&] {
     run<scalar_t>(neighbor, center, neighbors, weight_list, shift_list,

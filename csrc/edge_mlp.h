@@ -18,7 +18,9 @@ namespace graphfit {
 // with act the leaky ReLU of slope negative_slope (0 for ReLU).
 //
 // Args:
-//   per_neighbor: (B, P, C_0) float32/float64, the per-point part gathered along each edge.
+//   per_neighbor: (B, P, C_0) float32/float64/bfloat16, the per-point part gathered along each
+//                 edge. bfloat16 runs the products in at::mm (oneDNN's bfloat16 kernels), the
+//                 rest in float32 arithmetic, each layer's activations rounded to bfloat16.
 //   per_center:   (B, P, C_0), same dtype, the per-point part added to each of i's edges.
 //   idx:          (B, P, k) int64 in [0, P), k >= 1, e.g. from feature_knn (sliced to k2 <= k1
 //                 for a smaller graph).

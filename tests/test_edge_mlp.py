@@ -80,6 +80,61 @@ def test_independent_of_thread_count(generator):
     assert torch.equal(single, double)
 
 
+@pytest.mark.parametrize("widths", [(12,), (12, 16), (64, 64, 64), (5, 33, 3, 9)])
+@pytest.mark.parametrize("slope", [SLOPE, -0.5])
+def test_bfloat16_matches_reference_within_its_rounding(widths, slope, generator):
+    """bfloat16 inputs: products in oneDNN's bfloat16 kernels, each layer's activations rounded
+    to bfloat16 (8 significant bits): within 3% of the largest output of the float32 reference on
+    the same inputs (measured: under 1%), over more points than one block holds."""
+    args = make_inputs(generator, torch.float32, batch=4, points=100, widths=widths)
+    per_neighbor, per_center, idx, weights, shifts = (
+        [t.bfloat16() for t in a]
+        if isinstance(a, list)
+        else a.bfloat16()
+        if a.is_floating_point()
+        else a
+        for a in args
+    )
+    actual = edge_mlp_max(per_neighbor, per_center, idx, weights, shifts, slope)
+    assert actual.dtype == torch.bfloat16 and actual.shape == (4, 100, widths[-1])
+    expected = edge_mlp_max_ref(
+        per_neighbor.float(), per_center.float(), idx, [w.float() for w in weights],
+        [s.float() for s in shifts], slope,
+    )  # fmt: skip
+    error = (actual.float() - expected).abs().max()
+    assert error <= 0.03 * expected.abs().max()
+
+
+def test_bfloat16_expanded_shifts_and_thread_count(generator):
+    per_neighbor, per_center, idx, weights, _ = make_inputs(
+        generator, torch.float32, batch=9, points=64, widths=(32, 32, 32), k=10
+    )
+    shifts = [torch.randn(w.shape[0], generator=generator).expand(9, 64, -1) for w in weights]
+    args = [per_neighbor, per_center, idx, weights, shifts]
+    half = [[t.bfloat16() for t in a] if isinstance(a, list) else a for a in args]
+    half[0], half[1] = per_neighbor.bfloat16(), per_center.bfloat16()
+    previous = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        single = edge_mlp_max(*half, SLOPE)
+        torch.set_num_threads(2)
+        double = edge_mlp_max(*half, SLOPE)
+    finally:
+        torch.set_num_threads(previous)
+    assert torch.equal(single, double)
+    contiguous = [s.contiguous() for s in half[4]]
+    assert torch.equal(single, edge_mlp_max(*half[:4], contiguous, SLOPE))
+
+
+def test_autocast_runs_the_bfloat16_kernel(generator):
+    args = make_inputs(generator, torch.float32)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = edge_mlp_max(*args, SLOPE)
+    assert out.dtype == torch.bfloat16
+    expected = edge_mlp_max_ref(*args, SLOPE)
+    assert (out.float() - expected).abs().max() <= 0.03 * expected.abs().max()
+
+
 def test_empty_batch(generator):
     per_neighbor, per_center, idx, weights, shifts = make_inputs(generator, batch=0)
     out = edge_mlp_max(per_neighbor, per_center, idx, weights, shifts, SLOPE)
@@ -114,7 +169,7 @@ def _replace(args, position, value):
 ERRORS = [
     (
         lambda a: _replace(a, 0, a[0].int()),
-        "expected per_neighbor of dtype float32 or float64, got Int",
+        "expected per_neighbor of dtype float32, float64 or bfloat16, got Int",
     ),
     (
         lambda a: _replace(a, 0, a[0][0]),

@@ -35,7 +35,10 @@ def edge_mlp_max(
     :func:`graphfit.ops.reference.edge_mlp_max_ref`, which writes the edge activations out.
 
     Args:
-        per_neighbor: (B, P, C_0) float32 or float64, gathered along each edge (any strides).
+        per_neighbor: (B, P, C_0) float32, float64 or bfloat16, gathered along each edge (any
+            strides). In bfloat16 (what CPU autocast gives it) the products run in oneDNN's
+            bfloat16 kernels, on AMX or AVX-512 BF16 where the CPU has them, and the activations
+            are rounded to bfloat16 between the layers.
         per_center: (B, P, C_0), added to all of a point's edges.
         idx: (B, P, k) int64 neighbour indices in [0, P), e.g. from
             :func:`graphfit.ops.feature_knn` (or its first k2 columns).
@@ -67,8 +70,9 @@ def _(per_neighbor, per_center, idx, weights, shifts, negative_slope):
     return per_neighbor.new_empty((idx.shape[0], idx.shape[1], width))
 
 
-# Under CPU autocast (bfloat16 products elsewhere) the kernel runs in float32 on cast inputs.
-torch.library.register_autocast("graphfit::edge_mlp_max", "cpu", torch.float32)
+# Under CPU autocast the kernel runs on bfloat16 inputs: its products in oneDNN's bfloat16
+# kernels (AMX or AVX-512 BF16 where the CPU has them), the rest in float32 arithmetic.
+torch.library.register_autocast("graphfit::edge_mlp_max", "cpu", torch.bfloat16)
 
 
 def _refuse_gradients(ctx, inputs, output):
