@@ -17,6 +17,7 @@ from graphfit.data.patches import make_patches, to_patch_frame, to_world_frame
 from graphfit.inputs import as_bool, as_indices, as_int, as_points, like_input, normalise_cloud
 from graphfit.nn import GraphFit, GraphFitConfig
 from graphfit.nn.layers import fold_batch_norm
+from graphfit.nn.precision import PRECISIONS, resolve_precision
 from graphfit.ops import KDTree, jet_coefficient_count, jet_curvatures, jet_normals_at
 from graphfit.orient import DEFAULT_ORIENTATION_NEIGHBORS, check_orientation, orient_normals
 from graphfit.support import PatchSampling, auto_patch_sampling
@@ -40,7 +41,6 @@ DEFAULT_BATCH_SIZE = 256
 # Seed of the fixed random order in which those centres are chosen (results are reproducible).
 _COVER_SEED = 0
 # Arithmetic of the network's matrix products (see estimate_normals).
-PRECISIONS = ("float32", "bfloat16")
 # The checkpoint shipped inside the package (see graphfit/pretrained/README.md).
 PRETRAINED_CHECKPOINT = "graphfit_small.pt"
 # The named choices of estimate_normals's patch_neighbors: patches chosen from the cloud's noise
@@ -129,7 +129,7 @@ def estimate_normals(
     direction: ArrayLike | None = None,
     progress: bool | None = None,
     return_curvatures: bool = False,
-    precision: str = "float32",
+    precision: str = "auto",
     points_per_pass: int = 1,
     patch_neighbors: int | str = "auto",
 ) -> ArrayLike | tuple[ArrayLike, ArrayLike]:
@@ -165,11 +165,13 @@ def estimate_normals(
         progress: show a progress bar; default None: only when stderr is a terminal.
         return_curvatures: also return the principal curvatures of each point's fitted jet
             (:func:`graphfit.ops.jet_curvatures`), in 1 / the units of ``points``.
-        precision: "float32" (default) or "bfloat16": the network's matrix products under CPU
-            autocast in bfloat16 (the kNN, the fused edge kernel and the jet stay in float32).
-            It pays only on CPUs with native bfloat16 (AVX-512 BF16, AMX); on AVX2 it is several
-            times slower. Measured cost: normals within 0.02-0.03 degrees of float32 on average
-            (0.13 at worst) on a scan-like cloud (benchmarks/bench_inference.py).
+        precision: "auto" (default), "float32" or "bfloat16": the arithmetic of the network's
+            matrix products. "auto" is bfloat16 where the CPU multiplies it natively (AMX or
+            AVX-512 BF16), float32 elsewhere (:func:`graphfit.nn.precision.native_bfloat16`).
+            bfloat16 runs the network under CPU autocast, the fused edge kernel included; the
+            feature kNN, the jet fit and the normals stay in float32/float64. On CPUs without
+            native bfloat16 it is several times slower than float32. Accuracy: see
+            benchmarks/bench_inference.py (the README has its numbers).
         points_per_pass: how many of the requested points one network pass serves. 1 (the
             method as published): every point is the centre of its own patch. m > 1: centres
             are chosen greedily (in a fixed random order) so that each requested point is
@@ -233,10 +235,7 @@ def estimate_normals(
     viewpoint, direction = check_orientation(
         orient, viewpoint, direction, queries.shape[0], name="orient", owner=_OWNER
     )
-    if precision not in PRECISIONS:
-        raise ValueError(
-            f"graphfit.estimate_normals: expected precision in {PRECISIONS}, got {precision!r}"
-        )
+    precision = resolve_precision(_OWNER, precision)
     if batch_size < 1:
         raise ValueError(f"graphfit.estimate_normals: expected batch_size >= 1, got {batch_size}")
     model = _checked_model(model, _OWNER)

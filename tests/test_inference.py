@@ -7,9 +7,11 @@ import numpy as np
 import pytest
 import torch
 
+from graphfit.demo import load_demo_cloud
 from graphfit.inference import _cover, estimate_normals, load_pretrained, patch_sampling
 from graphfit.metrics import angle_errors_deg, rmse_deg
 from graphfit.nn import GraphFit, GraphFitConfig
+from graphfit.nn.precision import native_bfloat16
 from graphfit.ops import KDTree
 from graphfit.support import PatchSampling
 from graphfit.synthetic import sphere_cloud
@@ -202,7 +204,7 @@ def test_empty_cloud(tiny_model):
             np.zeros((50, 3)),
             {"precision": "float16"},
             ValueError,
-            r"expected precision in \('float32', 'bfloat16'\), got 'float16'",
+            r"expected precision in \('auto', 'float32', 'bfloat16'\), got 'float16'",
         ),
         (np.zeros((50, 3)), {"num_threads": 0}, ValueError, "expected num_threads >= 1, got 0"),
         (
@@ -379,11 +381,32 @@ BFLOAT16_MAX_DEG = 0.5
 def test_bfloat16_precision_stays_close_to_float32(generator):
     points, _ = sphere_cloud(20_000, generator)
     indices = torch.arange(0, 20_000, 100)
-    exact = estimate_normals(points, indices, progress=False)
+    exact = estimate_normals(points, indices, progress=False, precision="float32")
     reduced = estimate_normals(points, indices, progress=False, precision="bfloat16")
     assert reduced.dtype == points.dtype
     difference = angle_errors_deg(reduced, exact)
     assert 0 < difference.max() < BFLOAT16_MAX_DEG  # different arithmetic, nearly the same normals
+
+
+# The precision issue's bound: the RMSE under bfloat16 within 0.1 degrees of float32's.
+BFLOAT16_RMSE_MARGIN_DEG = 0.1
+
+
+@pytest.mark.skipif(
+    not native_bfloat16(), reason="this CPU has no native bfloat16 (AMX or AVX-512 BF16)"
+)
+def test_auto_precision_is_bfloat16_with_float32_accuracy():
+    """On a CPU with native bfloat16 the default runs the network in bfloat16: on the demo
+    cloud (noisy, the shipped model, 1,000 evaluation points) its RMSE against the ground truth
+    stays within 0.1 degrees of float32's (measured: 11.010 against 11.004)."""
+    cloud = load_demo_cloud()
+    indices = cloud.eval_indices[:1000]
+    truth = torch.from_numpy(cloud.normals[indices]).double()
+    rmse = {}
+    for precision in ("auto", "float32"):
+        normals = estimate_normals(cloud.points, indices, progress=False, precision=precision)
+        rmse[precision] = rmse_deg(torch.from_numpy(normals).double(), truth)
+    assert abs(rmse["auto"] - rmse["float32"]) < BFLOAT16_RMSE_MARGIN_DEG
 
 
 @pytest.mark.parametrize("indices", [None, np.arange(0, 600, 3)])

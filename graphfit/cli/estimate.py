@@ -31,6 +31,7 @@ from graphfit.io import (
     write_point_cloud,
 )
 from graphfit.nn import GraphFit
+from graphfit.nn.precision import PRECISIONS
 from graphfit.orient import ORIENTATIONS
 from graphfit.support import PatchSampling
 
@@ -405,10 +406,10 @@ def add_estimate_command(commands) -> None:
     )
     estimate.add_argument(
         "--precision",
-        choices=["float32", "bfloat16"],
-        default="float32",
-        help="arithmetic of the network's products; bfloat16 pays only on CPUs with native "
-        "bfloat16 (AVX-512 BF16, AMX) (default: %(default)s)",
+        choices=PRECISIONS,
+        default="auto",
+        help="arithmetic of the network's products: auto is bfloat16 where the CPU has it "
+        "natively (AMX, AVX-512 BF16), float32 elsewhere (default: %(default)s)",
     )
     estimate.add_argument(
         "--orient",
