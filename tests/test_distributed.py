@@ -2,6 +2,7 @@
 killed worker and an interrupted run, and write every file they can."""
 
 import os
+import re
 import signal
 import sys
 from pathlib import Path
@@ -80,13 +81,15 @@ def read_las(path: Path):
     return las, points, normals.astype(np.float64)
 
 
-def test_tiles_equal_one_call_for_an_array(client, checkpoint, model):
+def test_tiles_equal_one_call_for_an_array(client, checkpoint, model, capsys):
     points = ellipsoid(3000)
     expected, expected_curvatures = single_call(points, model, return_curvatures=True)
     normals, curvatures = gd.estimate_normals(
-        points, client=client, tile_points=TILE_POINTS, model=checkpoint, progress=False,
+        points, client=client, tile_points=TILE_POINTS, model=checkpoint, progress=True,
         return_curvatures=True,
     )  # fmt: skip
+    tiles = re.search(r"3,000 points, (\d+) tiles", capsys.readouterr().out)
+    assert tiles and int(tiles.group(1)) >= 8
     assert normals.shape == (3000, 3) and normals.dtype == np.float64
     assert angle_errors_deg(normals, expected).max() <= SAME_NORMAL_DEG
     np.testing.assert_allclose(curvatures, expected_curvatures, rtol=1e-4, atol=1e-3)
@@ -234,7 +237,7 @@ def test_two_files_equal_one_call_each_and_keep_their_attributes(
     out = tmp_path / "out"
     summary = gd.estimate_files([tmp_path / "a.laz", tmp_path / "b.ply"], out, client=client,
                                 tile_points=TILE_POINTS, model=checkpoint, progress=False)  # fmt: skip
-    assert summary.outputs == [out / "a.laz", out / "b.ply"]
+    assert summary.outputs == [out / "a.laz", out / "b.ply"] and summary.tiles >= 16  # 8 each
     las, las_points, las_normals = read_las(out / "a.laz")
     source_points = read_las_points(tmp_path / "a.laz")
     np.testing.assert_array_equal(las_points, source_points)
@@ -491,7 +494,7 @@ ARRAY = ellipsoid(500)
         (ARRAY, {"viewpoint": (0, 0, 1)}, ValueError, "viewpoint is only used with orient='viewpoint', got orient=None"),
         (ARRAY, {"orient": "viewpoint", "viewpoint": np.zeros((500, 3))}, ValueError, r"expected one viewpoint of shape \(3,\) \(tiles take no per-point viewpoints\), got shape \(500, 3\)"),
         (ARRAY, {"orient": "direction", "direction": (0, 0, 0)}, ValueError, r"expected a finite non-zero direction, got \[0.0, 0.0, 0.0\]"),
-        (ARRAY, {"precision": "half"}, ValueError, r"expected precision in \('float32', 'bfloat16'\), got 'half'"),
+        (ARRAY, {"precision": "half"}, ValueError, r"expected precision in \('auto', 'float32', 'bfloat16'\), got 'half'"),
         (ARRAY, {"client": 2.0}, TypeError, "expected client as None, a number of local workers, a dask.distributed.Client or a scheduler address such as 'tcp://host:8786', got float"),
         (ARRAY, {"client": 0}, ValueError, "expected at least 1 local worker, got client=0"),
         (ARRAY, {"model": GraphFit(GraphFitConfig.tiny())}, TypeError, r"expected model as a checkpoint path \(each worker loads it once; .*\) or None, got a GraphFit instance"),

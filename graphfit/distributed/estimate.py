@@ -131,7 +131,7 @@ def estimate_normals(
     direction=None,
     progress: bool | None = None,
     return_curvatures: bool = False,
-    precision: str = "float32",
+    precision: str = "auto",
     patch_neighbors: int | str = "auto",
     points_per_pass: int = 1,
     work_dir: str | os.PathLike[str] | None = None,
@@ -285,7 +285,7 @@ def estimate_cloud(
     direction=None,
     progress: bool | None = None,
     return_curvatures: bool = False,
-    precision: str = "float32",
+    precision: str = "auto",
     patch_neighbors: int | str = "auto",
     work_dir: str | os.PathLike[str] | None = None,
 ):
@@ -351,7 +351,7 @@ def estimate_files(
     viewpoint=None,
     direction=None,
     progress: bool | None = None,
-    precision: str = "float32",
+    precision: str = "auto",
     patch_neighbors: int | str = "auto",
     one_cloud: bool = False,
 ) -> RunSummary:
@@ -422,7 +422,7 @@ def estimate_file_pairs(
     viewpoint=None,
     direction=None,
     progress: bool | None = None,
-    precision: str = "float32",
+    precision: str = "auto",
     patch_neighbors: int | str = "auto",
     one_cloud: bool = False,
 ) -> RunSummary:

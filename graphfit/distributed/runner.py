@@ -32,7 +32,8 @@ from graphfit.distributed.tiles import (
     tile_normals,
 )
 from graphfit.distributed.tiling import cell_counts, make_grid, plan_tiles, running_sum
-from graphfit.inference import DEFAULT_BATCH_SIZE, PRECISIONS
+from graphfit.inference import DEFAULT_BATCH_SIZE
+from graphfit.nn.precision import resolve_precision
 from graphfit.orient import check_orientation
 
 __all__ = [
@@ -226,14 +227,13 @@ def check_options(
             f"viewpoints), got shape {np.shape(viewpoint)}"
         )
     check_orientation(orient, viewpoint, direction, 1, name="orient", owner=owner)
-    if precision not in PRECISIONS:
-        raise ValueError(f"{owner}: expected precision in {PRECISIONS}, got {precision!r}")
+    resolve_precision(owner, precision)
 
 
 def default_options(
     batch_size: int = DEFAULT_BATCH_SIZE,
     num_threads: int = 1,
-    precision: str = "float32",
+    precision: str = "auto",
     return_curvatures: bool = False,
     orient: str | None = None,
     viewpoint=None,
@@ -305,15 +305,17 @@ class CloudRun:
         curvatures = bool(self.job.options.get("return_curvatures", False))
         self._sampling = self.client.submit(
             choose_sampling, self.job.sources, self.grid, self.tiles, self.job.checkpoint,
-            self.job.patch_neighbors, curvatures, pure=False,
+            self.job.patch_neighbors, curvatures, self.job.options["precision"], pure=False,
         )  # fmt: skip
 
     def submit_tiles(self) -> None:
         """Submits one task per tile (waits for the patch choice)."""
         if not self.total_points:
             return
-        sampling, halo = self._sampling.result()
+        sampling, halo, precision = self._sampling.result()
         job = self.job
+        # "auto" as one worker resolved it, for every tile: the same arithmetic everywhere.
+        options = {**job.options, "precision": precision}
         jobs = [
             TileJob(
                 job.sources,
@@ -322,7 +324,7 @@ class CloudRun:
                 halo,
                 sampling,
                 job.checkpoint,
-                job.options,
+                options,
                 mst=job.orient == "mst",
                 result=str(self.folder / f"tile-{tile.number:06d}.npz"),
                 wanted=job.wanted,

@@ -22,6 +22,7 @@ from graphfit.distributed.sources import Source, read_box
 from graphfit.distributed.tiling import Grid, Tile
 from graphfit.inference import estimate_normals, load_pretrained, patch_sampling
 from graphfit.nn import GraphFit
+from graphfit.nn.precision import resolve_precision
 from graphfit.ops import KDTree
 from graphfit.orient import DEFAULT_ORIENTATION_NEIGHBORS, orient_normals
 from graphfit.support import PatchSampling
@@ -327,14 +328,17 @@ def choose_sampling(
     checkpoint: str | None,
     patch_neighbors: int | str,
     return_curvatures: bool,
-) -> tuple[PatchSampling, float]:
+    precision: str,
+) -> tuple[PatchSampling, float, str]:
     """The patches of every tile and the first halo's width, from a sample of the cloud: whole
     tiles chosen at random (a fixed choice) up to :data:`SAMPLE_POINTS` points, at the cloud's
     own density, so the noise level reads as on the whole cloud (all of it when it is small).
 
     Returns:
-        ``(sampling, halo)``: what :func:`graphfit.patch_sampling` chooses on the sample for
-        ``patch_neighbors``, and the 90th percentile of the sample's K-th neighbour distances.
+        ``(sampling, halo, precision)``: what :func:`graphfit.patch_sampling` chooses on the
+        sample for ``patch_neighbors``, the 90th percentile of the sample's K-th neighbour
+        distances, and ``precision`` resolved on this worker ("auto": bfloat16 where its CPU
+        has it natively, see :func:`graphfit.nn.precision.resolve_precision`).
     """
     order = np.random.default_rng(_SAMPLE_SEED).permutation(len(tiles))
     chosen, total = [], 0
@@ -359,4 +363,5 @@ def choose_sampling(
         len(points), min(_HALO_PROBES, len(points)), replace=False
     )
     distances = _kth_neighbor_distances(points, probes, sampling.patch_neighbors)
-    return sampling, float(np.quantile(distances, _HALO_QUANTILE))
+    resolved = resolve_precision("graphfit.distributed", precision)
+    return sampling, float(np.quantile(distances, _HALO_QUANTILE)), resolved
