@@ -26,6 +26,7 @@ import torch
 import graphfit
 import graphfit.distributed
 from graphfit.metrics import angle_errors_deg
+from graphfit.nn.precision import PRECISIONS, resolve_precision
 
 from common import print_environment
 
@@ -94,6 +95,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="200k points, for a smoke test")
     parser.add_argument("--every", type=int, help="one normal every this many points")
+    parser.add_argument(
+        "--precision",
+        choices=PRECISIONS,
+        default="auto",
+        help="the network's arithmetic, both ways (bfloat16 results depend on how patches are "
+        "batched, so tiles match one call to the bit in float32 only); default auto",
+    )
     args = parser.parse_args()
     count = QUICK_POINTS if args.quick else FULL_POINTS
     per_side = QUICK_FILES_PER_SIDE if args.quick else FULL_FILES_PER_SIDE
@@ -113,13 +121,14 @@ def main() -> None:
         subset = np.sort(rng.choice(count, count // every, replace=False))
         print(
             f"scan: {count:,} points in {len(paths)} LAZ files; {len(subset):,} normals "
-            f"(one in {every}); tiles of {tile_points:,} points"
+            f"(one in {every}); tiles of {tile_points:,} points; precision {args.precision} "
+            f"({resolve_precision('bench', args.precision)} here)"
         )
         started = time.perf_counter()
         # progress=True prints the run's summary line (its halo overhead included)
         tiled = graphfit.distributed.estimate_cloud(
             paths, indices=subset, client=client, tile_points=tile_points, progress=True,
-            work_dir=Path(folder) / "work",
+            work_dir=Path(folder) / "work", precision=args.precision,
         )  # fmt: skip
         tiled_s = time.perf_counter() - started
         worker_rss = client.run(peak_rss_mb)
@@ -127,7 +136,7 @@ def main() -> None:
         graphfit.estimate_normals(points[:WARM_UP_POINTS], indices=[0], progress=False)  # loads
         started = time.perf_counter()
         single = graphfit.estimate_normals(points, indices=subset, num_threads=WORKERS,
-                                           progress=False)  # fmt: skip
+                                           progress=False, precision=args.precision)  # fmt: skip
         single_s = time.perf_counter() - started
         single_rss = peak_rss_mb()
     single_rate, tiled_rate = len(subset) / single_s, len(subset) / tiled_s
