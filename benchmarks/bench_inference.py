@@ -1,6 +1,8 @@
 """End-to-end CPU inference: points per second and peak memory of graphfit.estimate_normals
 with the shipped model, against the same model and weights on the pure-PyTorch reference
-operators, and the network's achieved GFLOP/s next to this machine's float32 matmul rate.
+operators, and the network's achieved GFLOP/s next to this machine's matmul rate at the
+precision estimate_normals uses here (``precision="auto"``: bfloat16 where the CPU has AMX or
+AVX-512 BF16, float32 elsewhere; the reference runs in float32, the model as written).
 
     python benchmarks/bench_inference.py [--quick]
 
@@ -50,6 +52,7 @@ from graphfit.inference import (
 from graphfit.metrics import angle_errors_deg, rmse_deg
 from graphfit.nn import GraphFit, GraphFitOutput
 from graphfit.nn.layers import fold_batch_norm
+from graphfit.nn.precision import resolve_precision
 from graphfit.ops import KDTree
 
 from common import parse_args, print_environment, scan_like_cloud, thread_counts
@@ -289,11 +292,14 @@ def main():
     reference.load_state_dict(model.state_dict())
 
     check = order[:CHECK_QUERIES]
-    ours = estimate_normals(cloud, check, model, progress=False, patch_neighbors=SAMPLING)
-    theirs = estimate_normals(cloud, check, reference, progress=False, patch_neighbors=SAMPLING)
+    exact = {"progress": False, "patch_neighbors": SAMPLING, "precision": "float32"}
+    ours = estimate_normals(cloud, check, model, **exact)
+    theirs = estimate_normals(cloud, check, reference, **exact)
     worst = float(angle_errors_deg(ours, theirs).max())
     assert worst < AGREEMENT_DEG, f"paths disagree by up to {worst:.3g} degrees"
-    print(f"check: both paths agree within {worst:.2g} degrees on {CHECK_QUERIES} points")
+    print(f"check: both paths agree within {worst:.2g} degrees on {CHECK_QUERIES} points (float32)")
+    precision = resolve_precision("bench_inference", "auto")
+    print(f"precision 'auto' runs {precision} on this CPU; the reference runs float32")
 
     gflop = network_gflop_per_patch(model)
     config = model.config
@@ -318,10 +324,10 @@ def main():
     projections = []
     for threads in thread_counts():
         seconds, peaks = [], []
-        for network in (model, reference):
+        for network, network_precision in ((model, precision), (reference, "float32")):
             call = functools.partial(
                 estimate_normals, cloud, order[:queries], network, num_threads=threads,
-                progress=False, patch_neighbors=SAMPLING,
+                progress=False, patch_neighbors=SAMPLING, precision=network_precision,
             )  # fmt: skip
             call_seconds, peak_gb = peak_rss_during(call)
             seconds.append(call_seconds)
@@ -332,8 +338,10 @@ def main():
         build = time.perf_counter() - build_start
         whole = [cloud_size / (build + cloud_size * (s - build) / queries) for s in seconds]
         projections.append((threads, build, *whole))
-        achieved = gflop * BATCH_SIZE / timed_forward(fold_batch_norm(model), patches)[0]
-        peak = matmul_gflops(threads)
+        reduced = precision == "bfloat16"
+        forward_seconds = timed_forward(fold_batch_norm(model), patches, bfloat16=reduced)[0]
+        achieved = gflop * BATCH_SIZE / forward_seconds
+        peak = matmul_gflops(threads, torch.bfloat16 if reduced else torch.float32)
         ours_rate, ref_rate = queries / seconds[0], queries / seconds[1]
         print(
             f"{threads:>7} {ours_rate:>15,.0f} {ref_rate:>16,.0f} {ours_rate / ref_rate:>9.2f} "
@@ -341,6 +349,7 @@ def main():
             f"{achieved / peak:>11.1%}"
         )
     print("peak GB: the process's peak resident memory during the call (cloud and model included)")
+    print(f"net GFLOP/s: graphfit's network in {precision}; matmul GFLOP/s: {precision} products")
     print(f"\nprojected for one call on all {cloud_size:,} normals (kd-tree built once)")
     print(f"{'threads':>7} {'kd-tree s':>10} {'graphfit pts/s':>15} {'reference pts/s':>16} "
           f"{'speed-up':>9}")  # fmt: skip

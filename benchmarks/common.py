@@ -12,6 +12,7 @@ import torch.utils.benchmark as benchmark
 
 __all__ = [
     "Row",
+    "cpu_description",
     "parse_args",
     "pass_cases",
     "print_environment",
@@ -47,16 +48,29 @@ def thread_counts() -> list[int]:
     return sorted({1, cores})
 
 
-def print_environment(dtype: torch.dtype) -> None:
-    cpu = platform.processor() or "unknown"
+# CPU flags that decide the matrix-product rates (/proc/cpuinfo names).
+VECTOR_FLAGS = ("avx2", "avx512f", "avx512_bf16", "amx_bf16")
+
+
+def cpu_description() -> str:
+    """The CPU model and which of :data:`VECTOR_FLAGS` it has, e.g.
+    "Intel(R) Xeon(R) Processor (avx2 avx512f avx512_bf16 amx_bf16)"."""
+    cpu, flags = platform.processor() or "unknown", set()
     try:
         with open("/proc/cpuinfo") as cpuinfo:
-            cpu = next(line.split(":", 1)[1].strip() for line in cpuinfo if "model name" in line)
+            lines = cpuinfo.read().splitlines()
+        cpu = next(line.split(":", 1)[1].strip() for line in lines if "model name" in line)
+        flags = set(next(line for line in lines if line.startswith("flags")).split())
     except (OSError, StopIteration):
         pass
+    present = [flag for flag in VECTOR_FLAGS if flag in flags]
+    return f"{cpu} ({' '.join(present) or 'no AVX2'})"
+
+
+def print_environment(dtype: torch.dtype) -> None:
     print(
         f"torch {torch.__version__} | cores {os.cpu_count()} | torch threads "
-        f"{torch.get_num_threads()} | CPU {cpu} | dtype {dtype}"
+        f"{torch.get_num_threads()} | CPU {cpu_description()} | dtype {dtype}"
     )
 
 

@@ -18,6 +18,7 @@ BENCHMARKS = Path(__file__).resolve().parent.parent / "benchmarks"
         "bench_edge_features.py",
         "bench_edge_mlp.py",
         "bench_inference.py",
+        "bench_training.py",
     ],
 )
 def test_quick_benchmark(script):

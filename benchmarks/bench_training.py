@@ -1,0 +1,230 @@
+"""Training-step throughput: the model as written on the reference operators against graphfit's
+training path, eager and compiled, in float32 and (where the CPU multiplies it natively)
+bfloat16; the step's FLOP against this machine's matmul rate at the same precision; the patch
+sampler's share of a step.
+
+A step is what ``graphfit train`` runs: forward, ``graphfit_loss``, backward and an Adam update
+of a batch of 64 patches (the small() and paper() presets). Before timing, the loss and every
+gradient of graphfit's paths are checked against the model as written (float32: loss within
+1e-4 relative, each gradient within 1e-2 of its norm or of 1% of the largest one's; bfloat16: a
+loss within 25% and finite gradients; their cosine with float32's is printed: rounding turns the
+descent direction by a few tens of degrees, less than a change of batch does).
+
+The small preset starts from the shipped weights (its trained operating point), paper from a
+random initialisation.
+
+What each step of the training engine bought (small preset, 2 threads, Intel Xeon with AVX-512
+and AMX, 2026-12-15; rates from one run of this script, see the README):
+
+- the decomposed layers (W [f_j - f_i, f_i] = W1 f_j + (W2 - W1) f_i: the first linear map of
+  every EdgeConv runs per point; the head's global part per patch): the "eager" rows against
+  "as written";
+- ``torch.compile`` (TorchInductor): the BatchNorms, activations, gathers and poolings around the
+  matrix products fused into generated loops, forward and backward: "compiled" against "eager";
+- bfloat16 autocast where the CPU has AMX/AVX-512 BF16 (``precision="auto"``): the matrix
+  products on the bfloat16 units, the per-edge tensors at half the bytes.
+
+    python benchmarks/bench_training.py            # small and paper presets, 1 and all threads
+    python benchmarks/bench_training.py --quick    # tiny preset, all threads, eager paths only
+                                                   # (a compilation outlasts the run): the tests
+"""
+
+import argparse
+import dataclasses
+import time
+from collections.abc import Callable
+
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+from graphfit.data.patches import make_patches, to_patch_frame
+from graphfit.inference import load_pretrained
+from graphfit.losses import LossConfig, graphfit_loss
+from graphfit.nn import GraphFit, GraphFitConfig
+from graphfit.nn.precision import autocast_for, native_bfloat16
+from graphfit.ops import KDTree
+
+from common import cpu_description, scan_like_cloud, thread_counts
+
+BATCH_SIZE = 64
+QUICK_BATCH_SIZE = 8
+CLOUD_POINTS = 100_000
+QUICK_CLOUD_POINTS = 5_000
+TIMED_STEPS = 3
+QUICK_TIMED_STEPS = 1
+MATMUL_SIZE = 2048
+QUICK_MATMUL_SIZE = 256
+LOSS_RTOL = 1e-4
+GRADIENT_TOLERANCE = 1e-2  # of the gradient's norm, float32
+GRADIENT_FLOOR = 1e-2  # of the largest gradient's norm: the scale of rounding noise
+BFLOAT16_LOSS_RTOL = 0.25
+# small: the shipped model's architecture and patches (the small preset at 160 neighbours).
+PRESETS = {"small": lambda: load_pretrained().config, "paper": GraphFitConfig.paper}
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainingPath:
+    """One way to run a training step."""
+
+    name: str
+    reference_ops: bool
+    compiled: bool
+    precision: str
+
+
+def paths(compiled: bool) -> list[TrainingPath]:
+    """The model as written, then graphfit's path eager and (``compiled``) compiled, in float32
+    and, where the CPU has it natively, bfloat16."""
+    precisions = ["float32", "bfloat16"] if native_bfloat16() else ["float32"]
+    rows = [TrainingPath("as written (reference ops), float32", True, False, "float32")]
+    for precision in precisions:
+        rows.append(TrainingPath(f"graphfit eager, {precision}", False, False, precision))
+        if compiled:
+            rows.append(TrainingPath(f"graphfit compiled, {precision}", False, True, precision))
+    return rows
+
+
+def make_batch(config: GraphFitConfig, batch: int, cloud_points: int):
+    """Training patches of a scan-like cloud with its radial normals as ground truth, and the
+    seconds that drawing them took (what the patch sampler does per step)."""
+    generator = torch.Generator().manual_seed(0)
+    cloud = scan_like_cloud(cloud_points, generator)
+    tree = KDTree(cloud)
+    queries = torch.randperm(cloud_points, generator=generator)[:batch]
+    start = time.perf_counter()
+    patches = make_patches(tree, queries, config.points_per_patch, config.neighbors_per_patch)
+    truth = torch.nn.functional.normalize(cloud, dim=-1)
+    normal = to_patch_frame(truth[queries], patches.rotation)
+    neighbors = to_patch_frame(truth[patches.idx], patches.rotation)
+    sampling = time.perf_counter() - start
+    return (patches.points, normal, neighbors), sampling
+
+
+def build(config: GraphFitConfig, path: TrainingPath, state: dict) -> tuple[GraphFit, Callable]:
+    """The model of ``path`` with the weights ``state``, and one training step on a batch."""
+    model = GraphFit(dataclasses.replace(config, use_reference_ops=path.reference_ops))
+    model.load_state_dict(state)
+    model.train()
+    forward = torch.compile(model) if path.compiled else model
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-4)
+
+    def step(batch) -> tuple[float, dict[str, torch.Tensor]]:
+        points, normal, neighbors = batch
+        optimizer.zero_grad(set_to_none=True)
+        with autocast_for(path.precision, points.device):
+            output = forward(points)
+        total, _ = graphfit_loss(output, normal, neighbors, LossConfig())
+        total.backward()
+        gradients = {name: p.grad for name, p in model.named_parameters()}
+        optimizer.step()
+        return total.item(), gradients
+
+    return model, step
+
+
+def check(path: TrainingPath, result, expected) -> None:
+    """Raises unless ``result`` (loss, gradients) matches the model as written."""
+    (loss, gradients), (expected_loss, expected_gradients) = result, expected
+    if path.precision == "bfloat16":  # rounding moves a random network's loss by percents
+        assert abs(loss - expected_loss) <= BFLOAT16_LOSS_RTOL * abs(expected_loss), (path, loss)
+        assert all(g.isfinite().all() for g in gradients.values()), path
+        flat = torch.cat([g.flatten() for g in gradients.values()])
+        expected_flat = torch.cat([g.flatten() for g in expected_gradients.values()])
+        cosine = torch.nn.functional.cosine_similarity(flat, expected_flat, dim=0)
+        print(f"        {path.name}: gradient cosine {cosine:.2f} against float32's")
+        return
+    assert abs(loss - expected_loss) <= LOSS_RTOL * abs(expected_loss), (path, loss)
+    # Gradients that vanish in exact arithmetic (a bias before BatchNorm) are rounding noise:
+    # they are compared on the scale of the largest gradient.
+    floor = GRADIENT_FLOOR * max(g.norm() for g in expected_gradients.values())
+    for name, gradient in gradients.items():
+        reference = expected_gradients[name]
+        error = (gradient - reference).norm() / torch.clamp(reference.norm(), min=floor)
+        assert error <= GRADIENT_TOLERANCE, f"{path.name}: gradient of {name} off by {error:.2g}"
+
+
+def step_gflop(config: GraphFitConfig, batch) -> float:
+    """FLOP of one forward and backward pass of graphfit's path (matrix products, 2 per
+    multiply-add, torch.utils.flop_counter), in GFLOP."""
+    model = GraphFit(config).train()
+    counter = FlopCounterMode(display=False)
+    with counter:
+        output = model(batch[0])
+        graphfit_loss(output, batch[1], batch[2], LossConfig())[0].backward()
+    return counter.get_total_flops() / 1e9
+
+
+def matmul_gflops(dtype: torch.dtype, size: int) -> float:
+    a = torch.randn(size, size, dtype=dtype)
+    a @ a
+    repeats = 5
+    start = time.perf_counter()
+    for _ in range(repeats):
+        a @ a
+    return 2 * size**3 * repeats / (time.perf_counter() - start) / 1e9
+
+
+def run_preset(name: str, config: GraphFitConfig, quick: bool) -> None:
+    batch_size = QUICK_BATCH_SIZE if quick else BATCH_SIZE
+    steps = QUICK_TIMED_STEPS if quick else TIMED_STEPS
+    batch, sampling = make_batch(config, batch_size, QUICK_CLOUD_POINTS if quick else CLOUD_POINTS)
+    gflop = step_gflop(config, batch)
+    state = load_pretrained().state_dict() if name == "small" else GraphFit(config).state_dict()
+    print(
+        f"\n{name} preset: {config.points_per_patch} points per patch, batch {batch_size}, "
+        f"{gflop:.3g} GFLOP per step (matrix products, forward and backward)"
+    )
+    print(
+        f"{'threads':>7} {'path':<38} {'patches/s':>10} {'x as written':>13} "
+        f"{'GFLOP/s':>8} {'matmul GFLOP/s':>15} {'share':>6} {'sampler':>8}"
+    )
+    for threads in thread_counts()[-1:] if quick else thread_counts():
+        torch.set_num_threads(threads)
+        peaks = {
+            precision: matmul_gflops(dtype, QUICK_MATMUL_SIZE if quick else MATMUL_SIZE)
+            for precision, dtype in (("float32", torch.float32), ("bfloat16", torch.bfloat16))
+        }
+        expected, baseline = None, None
+        for path in paths(compiled=not quick):
+            torch._dynamo.reset()  # compile afresh for this thread count
+            _, step = build(config, path, state)
+            first = step(batch)  # the compiled paths compile here
+            if expected is None:
+                expected = first
+            else:
+                check(path, first, expected)
+            start = time.perf_counter()
+            for _ in range(steps):
+                step(batch)
+            seconds = (time.perf_counter() - start) / steps
+            baseline = baseline or seconds
+            rate = gflop / seconds
+            print(
+                f"{threads:>7} {path.name:<38} {batch_size / seconds:>10.1f} "
+                f"{baseline / seconds:>13.2f} {rate:>8.1f} {peaks[path.precision]:>15.1f} "
+                f"{rate / peaks[path.precision]:>6.1%} {sampling / seconds:>8.1%}"
+            )
+    print(
+        "share: the step's GFLOP/s over the matmul rate at the path's precision "
+        f"({MATMUL_SIZE}x{MATMUL_SIZE} products, same run); sampler: drawing the batch's patches "
+        "(kNN, frames, ground truth) over the step's time"
+    )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--quick", action="store_true", help="tiny preset, for a smoke test")
+    parser.add_argument("--presets", nargs="+", choices=sorted(PRESETS), default=list(PRESETS))
+    args = parser.parse_args()
+    print(
+        f"torch {torch.__version__} | CPU {cpu_description()} | native bfloat16: "
+        f"{native_bfloat16()} | CPU capability {torch.backends.cpu.get_cpu_capability()}"
+    )
+    torch.manual_seed(0)
+    presets = {"tiny": GraphFitConfig.tiny} if args.quick else {n: PRESETS[n] for n in args.presets}
+    for name, preset in presets.items():
+        run_preset(name, preset(), args.quick)
+
+
+if __name__ == "__main__":
+    main()
