@@ -414,6 +414,33 @@ def test_a_file_corrupt_after_its_header_is_named_and_the_others_are_written(
     assert not (tmp_path / "out" / "cut.las").exists()
 
 
+def test_curvatures_are_written_as_graphfit_io_writes_them(client, checkpoint, model, tmp_path):
+    points = ellipsoid(1500, seed=18)
+    write_las(tmp_path / "scan.las", points)
+    np.save(tmp_path / "scan_points.npy", points)
+    gd.estimate_files([tmp_path / "scan.las", tmp_path / "scan_points.npy"], tmp_path / "out",
+                      client=client, tile_points=TILE_POINTS, model=checkpoint, progress=False,
+                      curvatures=True)  # fmt: skip
+    las_points = read_las_points(tmp_path / "scan.las")
+    expected_normals, expected = single_call(las_points, model, return_curvatures=True)
+    las = laspy.read(str(tmp_path / "out" / "scan.las"))
+    k1, k2 = np.asarray(las["K1"], dtype=np.float64), np.asarray(las["K2"], dtype=np.float64)
+    np.testing.assert_allclose(np.column_stack([k1, k2]), expected, rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(np.asarray(las["Curvature"]), (k1 + k2) / 2, rtol=1e-6, atol=1e-6)
+    table = np.load(tmp_path / "out" / "scan_points.npy")
+    assert table.shape == (1500, 8)  # x y z nx ny nz k1 k2
+    normals, curvatures = single_call(points, model, return_curvatures=True)
+    assert angle_errors_deg(table[:, 3:6], normals).max() <= SAME_NORMAL_DEG
+    np.testing.assert_allclose(table[:, 6:], curvatures, rtol=1e-6, atol=1e-6)
+
+
+def test_an_empty_file_gives_an_empty_output(client, checkpoint, tmp_path):
+    np.save(tmp_path / "empty.npy", np.zeros((0, 3)))
+    summary = gd.estimate_files([tmp_path / "empty.npy"], tmp_path / "out", client=client,
+                                model=checkpoint, progress=False)  # fmt: skip
+    assert summary.points == 0 and np.load(tmp_path / "out" / "empty.npy").shape == (0, 6)
+
+
 def test_npy_outputs_keep_every_column(client, checkpoint, tmp_path):
     table = np.column_stack([ellipsoid(1000, seed=9), np.arange(1000.0)])  # x y z + a column
     np.save(tmp_path / "wide.npy", table)
@@ -582,9 +609,9 @@ def test_cli_estimate_in_tiles_on_a_scheduler(client, checkpoint, model, tmp_pat
     np.testing.assert_array_equal(table[:, :3], points)
     assert angle_errors_deg(table[:, 3:], single_call(points, model)).max() <= SAME_NORMAL_DEG
     code = main(["estimate", str(tmp_path / "scan.npy"), "-o", str(tmp_path / "out") + "/",
-                 "--overwrite", "--workers", "2", "--curvatures", "--points-per-pass", "4"])  # fmt: skip
+                 "--overwrite", "--workers", "2", "--columns", "x,y,z", "--points-per-pass", "4"])  # fmt: skip
     assert code == 1
     assert capsys.readouterr().err.strip() == (
         "graphfit estimate: error: --workers, --scheduler, --tile-points and --one-cloud take "
-        "no --curvatures, --points-per-pass 4"
+        "no --columns, --points-per-pass 4"
     )

@@ -266,7 +266,6 @@ def _run_tiled(args: argparse.Namespace, pairs: list[tuple[Path, Path]]) -> int:
     unsupported = [
         flag
         for flag, given in (
-            ("--curvatures", args.curvatures),
             ("--columns", args.columns is not None),
             (f"--points-per-pass {args.points_per_pass}", args.points_per_pass != 1),
         )
@@ -293,6 +292,7 @@ def _run_tiled(args: argparse.Namespace, pairs: list[tuple[Path, Path]]) -> int:
         precision=args.precision,
         patch_neighbors=args.patch_neighbors,
         one_cloud=args.one_cloud,
+        curvatures=args.curvatures,
     )
     return 0
 

@@ -354,6 +354,7 @@ def estimate_files(
     precision: str = "auto",
     patch_neighbors: int | str = "auto",
     one_cloud: bool = False,
+    curvatures: bool = False,
 ) -> RunSummary:
     """Normals of point files, each its own cloud, written next to everything each file held.
 
@@ -373,6 +374,8 @@ def estimate_files(
         one_cloud: take the files as one cloud (the tiles of one survey: neighbourhoods cross
             their borders, as :func:`estimate_cloud` does), each written from its part; a file
             that cannot be read then stops the run. Default: each file is its own cloud.
+        curvatures: also write the principal curvatures k1 >= k2 (as ``graphfit estimate
+            --curvatures`` does; :mod:`graphfit.distributed.outputs`).
         client, tile_points, model, batch_size, num_threads, orient, viewpoint, direction,
             progress, precision, patch_neighbors: as in :func:`estimate_normals`.
 
@@ -406,7 +409,7 @@ def estimate_files(
         list(zip(paths, outputs, strict=True)), owner, client=client, tile_points=tile_points,
         model=model, batch_size=batch_size, num_threads=num_threads, orient=orient,
         viewpoint=viewpoint, direction=direction, progress=progress, precision=precision,
-        patch_neighbors=patch_neighbors, one_cloud=one_cloud,
+        patch_neighbors=patch_neighbors, one_cloud=one_cloud, curvatures=curvatures,
     )  # fmt: skip
 
 
@@ -425,6 +428,7 @@ def estimate_file_pairs(
     precision: str = "auto",
     patch_neighbors: int | str = "auto",
     one_cloud: bool = False,
+    curvatures: bool = False,
 ) -> RunSummary:
     """:func:`estimate_files` with every output named: ``pairs`` of (input, output) paths
     (what ``graphfit estimate`` computes from its arguments). An output in the input's format
@@ -448,7 +452,7 @@ def estimate_file_pairs(
         pairs, owner, client=client, tile_points=tile_points, model=model,
         batch_size=batch_size, num_threads=num_threads, orient=orient, viewpoint=viewpoint,
         direction=direction, progress=progress, precision=precision,
-        patch_neighbors=patch_neighbors, one_cloud=one_cloud,
+        patch_neighbors=patch_neighbors, one_cloud=one_cloud, curvatures=curvatures,
     )  # fmt: skip
 
 
@@ -470,7 +474,7 @@ def _output_format(source: Path, target: Path, owner: str) -> str:
 
 def _estimate_pairs(
     pairs, owner: str, *, client, tile_points, model, batch_size, num_threads, orient,
-    viewpoint, direction, progress, precision, patch_neighbors, one_cloud,
+    viewpoint, direction, progress, precision, patch_neighbors, one_cloud, curvatures,
 ):  # fmt: skip
     """Checks every output, then runs the files each as its own cloud, their tasks together on
     the cluster (a file that fails is reported after the others are written), or all of them
@@ -483,7 +487,7 @@ def _estimate_pairs(
         formats.append(_output_format(source, target, owner))
     checkpoint = _checkpoint(model, owner)
     options = default_options(
-        batch_size, num_threads, precision, False, orient, viewpoint, direction
+        batch_size, num_threads, precision, curvatures, orient, viewpoint, direction
     )
     if one_cloud:
         sources = [open_source(path) for path, _ in pairs]
@@ -555,16 +559,28 @@ def _write_files(run: CloudRun, outputs: list[Path], formats: list[str]) -> RunS
     job = run.job
     folder = job.work_dir / job.key()
     folder.mkdir(parents=True, exist_ok=True)
-    normals = np.lib.format.open_memmap(
-        folder / "normals.npy", mode="w+", dtype=np.float64, shape=(total, 3)
-    )
+    normals = _gathered(folder / "normals.npy", (total, 3))
+    wanted = job.options["return_curvatures"]
+    curvatures = _gathered(folder / "curvatures.npy", (total, 2)) if wanted else None
     for result in results:
         normals[result["indices"]] = result["normals"]
+        if wanted:
+            curvatures[result["indices"]] = result["curvatures"]
     offset = 0
     for source, output, output_format in zip(job.sources, outputs, formats, strict=True):
-        write_output(source, output, normals[offset : offset + source.count], output_format)
+        part = slice(offset, offset + source.count)
+        write_output(source, output, normals[part], output_format,
+                     None if curvatures is None else curvatures[part])  # fmt: skip
         offset += source.count
         summary.outputs.append(output)
-    del normals
+    del normals, curvatures
     remove_work(job.work_dir)
     return summary
+
+
+def _gathered(path: Path, shape: tuple[int, int]) -> np.ndarray:
+    """A float64 array of ``shape`` for a run's results: memory-mapped at ``path``, in memory
+    when empty (a file cannot map zero bytes)."""
+    if not shape[0]:
+        return np.zeros(shape)
+    return np.lib.format.open_memmap(path, mode="w+", dtype=np.float64, shape=shape)
