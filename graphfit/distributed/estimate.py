@@ -87,29 +87,32 @@ def _run_to_array(
     folder = Path(work_dir).absolute() if kept else temporary_folder(None)
     folder.mkdir(parents=True, exist_ok=True)
     try:
-        wanted_path = positions = None
-        rows = np.arange(total)
+        wanted_path = rows = positions = None  # rows: the sorted requested indices, if any
         if indices is not None:
             rows, positions = _wanted(indices, total, owner)
-            wanted_path = str(folder / "wanted.npy")
+            wanted_path = folder / "wanted.npy"
             np.save(wanted_path, rows)
         job = CloudJob(
             tuple(sources), tile_points, _checkpoint(model, owner), patch_neighbors,
-            options, orient, wanted_path, folder,
+            options, orient, None if wanted_path is None else str(wanted_path), folder,
         )  # fmt: skip
-        normals = np.zeros((len(rows), 3))
-        curvatures = np.zeros((len(rows), 2))
-        if len(rows):
+        count = total if rows is None else len(rows)
+        normals = np.zeros((count, 3))
+        curvatures = np.zeros((count, 2))
+        if count:
             with connected(client, owner) as own:
                 results, summary, _ = run_cloud(own, job, progress, owner)
             for result in results:
-                where = np.searchsorted(rows, result["indices"])
+                where = (
+                    result["indices"] if rows is None else np.searchsorted(rows, result["indices"])
+                )
                 normals[where] = result["normals"]
                 curvatures[where] = result["curvatures"]
             if progress:
                 print(summary.line())
             remove_work(folder / job.key())
-        if positions is not None:
+        if wanted_path is not None:
+            wanted_path.unlink()
             normals, curvatures = normals[positions], curvatures[positions]
         return (normals, curvatures) if return_curvatures else normals
     finally:
