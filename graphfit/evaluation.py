@@ -44,10 +44,13 @@ from graphfit.baselines import (
     classical_normals,
 )
 from graphfit.data.meshes import SETTINGS
+from graphfit.data.patches import make_patches, to_world_frame
 from graphfit.data.pcpnet import PointCloudShape, read_shape, read_shape_list
-from graphfit.inference import estimate_normals, required_points
+from graphfit.inference import estimate_normals, patch_sampling, required_points
+from graphfit.inputs import normalise_cloud
 from graphfit.metrics import PGP_THRESHOLDS_DEG, pgp, rmse_deg
 from graphfit.nn import GraphFit
+from graphfit.ops import KDTree, jet_fit
 
 __all__ = [
     "AVERAGE",
@@ -67,6 +70,9 @@ __all__ = [
 
 #: Key of the learned model's scores in :attr:`ShapeResult.scores`.
 MODEL_KEY = "model"
+#: Score key of the unweighted jet (the model's order, no offsets) on the model's own patches:
+#: the model's row minus this one is what the learned weights and offsets add.
+PATCH_JET_KEY = "jet_on_model_patches"
 #: Column / key of the mean over settings (the headline number).
 AVERAGE = "average"
 #: Patches per model forward pass. The paper's model holds (B, 128, 500, 40) float32 edge
@@ -230,6 +236,8 @@ class EvaluationReport:
         ks: the classical neighbourhood sizes (ascending; empty without classical methods).
         methods: the classical methods (empty if none were run).
         has_model: whether a learned model was evaluated (scores under :data:`MODEL_KEY`).
+        has_patch_jet: whether the unweighted jet on the model's patches was evaluated too
+            (scores under :data:`PATCH_JET_KEY`; :func:`evaluate` does with every model).
 
     Raises:
         ValueError: no shapes, a shape missing a score for the model or one (method, k),
@@ -240,6 +248,7 @@ class EvaluationReport:
     ks: tuple[int, ...]
     methods: tuple[str, ...]
     has_model: bool
+    has_patch_jet: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "shapes", tuple(self.shapes))
@@ -273,6 +282,7 @@ class EvaluationReport:
     def keys(self) -> tuple[str, ...]:
         """Score keys: :data:`MODEL_KEY` (if a model was evaluated), then every classical key."""
         model = (MODEL_KEY,) if self.has_model else ()
+        model += (PATCH_JET_KEY,) if self.has_patch_jet else ()
         return model + tuple(classical_key(m, k) for m in self.methods for k in self.ks)
 
     @property
@@ -370,6 +380,7 @@ class EvaluationReport:
             "format": _JSON_FORMAT,
             "version": _JSON_VERSION,
             "has_model": self.has_model,
+            "has_patch_jet": self.has_patch_jet,
             "methods": list(self.methods),
             "ks": list(self.ks),
             "settings": list(self.settings),
@@ -395,6 +406,7 @@ class EvaluationReport:
             ks=tuple(data["ks"]),
             methods=tuple(data["methods"]),
             has_model=bool(data["has_model"]),
+            has_patch_jet=bool(data.get("has_patch_jet", False)),
         )
 
     def to_json(self, path: str | os.PathLike[str]) -> None:
@@ -434,6 +446,11 @@ def _format_table(report: EvaluationReport) -> str:
     rows: dict[str, dict[str, Scores]] = {}
     if report.has_model:
         rows["model"] = {**report.setting_scores(MODEL_KEY), AVERAGE: report.average(MODEL_KEY)}
+    if report.has_patch_jet:
+        rows["jet, model's patches"] = {
+            **report.setting_scores(PATCH_JET_KEY),
+            AVERAGE: report.average(PATCH_JET_KEY),
+        }
     choices: dict[str, dict[str, BestChoice]] = {}
     if report.methods:
         choices["best classical"] = report.best_classical()
@@ -476,6 +493,11 @@ def _format_table(report: EvaluationReport) -> str:
         lines.append("Best k and best classical: chosen per setting on these shapes (an oracle).")
     if report.has_model and choices:
         lines.append("model vs best: 1 - RMSE(model) / RMSE(best classical); > 0: model better.")
+    if report.has_patch_jet:
+        lines.append(
+            "jet, model's patches: the model's jet order fitted with uniform weights and no "
+            "offsets to the model's own patches (what the network adds is the difference)."
+        )
     return "\n".join(lines)
 
 
@@ -519,6 +541,20 @@ def _check_shape_size(shape: PointCloudShape, needed: int, what: str) -> None:
         )
 
 
+def _patch_jet_normals(
+    points: np.ndarray, indices: np.ndarray, model: GraphFit, patch_neighbors: int | str
+) -> np.ndarray:
+    """(Q, 3) normals of the unweighted jet of the model's order on the patches the model gets
+    at ``indices`` (the same sampling, cloud normalisation and PCA frames), in world axes."""
+    sampling = patch_sampling(points, model=model, patch_neighbors=patch_neighbors)
+    normalised, _ = normalise_cloud(np.asarray(points, dtype=np.float64))
+    tree = KDTree(torch.from_numpy(normalised).float())
+    patches = make_patches(tree, torch.from_numpy(indices), *sampling)
+    weights = patches.points.new_ones(patches.points.shape[:2])
+    local = jet_fit(patches.points, weights, model.config.jet_order).normal  # patch frame
+    return to_world_frame(local, patches.rotation).numpy()
+
+
 def _evaluate_shape(
     shape: PointCloudShape,
     setting: str,
@@ -552,6 +588,8 @@ def _evaluate_shape(
         )
         seconds[MODEL_KEY] = time.perf_counter() - start
         scores[MODEL_KEY] = Scores.of(normals, gt)
+        patch_jet = _patch_jet_normals(shape.points, indices, model, patch_neighbors)
+        scores[PATCH_JET_KEY] = Scores.of(patch_jet, gt)
     if methods:
         start = time.perf_counter()
         sweep = classical_normals(shape.points, indices, ks, methods, tree=build_tree(shape.points))
@@ -666,4 +704,5 @@ def evaluate(
                 patch_neighbors,
             )
         )
-    return EvaluationReport(tuple(results), ks, methods, model is not None)
+    has_model = model is not None
+    return EvaluationReport(tuple(results), ks, methods, has_model, has_patch_jet=has_model)

@@ -7,10 +7,12 @@ import numpy as np
 import pytest
 
 from graphfit.data.meshes import SETTINGS
-from graphfit.data.pcpnet import write_shape, write_shape_list
+from graphfit.data.pcpnet import read_shape, write_shape, write_shape_list
 from graphfit.evaluation import (
     AVERAGE,
+    DEFAULT_BATCH_SIZE,
     MODEL_KEY,
+    PATCH_JET_KEY,
     EvaluationReport,
     Scores,
     ShapeResult,
@@ -142,9 +144,30 @@ def test_model_only_evaluation(tmp_path, rng):
         classical=False,
         progress=False,
     )
-    assert report.keys == (MODEL_KEY,) and report.ks == () and report.methods == ()
+    assert report.keys == (MODEL_KEY, PATCH_JET_KEY) and report.ks == () and report.methods == ()
     assert 0.0 <= report.average(MODEL_KEY).rmse <= 90.0
     assert "best classical" not in report.format_table()
+
+
+def test_unweighted_jet_on_the_model_patches(tmp_path, rng):
+    """The row that separates the network's gain from its patch choice: an unweighted jet of the
+    model's order on the model's own patches; on a clean sphere a cubic jet is nearly exact
+    (measured: 0.004 degrees), whatever the untrained network does. It survives JSON, and a
+    report written before the row existed still loads."""
+    points, normals = sphere_and_ellipsoid(rng)["sphere"]
+    write_shape(tmp_path, "ball_clean", points, normals, eval_indices=np.arange(64))
+    model = GraphFit(GraphFitConfig.tiny())
+    report = evaluate(tmp_path, ["ball_clean"], model=model, classical=False, progress=False)
+    assert report.has_patch_jet
+    assert report.average(PATCH_JET_KEY).rmse < 0.05
+    assert "jet, model's patches" in report.format_table()
+    again = EvaluationReport.from_dict(report.to_dict())
+    assert again.average(PATCH_JET_KEY) == report.average(PATCH_JET_KEY)
+    old = report.to_dict()
+    del old["has_patch_jet"]
+    for shape in old["shapes"]:
+        del shape["scores"][PATCH_JET_KEY]
+    assert EvaluationReport.from_dict(old).keys == (MODEL_KEY,)
 
 
 def test_patch_neighbors_reaches_the_model(tmp_path, rng):
@@ -164,7 +187,10 @@ def test_patch_neighbors_reaches_the_model(tmp_path, rng):
             progress=False,
             patch_neighbors=support,
         )
-        estimate = estimate_normals(points, indices, model, progress=False, patch_neighbors=support)
+        estimate = estimate_normals(  # the same points and batches (bfloat16 rounds them)
+            read_shape(tmp_path, "egg_clean").points, indices, model, progress=False,
+            patch_neighbors=support, batch_size=DEFAULT_BATCH_SIZE,
+        )  # fmt: skip
         scores[support] = report.average(MODEL_KEY).rmse
         assert scores[support] == pytest.approx(Scores.of(estimate, normals[indices]).rmse)
     assert abs(scores[32] - scores[96]) > 0.1
