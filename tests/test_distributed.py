@@ -4,6 +4,7 @@ killed worker and an interrupted run, and write every file they can."""
 import os
 import re
 import signal
+import struct
 import sys
 from pathlib import Path
 
@@ -439,6 +440,31 @@ def test_an_empty_file_gives_an_empty_output(client, checkpoint, tmp_path):
     summary = gd.estimate_files([tmp_path / "empty.npy"], tmp_path / "out", client=client,
                                 model=checkpoint, progress=False)  # fmt: skip
     assert summary.points == 0 and np.load(tmp_path / "out" / "empty.npy").shape == (0, 6)
+
+
+# Byte offset of "Max X" (then "Min X") in a LAS 1.2 public header block.
+LAS_MAX_X_OFFSET = 179
+
+
+def test_a_las_header_whose_bounds_hide_points_is_an_error(client, checkpoint, tmp_path):
+    """Two files as one cloud, the first with a header that claims a tenth of its extent: the
+    tiles that miss its points make the run fail, naming the files, instead of zeros."""
+    points = ellipsoid(3000, seed=19)
+    order = np.argsort(points[:, 0])
+    write_las(tmp_path / "a.las", points[order[:1500]])
+    write_las(tmp_path / "b.las", points[order[1500:]])
+    data = bytearray((tmp_path / "a.las").read_bytes())
+    max_x, min_x = struct.unpack_from("<2d", data, LAS_MAX_X_OFFSET)
+    struct.pack_into("<d", data, LAS_MAX_X_OFFSET, min_x + 0.1 * (max_x - min_x))
+    (tmp_path / "a.las").write_bytes(bytes(data))
+    assert laspy.open(str(tmp_path / "a.las")).header.maxs[0] < max_x
+    with pytest.raises(
+        ValueError,
+        match=r"graphfit.distributed: the tiles computed [\d,]+ of the 3,000 points of .*a.las, "
+        r".*b.las: do the files' header bounds hold all their points\?",
+    ):
+        gd.estimate_cloud([tmp_path / "a.las", tmp_path / "b.las"], client=client,
+                          tile_points=TILE_POINTS, model=checkpoint, progress=False)  # fmt: skip
 
 
 def test_npy_outputs_keep_every_column(client, checkpoint, tmp_path):

@@ -338,7 +338,22 @@ class CloudRun:
 
     def finish(self) -> tuple["TileResults", RunSummary, int]:
         """``(results, summary, total)`` once every tile is done: the tiles'
-        :class:`TileResults` (with their MST signs), the :class:`RunSummary`, the points."""
+        :class:`TileResults` (with their MST signs), the :class:`RunSummary`, the points.
+
+        Raises:
+            ValueError: if the tiles did not compute every requested point (a LAS header
+                whose bounds do not hold all its points hides them from the tiles' reads):
+                never a result with normals missing.
+        """
+        wanted = self.job.wanted
+        expected = self.total_points if wanted is None else len(np.load(wanted, mmap_mode="r"))
+        if self.summary.points != expected:
+            names = ", ".join(source.path for source in self.job.sources)
+            raise ValueError(
+                f"graphfit.distributed: the tiles computed {self.summary.points:,} of the "
+                f"{expected:,} points of {names}: do the files' header bounds hold all their "
+                "points?"
+            )
         results = TileResults(self._paths)
         if self.job.orient == "mst" and self._paths:
             cell_tiles = np.full(self.counts.shape[0], -1, dtype=np.int64)
