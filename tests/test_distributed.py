@@ -181,6 +181,16 @@ def test_viewpoint_and_direction_orientation_are_exact_in_tiles(client, checkpoi
         orient="viewpoint", viewpoint=viewpoint,
     )  # fmt: skip
     assert np.degrees(np.arccos(np.clip((normals * expected).sum(1), -1, 1))).max() < 1e-3
+    # a viewpoint per point (a scanner's trajectory), with curvatures that flip along
+    viewpoints = points + np.random.default_rng(4).normal(size=points.shape)
+    expected, expected_curvatures = single_call(points, model, orient="viewpoint",
+                                                viewpoint=viewpoints, return_curvatures=True)  # fmt: skip
+    normals, curvatures = gd.estimate_normals(
+        points, client=client, tile_points=TILE_POINTS, model=checkpoint, progress=False,
+        orient="viewpoint", viewpoint=viewpoints, return_curvatures=True,
+    )  # fmt: skip
+    assert np.degrees(np.arccos(np.clip((normals * expected).sum(1), -1, 1))).max() < 1e-3
+    np.testing.assert_allclose(curvatures, expected_curvatures, rtol=1e-4, atol=1e-3)
     direction = np.array([1.0, 2.0, 0.5])
     expected = single_call(points, model, orient="direction", direction=direction)
     normals = gd.estimate_normals(
@@ -545,7 +555,7 @@ ARRAY = ellipsoid(500)
         (ARRAY, {"orient": "up"}, ValueError, r"expected orient None or one of \('viewpoint', 'direction', 'mst'\), got 'up'"),
         (ARRAY, {"orient": "viewpoint"}, ValueError, r"orient='viewpoint' needs viewpoint=\(x, y, z\), got None"),
         (ARRAY, {"viewpoint": (0, 0, 1)}, ValueError, "viewpoint is only used with orient='viewpoint', got orient=None"),
-        (ARRAY, {"orient": "viewpoint", "viewpoint": np.zeros((500, 3))}, ValueError, r"expected one viewpoint of shape \(3,\) \(tiles take no per-point viewpoints\), got shape \(500, 3\)"),
+        (ARRAY, {"orient": "viewpoint", "viewpoint": np.zeros((7, 3))}, ValueError, r"expected viewpoint of shape \(3,\) or \(500, 3\) \(one per point\), got shape \(7, 3\)"),
         (ARRAY, {"orient": "direction", "direction": (0, 0, 0)}, ValueError, r"expected a finite non-zero direction, got \[0.0, 0.0, 0.0\]"),
         (ARRAY, {"precision": "half"}, ValueError, r"expected precision in \('auto', 'float32', 'bfloat16'\), got 'half'"),
         (ARRAY, {"client": 2.0}, TypeError, "expected client as None, a number of local workers, a dask.distributed.Client or a scheduler address such as 'tcp://host:8786', got float"),
@@ -588,6 +598,8 @@ def test_file_errors(client, tmp_path):
         gd.estimate_file_pairs([(tmp_path / "a.npy", tmp_path / "a.ply")], client=client)
     with pytest.raises(ValueError, match=pairs + "expected at least one input file, got none"):
         gd.estimate_file_pairs([], client=client)
+    with pytest.raises(ValueError, match=r"graphfit.distributed.estimate_cloud: expected one viewpoint of shape \(3,\) \(per-point viewpoints: graphfit.distributed.estimate_normals\), got shape \(500, 3\)"):  # fmt: skip
+        gd.estimate_cloud([tmp_path / "a.npy"], client=client, orient="viewpoint", viewpoint=ARRAY)
     with pytest.raises(ValueError, match="graphfit.distributed.estimate_cloud: expected tile_points as an int >= 1, got 2.5"):  # fmt: skip
         gd.estimate_cloud([tmp_path / "a.npy"], client=client, tile_points=2.5)
 

@@ -25,8 +25,10 @@ from graphfit.distributed.runner import (
     wait_for_tiles,
 )
 from graphfit.distributed.sources import CHUNK_POINTS, open_source
+from graphfit.distributed.tiles import flip_curvatures
 from graphfit.inference import DEFAULT_BATCH_SIZE
 from graphfit.nn import GraphFit
+from graphfit.orient import check_orientation, orient_normals
 
 __all__ = [
     "OUTPUT_FORMATS",
@@ -164,8 +166,8 @@ def estimate_normals(
         model: None (the shipped model) or the path of a checkpoint
             (:func:`graphfit.nn.save_checkpoint`): every worker loads it once.
         batch_size, orient, viewpoint, direction, return_curvatures, precision,
-            patch_neighbors: as in :func:`graphfit.estimate_normals` (one viewpoint for the
-            whole cloud).
+            patch_neighbors: as in :func:`graphfit.estimate_normals` (a viewpoint per point
+            too: those normals are oriented in this process, once gathered).
         num_threads: torch threads per task (default 1: one task per worker thread).
         progress: a progress bar over tiles and a one-line summary (points, tiles, seconds,
             normals/s); default None: only when stderr is a terminal.
@@ -191,13 +193,23 @@ def estimate_normals(
             f"{owner}: expected points_per_pass = 1 (its greedy cover of the points spans the "
             f"whole cloud), got {points_per_pass!r}"
         )
+    # One viewpoint per requested point: the tiles leave the normals unoriented and this
+    # process orients them, on the float64 points, as one call does.
+    per_point = orient == "viewpoint" and viewpoint is not None and np.ndim(viewpoint) == 2
+    if per_point:
+        requested = len(array) if indices is None else len(np.asarray(indices))
+        viewpoints, _ = check_orientation(
+            orient, viewpoint, direction, requested, name="orient", owner=owner
+        )
+    tiled_orient, tiled_viewpoint = (None, None) if per_point else (orient, viewpoint)
     check_options(
-        owner, tile_points=tile_points, batch_size=batch_size, orient=orient,
-        viewpoint=viewpoint, direction=direction, precision=precision,
+        owner, tile_points=tile_points, batch_size=batch_size, orient=tiled_orient,
+        viewpoint=tiled_viewpoint, direction=direction, precision=precision,
     )  # fmt: skip
     options = default_options(
-        batch_size, num_threads, precision, return_curvatures, orient, viewpoint, direction
-    )
+        batch_size, num_threads, precision, return_curvatures, tiled_orient, tiled_viewpoint,
+        direction,
+    )  # fmt: skip
     kept = work_dir is not None
     folder = Path(work_dir).absolute() if kept else temporary_folder(None)
     folder.mkdir(parents=True, exist_ok=True)
@@ -206,17 +218,26 @@ def estimate_normals(
         source = open_source(points_file)
         result = _run_to_array(
             client, [source], indices, owner=owner, work_dir=folder, tile_points=tile_points,
-            model=model, patch_neighbors=patch_neighbors, orient=orient, progress=progress,
-            return_curvatures=return_curvatures, options=options,
+            model=model, patch_neighbors=patch_neighbors, orient=tiled_orient,
+            progress=progress, return_curvatures=return_curvatures, options=options,
         )  # fmt: skip
         if points_file.parent == folder:  # the copy is not needed once the run is done
             points_file.unlink()
     finally:
         if not kept:
             remove_work(folder)
+    normals, curvatures = result if return_curvatures else (result, None)
+    if per_point:
+        rows = slice(None) if indices is None else np.asarray(indices)
+        oriented = orient_normals(
+            np.asarray(array[rows], dtype=np.float64), normals, "viewpoint", viewpoint=viewpoints
+        )
+        if return_curvatures:
+            curvatures = flip_curvatures(curvatures, (oriented * normals).sum(1) < 0)
+        normals = oriented
     if return_curvatures:
-        return tuple(_like(values, points) for values in result)
-    return _like(result, points)
+        return _like(normals, points), _like(curvatures, points)
+    return _like(normals, points)
 
 
 def _as_array(points, owner: str) -> np.ndarray:

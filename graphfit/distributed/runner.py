@@ -223,8 +223,8 @@ def check_options(
         raise ValueError(f"{owner}: orient='viewpoint' needs viewpoint=(x, y, z), got None")
     if viewpoint is not None and np.shape(viewpoint) != (3,):
         raise ValueError(
-            f"{owner}: expected one viewpoint of shape (3,) (tiles take no per-point "
-            f"viewpoints), got shape {np.shape(viewpoint)}"
+            f"{owner}: expected one viewpoint of shape (3,) (per-point viewpoints: "
+            f"graphfit.distributed.estimate_normals), got shape {np.shape(viewpoint)}"
         )
     check_orientation(orient, viewpoint, direction, 1, name="orient", owner=owner)
     resolve_precision(owner, precision)
