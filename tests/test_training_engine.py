@@ -111,6 +111,17 @@ def test_auto_precision_follows_the_cpu_flags(monkeypatch, tmp_path):
     native_bfloat16.cache_clear()
 
 
+def test_auto_precision_on_other_devices():
+    """On a CUDA device "auto" asks the GPU (here: none, so float32); a device without autocast
+    (meta) gets float32; explicit choices stay as they are on every device."""
+    expected_cuda = (
+        "bfloat16" if torch.cuda.is_available() and torch.cuda.is_bf16_supported() else "float32"
+    )
+    assert resolve_precision("test", "auto", "cuda") == expected_cuda
+    assert resolve_precision("test", "auto", torch.device("meta")) == "float32"
+    assert resolve_precision("test", "bfloat16", "meta") == "bfloat16"
+
+
 def test_explicit_precisions_and_errors():
     assert resolve_precision("owner", "float32") == "float32"
     assert resolve_precision("owner", "bfloat16") == "bfloat16"

@@ -36,18 +36,24 @@ def native_bfloat16() -> bool:
     return any(flag in flags for flag in _BFLOAT16_FLAGS)
 
 
-def resolve_precision(owner: str, precision: object) -> str:
-    """``precision`` as "float32" or "bfloat16": "auto" becomes bfloat16 where the CPU has it
-    natively (:func:`native_bfloat16`), float32 elsewhere.
+def resolve_precision(owner: str, precision: object, device: torch.device | str = "cpu") -> str:
+    """``precision`` as "float32" or "bfloat16": "auto" becomes bfloat16 where ``device``
+    multiplies it natively (a CPU with :func:`native_bfloat16`, a CUDA GPU that supports it),
+    float32 elsewhere.
 
     Raises:
         ValueError: for anything but one of :data:`PRECISIONS`, naming ``owner``.
     """
     if precision not in PRECISIONS:
         raise ValueError(f"{owner}: expected precision in {PRECISIONS}, got {precision!r}")
-    if precision == "auto":
-        return "bfloat16" if native_bfloat16() else "float32"
-    return precision
+    if precision != "auto":
+        return precision
+    kind = torch.device(device).type
+    if kind == "cuda":
+        native = torch.cuda.is_available() and torch.cuda.is_bf16_supported()
+    else:
+        native = kind == "cpu" and native_bfloat16()
+    return "bfloat16" if native else "float32"
 
 
 def autocast_for(precision: str, device: torch.device) -> contextlib.AbstractContextManager:
