@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-import graphfit.training as train_module
+import graphfit.training.loop as train_module
 from graphfit.data.meshes import SETTINGS
 from graphfit.data.pcpnet import read_shape, read_shape_list, write_shape
 from graphfit.metrics import angle_errors_deg

@@ -50,7 +50,7 @@ def _demo(args: argparse.Namespace) -> int:
 
 
 def _prepare_data(args: argparse.Namespace) -> int:
-    from graphfit.training import prepare_dataset
+    from graphfit.data.prepare import prepare_dataset
 
     summary = prepare_dataset(
         args.meshes,

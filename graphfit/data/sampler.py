@@ -1,0 +1,170 @@
+"""Random training patches with their ground truth, from a list of PCPNet-format shapes.
+
+:class:`PatchSampler` reads the shapes once and makes patches exactly as inference does
+(:func:`graphfit.data.make_patches`); :class:`PatchBatch` is what a training step consumes.
+"""
+
+import os
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, NamedTuple
+
+import torch
+from torch import Tensor
+
+from graphfit.data.patches import make_patches, to_patch_frame
+from graphfit.data.pcpnet import read_shape
+from graphfit.ops import KDTree
+
+if TYPE_CHECKING:  # the data layer reads only the patch sizes of a model's config
+    from graphfit.nn.config import GraphFitConfig
+
+__all__ = ["PatchBatch", "PatchSampler"]
+
+
+class PatchBatch(NamedTuple):
+    """Model inputs and ground truth for B patches, all in each patch's frame.
+
+    Attributes:
+        points: (B, P, 3) float32 patch points (see :func:`graphfit.data.make_patches`).
+        gt_normal: (B, 3) float32 ground-truth normal of the query point, in the patch frame.
+        gt_neighbor_normals: (B, P, 3) float32 ground-truth normals of the patch points.
+        rotation: (B, 3, 3) float32 patch frames: world vector = rotation @ patch vector.
+        shape_index: (B,) int64 index of the patch's shape in the sampler's list.
+        point_index: (B,) int64 index of the query point in its shape.
+    """
+
+    points: Tensor
+    gt_normal: Tensor
+    gt_neighbor_normals: Tensor
+    rotation: Tensor
+    shape_index: Tensor
+    point_index: Tensor
+
+    def to(self, device: torch.device | str) -> "PatchBatch":
+        """The batch with every tensor on ``device``."""
+        return PatchBatch(*(tensor.to(device) for tensor in self))
+
+
+class PatchSampler:
+    """Random training patches from a list of PCPNet shapes, driven by an explicit generator.
+
+    The shapes are read once and a float32 :class:`graphfit.ops.KDTree` is built per shape once.
+    Each patch is a uniformly random (shape, point) pair, so every shape gets the same number of
+    patches on average (as in the paper); the patch is made by
+    :func:`graphfit.data.make_patches` exactly as at inference.
+
+    Args:
+        root: the dataset folder.
+        names: shape names in ``root`` (at least one); each shape needs normals and at least
+            ``model_config.neighbors_per_patch`` points.
+        model_config: gives ``points_per_patch`` (P) and ``neighbors_per_patch`` (K).
+        generator: a CPU ``torch.Generator``, the only source of randomness; its state is the
+            sampler's state.
+
+    Raises:
+        TypeError: ``generator`` is not a CPU torch.Generator.
+        ValueError: no names, a shape without normals, or with fewer than K points; the reader's
+            errors for missing or malformed files.
+    """
+
+    def __init__(
+        self,
+        root: str | os.PathLike[str],
+        names: Sequence[str],
+        model_config: "GraphFitConfig",
+        generator: torch.Generator,
+    ) -> None:
+        if not isinstance(generator, torch.Generator) or generator.device.type != "cpu":
+            raise TypeError(f"PatchSampler: expected a CPU torch.Generator, got {generator!r}")
+        if not names:
+            raise ValueError("PatchSampler: expected at least one shape name, got none")
+        self.names = list(names)
+        self.generator = generator
+        self.points_per_patch = model_config.points_per_patch
+        self.neighbors = model_config.neighbors_per_patch
+        self._trees: list[KDTree] = []
+        normals: list[Tensor] = []
+        self._eval_indices: list[Tensor | None] = []
+        for name in self.names:
+            shape = read_shape(root, name)
+            if shape.normals is None:
+                raise ValueError(
+                    f"PatchSampler: shape {name!r} in {root} has no normals ({name}.normals), "
+                    "which training needs as ground truth"
+                )
+            if len(shape.points) < self.neighbors:
+                raise ValueError(
+                    f"PatchSampler: expected shapes of at least neighbors_per_patch = "
+                    f"{self.neighbors} points, got {len(shape.points)} in shape {name!r}"
+                )
+            self._trees.append(KDTree(torch.from_numpy(shape.points)))
+            normals.append(torch.from_numpy(shape.normals))
+            indices = shape.eval_indices
+            self._eval_indices.append(None if indices is None else torch.from_numpy(indices))
+        # All normals in one tensor, so that the ground truth of a batch is one gather.
+        self._normals = torch.cat(normals)  # (sum N, 3)
+        self._counts = torch.tensor([len(n) for n in normals])  # (S,) points per shape
+        self._offsets = self._counts.cumsum(0) - self._counts  # (S,) first row of each shape
+
+    def __len__(self) -> int:
+        """Number of shapes."""
+        return len(self.names)
+
+    def sample(self, batch_size: int) -> PatchBatch:
+        """Draws ``batch_size`` uniformly random (shape, point) pairs and makes their patches."""
+        shape_index = torch.randint(len(self.names), (batch_size,), generator=self.generator)
+        uniform = torch.rand(batch_size, generator=self.generator, dtype=torch.float64)
+        sizes = self._counts[shape_index].double()
+        # u < 1, but u * N can round up to N in float64: clamp to the last point.
+        point_index = torch.minimum(uniform * sizes, sizes - 1).long()
+        return self.patches(shape_index, point_index)
+
+    def fixed_patches(self, count: int) -> PatchBatch:
+        """A fixed set of ``count`` patches (e.g. for validation), spread equally over shapes.
+
+        Patch i belongs to shape ``i % len(self)``; its query is drawn from the shape's
+        evaluation points (``.pidx``) if it has them, else from all points, without repetition
+        while the shape has enough candidates.
+        """
+        shape_index = torch.arange(count) % len(self.names)
+        point_index = torch.empty(count, dtype=torch.int64)
+        for shape in range(min(count, len(self.names))):
+            rows = (shape_index == shape).nonzero()[:, 0]
+            candidates = self._eval_indices[shape]
+            available = int(self._counts[shape]) if candidates is None else len(candidates)
+            if len(rows) <= available:
+                picks = torch.randperm(available, generator=self.generator)[: len(rows)]
+            else:
+                picks = torch.randint(available, (len(rows),), generator=self.generator)
+            point_index[rows] = picks if candidates is None else candidates[picks]
+        return self.patches(shape_index, point_index)
+
+    def patches(self, shape_index: Tensor, point_index: Tensor) -> PatchBatch:
+        """Patches and ground truth of given (shape, point) pairs, in the order given.
+
+        Args:
+            shape_index: (B,) int64 indices into the sampler's shapes.
+            point_index: (B,) int64 point indices of the respective shapes.
+        """
+        if len(shape_index) == 0:
+            raise ValueError("PatchSampler: expected at least one (shape, point) pair, got none")
+        # One make_patches call per shape present, in shape order; then back to the given order.
+        order = torch.argsort(shape_index, stable=True)
+        shapes, counts = torch.unique_consecutive(shape_index[order], return_counts=True)
+        pieces = [
+            make_patches(
+                self._trees[shape], point_index[rows], self.points_per_patch, self.neighbors
+            )
+            for shape, rows in zip(shapes.tolist(), order.split(counts.tolist()), strict=True)
+        ]
+        inverse = torch.empty_like(order)
+        inverse[order] = torch.arange(len(order))
+        points = torch.cat([piece.points for piece in pieces])[inverse]  # (B, P, 3)
+        rotation = torch.cat([piece.rotation for piece in pieces])[inverse]  # (B, 3, 3)
+        idx = torch.cat([piece.idx for piece in pieces])[inverse]  # (B, P) shape-local
+        offsets = self._offsets[shape_index]  # (B,) rows of the shapes in self._normals
+        gt_normal = to_patch_frame(self._normals[point_index + offsets], rotation)
+        gt_neighbor_normals = to_patch_frame(self._normals[idx + offsets[:, None]], rotation)
+        return PatchBatch(
+            points, gt_normal, gt_neighbor_normals, rotation, shape_index, point_index
+        )

@@ -1,0 +1,532 @@
+"""The run loop of :func:`train`: the run's length and schedule, its state, checkpoints and log.
+
+Everything a run writes goes into ``config.out_dir`` (see :mod:`graphfit.training`); a run
+resumed from ``last_state.pt`` repeats the uninterrupted one exactly.
+"""
+
+import csv
+import dataclasses
+import json
+import math
+import os
+import signal
+import subprocess
+import threading
+import time
+from pathlib import Path
+from typing import Any, NamedTuple, Self
+
+import numpy as np
+import torch
+from torch import Tensor
+from tqdm import tqdm
+
+from graphfit._version import __version__ as graphfit_version
+from graphfit.data.pcpnet import read_shape_list
+from graphfit.data.sampler import PatchSampler
+from graphfit.nn.config import _check_int
+from graphfit.nn.model import GraphFit, save_checkpoint
+from graphfit.nn.precision import resolve_precision
+from graphfit.training.config import (
+    FINE_TUNABLE_MODEL_FIELDS,
+    RUN_CONTROL_FIELDS,
+    Interval,
+    TrainConfig,
+)
+from graphfit.training.step import training_step, validate
+
+__all__ = [
+    "BEST_CHECKPOINT",
+    "CONFIG_FILE",
+    "LAST_CHECKPOINT",
+    "LOG_FILE",
+    "STATE_FILE",
+    "RunLength",
+    "run_length",
+    "train",
+]
+
+#: Files that :func:`train` writes inside ``out_dir``.
+LAST_CHECKPOINT = "last.pt"
+BEST_CHECKPOINT = "best.pt"
+STATE_FILE = "last_state.pt"
+LOG_FILE = "train_log.csv"
+CONFIG_FILE = "config.json"
+
+_STATE_FORMAT_VERSION = 1
+# Independent random streams derived from TrainConfig.seed, one per use.
+_MODEL_SEED_TAG = 0
+_SAMPLER_SEED_TAG = 1
+_SECONDS_PER_MINUTE = 60.0
+_SECONDS_PER_HOUR = 3600.0
+# Smoothing of the patches/s figure shown in the progress bar (exponential moving average).
+_RATE_SMOOTHING = 0.9
+_GIT_TIMEOUT_S = 5.0
+_LOG_COLUMNS = (
+    "step",
+    "epoch",
+    "lr",
+    "loss",
+    "normal",
+    "consistency",
+    "input_transform",
+    "feature_transform",
+    "seconds",
+)
+# graphfit/training/loop.py -> the folder holding the graphfit package (a git checkout or not).
+_SOURCE_ROOT_DEPTH = 2
+
+
+class RunLength(NamedTuple):
+    """The length of a run in steps (see :func:`run_length`)."""
+
+    steps_per_epoch: int
+    total_steps: int
+    milestone_steps: tuple[int, ...]
+
+
+def run_length(config: TrainConfig, train_shapes: int) -> RunLength:
+    """Steps per epoch, total steps and the steps at which the learning rate drops.
+
+    An epoch is ``ceil(train_shapes * patches_per_shape / batch_size)`` steps; a milestone
+    fraction f is the step ``round(f * total_steps)``. For ``configs/paper.toml`` and PCPNet's
+    32 training shapes: 125 steps per epoch, 75,000 steps, milestones 25,000 and 62,500 (epochs
+    200 and 500).
+
+    Args:
+        config: the run.
+        train_shapes: number of shapes in the training list, >= 1.
+    """
+    _check_int("run_length", "train_shapes", train_shapes, 1)
+    steps_per_epoch = math.ceil(train_shapes * config.patches_per_shape / config.batch_size)
+    total = config.epochs * steps_per_epoch
+    return RunLength(steps_per_epoch, total, tuple(round(f * total) for f in config.lr_milestones))
+
+
+def train(
+    config: TrainConfig,
+    *,
+    resume: str | os.PathLike[str] | None = None,
+    progress: bool = True,
+) -> Path:
+    """Trains a GraphFit model as ``config`` says; returns the path of the final checkpoint.
+
+    Adam at ``learning_rate`` on ``lr_schedule`` (stepped per step: the milestones' drops, or
+    cosine cycles with warm restarts), :func:`graphfit.losses.graphfit_loss` with the forward
+    pass in ``precision``, batches from a
+    :class:`PatchSampler` over the training list. The model is validated on a fixed set of
+    patches from the validation list (:func:`validate`) every ``validate_every`` and at the end;
+    checkpoints are written every ``checkpoint_every`` and at the end (see the module docstring
+    for the files). Each checkpoint's metadata holds the config dict, step, epoch, patches seen,
+    elapsed hours, device, torch and graphfit versions, the git hash (None outside a git
+    checkout, "-dirty" appended with local changes), the validation history and the best
+    validation RMSE.
+
+    The run stops early, after the current step, with a validation and a checkpoint, when
+    ``max_steps`` or ``max_hours`` is reached or on Ctrl-C (SIGINT; a second Ctrl-C interrupts at
+    once, raising KeyboardInterrupt). On CPU with one thread, a run is deterministic given the
+    config, and a resumed run repeats the uninterrupted one exactly.
+
+    Args:
+        config: the run.
+        resume: ``last_state.pt`` of an earlier run of the same config (or the folder holding
+            it): training continues from its step with the same weights, optimizer and
+            scheduler state, sampler generator, validation history and counters. Only the fields
+            in :data:`RUN_CONTROL_FIELDS` may differ from the saved config.
+        progress: show a tqdm progress bar (loss, patches/s, lr).
+
+    Returns:
+        ``out_dir / "last.pt"``, the checkpoint of the final weights; ``best.pt`` next to it is
+        the best validated one.
+
+    Raises:
+        TypeError: ``config`` is not a TrainConfig.
+        FileExistsError: ``out_dir`` already holds a run (``last_state.pt``) and ``resume`` is
+            None: runs are never overwritten.
+        FileNotFoundError: a missing resume state, list file or shape file.
+        ValueError: an unavailable device, a resume state of another config or format, data
+            errors (see :class:`PatchSampler`).
+        FloatingPointError: a non-finite loss (the last checkpoint stays as it was).
+    """
+    if not isinstance(config, TrainConfig):
+        raise TypeError(f"train: expected a TrainConfig, got {type(config).__name__}")
+    device = _resolve_device(config.device)
+    if resume is None and (Path(config.out_dir) / STATE_FILE).exists():
+        raise FileExistsError(
+            f"train: {Path(config.out_dir) / STATE_FILE} exists: pass resume= to continue that "
+            "run, or choose another out_dir"
+        )
+    state = None if resume is None else _load_state(Path(resume), config)
+    previous_threads = torch.get_num_threads()
+    if config.num_threads is not None:
+        torch.set_num_threads(config.num_threads)
+    try:
+        with _InterruptFlag() as interrupt:
+            return _Run(config, device, state, interrupt).run(progress)
+    finally:
+        torch.set_num_threads(previous_threads)
+
+
+def _lr_scheduler(
+    optimizer: torch.optim.Optimizer, config: TrainConfig, length: RunLength
+) -> torch.optim.lr_scheduler.LRScheduler:
+    """The run's learning-rate schedule, stepped once per training step."""
+    if config.lr_schedule == "step":
+        return torch.optim.lr_scheduler.MultiStepLR(
+            optimizer, list(length.milestone_steps), gamma=config.lr_gamma
+        )
+    cycle_epochs = config.lr_cycle_epochs or config.epochs
+    return torch.optim.lr_scheduler.CosineAnnealingWarmRestarts(
+        optimizer,
+        T_0=cycle_epochs * length.steps_per_epoch,
+        T_mult=config.lr_cycle_mult,
+        eta_min=config.lr_min,
+    )
+
+
+def _resolve_device(name: str) -> torch.device:
+    device = torch.device(name)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"train: device {name!r} requested but CUDA is not available")
+    return device
+
+
+def _derived_seed(seed: int, tag: int) -> int:
+    """A 63-bit seed for the stream ``tag`` of ``seed``: streams are independent."""
+    return int(np.random.SeedSequence([seed, tag]).generate_state(1, np.uint64)[0] >> 1)
+
+
+def _load_state(path: Path, config: TrainConfig) -> dict[str, Any]:
+    if path.is_dir():
+        path = path / STATE_FILE
+    if not path.is_file():
+        raise FileNotFoundError(f"train: resume state not found: {path}")
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    version = state.get("format_version") if isinstance(state, dict) else None
+    if version != _STATE_FORMAT_VERSION:
+        raise ValueError(
+            f"train: expected a {STATE_FILE} of format_version {_STATE_FORMAT_VERSION}, "
+            f"got {version!r} in {path}"
+        )
+    saved = TrainConfig.from_dict(state["train_config"])
+    differing = [
+        f.name
+        for f in dataclasses.fields(TrainConfig)
+        if f.name not in RUN_CONTROL_FIELDS and getattr(saved, f.name) != getattr(config, f.name)
+    ]
+    if differing:
+        details = ", ".join(
+            f"{name}: saved {getattr(saved, name)!r}, given {getattr(config, name)!r}"
+            for name in differing
+        )
+        raise ValueError(
+            f"train: cannot resume {path} with a different config ({details}); only "
+            f"{list(RUN_CONTROL_FIELDS)} may change"
+        )
+    return state
+
+
+def _initial_weights(config: TrainConfig) -> dict[str, Tensor]:
+    """The state dict of ``config.init_checkpoint``, checked to be a model of ``config.model``."""
+    path = Path(config.init_checkpoint)
+    if not path.is_file():
+        raise FileNotFoundError(f"train: init_checkpoint not found: {path}")
+    initial = GraphFit.from_checkpoint(path)
+    same_fields = {name: getattr(config.model, name) for name in FINE_TUNABLE_MODEL_FIELDS}
+    if dataclasses.replace(initial.config, **same_fields) != config.model:
+        raise ValueError(
+            f"train: init_checkpoint {path} holds a model of another config "
+            f"({initial.config}), expected {config.model} (up to the fields "
+            f"{list(FINE_TUNABLE_MODEL_FIELDS)})"
+        )
+    return initial.state_dict()
+
+
+def _git_hash() -> str | None:
+    """The commit of the source tree graphfit runs from, "-dirty" if modified, else None."""
+    root = Path(__file__).resolve().parents[_SOURCE_ROOT_DEPTH]
+
+    def git(*args: str) -> str:
+        done = subprocess.run(
+            ["git", *args], cwd=root, capture_output=True, text=True, timeout=_GIT_TIMEOUT_S
+        )
+        if done.returncode != 0:
+            raise subprocess.SubprocessError(done.stderr)
+        return done.stdout.strip()
+
+    try:
+        commit = git("rev-parse", "HEAD")
+        dirty = git("status", "--porcelain", "--untracked-files=no")
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return f"{commit}-dirty" if dirty else commit
+
+
+def _save_atomic(path: Path, write) -> None:
+    """Writes ``path`` through ``write(temporary_path)`` and a rename, so that an interruption
+    never leaves a truncated file behind."""
+    temporary = path.with_name(path.name + ".tmp")
+    write(temporary)
+    os.replace(temporary, path)
+
+
+class _InterruptFlag:
+    """Turns the first SIGINT (Ctrl-C) into a stop request; a second one interrupts at once.
+
+    Installed only in the main thread (Python delivers signals there); elsewhere it never fires.
+    """
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._installed = False
+        self._previous: Any = None
+
+    def __enter__(self) -> Self:
+        if threading.current_thread() is threading.main_thread():
+            self._previous = signal.signal(signal.SIGINT, self._handle)
+            self._installed = True
+        return self
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+
+    def __exit__(self, *exc: object) -> None:
+        if self._installed:
+            signal.signal(signal.SIGINT, self._previous)
+
+
+class _StepLog:
+    """``train_log.csv``: one row per step; on resume, rows after the resumed step are dropped
+    (they came from a run that went on past its last saved state)."""
+
+    def __init__(self, path: Path, resumed_step: int) -> None:
+        rows: list[list[str]] = []
+        if resumed_step > 0 and path.is_file():
+            with path.open(newline="") as file:
+                reader = csv.reader(file)
+                next(reader, None)
+                rows = [row for row in reader if row and int(row[0]) <= resumed_step]
+        self._file = path.open("w", newline="", buffering=1)
+        self._writer = csv.writer(self._file)
+        self._writer.writerow(_LOG_COLUMNS)
+        self._writer.writerows(rows)
+
+    def write(self, step: int, epoch: int, lr: float, terms: dict[str, float], seconds: float):
+        row = [step, epoch, lr, *(terms[name] for name in _LOG_COLUMNS[3:-1]), seconds]
+        self._writer.writerow(row)
+
+    def close(self) -> None:
+        self._file.close()
+
+
+class _Run:
+    """The state of one call to :func:`train`."""
+
+    def __init__(
+        self,
+        config: TrainConfig,
+        device: torch.device,
+        state: dict[str, Any] | None,
+        interrupt: _InterruptFlag,
+    ) -> None:
+        self.started = time.monotonic()  # max_hours counts from here, data loading included
+        self.config = config
+        self.device = device
+        self.interrupt = interrupt
+        self.out_dir = Path(config.out_dir)
+        root = Path(config.data_root)
+        train_names = read_shape_list(root / config.train_list)
+        validation_names = read_shape_list(root / config.validation_list)
+
+        with torch.random.fork_rng(devices=[]):  # leave the caller's global RNG alone
+            torch.manual_seed(_derived_seed(config.seed, _MODEL_SEED_TAG))
+            self.model = GraphFit(config.model)
+        if config.init_checkpoint is not None:
+            self.model.load_state_dict(_initial_weights(config))
+        self.model.to(device).train()
+        self.generator = torch.Generator().manual_seed(
+            _derived_seed(config.seed, _SAMPLER_SEED_TAG)
+        )
+        self.sampler = PatchSampler(root, train_names, config.model, self.generator)
+        validation_generator = torch.Generator().manual_seed(config.validation_seed)
+        self.validation = (
+            PatchSampler(root, validation_names, config.model, validation_generator)
+            .fixed_patches(config.validation_patches)
+            .to(device)
+        )
+
+        length = run_length(config, len(train_names))
+        self.steps_per_epoch, self.total_steps = length.steps_per_epoch, length.total_steps
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=config.learning_rate)
+        self.scheduler = _lr_scheduler(self.optimizer, config, length)
+        self.precision = resolve_precision(TrainConfig.__name__, config.precision)
+        # The compiled wrapper shares the model's parameters; validation uses the model itself.
+        self.trained = torch.compile(self.model) if config.compile else self.model
+        self.step = 0
+        self.patches_seen = 0
+        self.hours_before = 0.0  # training time of earlier calls (resume)
+        self.history: list[dict[str, float]] = []
+        self.best_rmse: float | None = None
+        self.best_step: int | None = None
+        if state is not None:
+            self._restore(state)
+        self.git_hash = _git_hash()
+        self.first_step = self.step  # of this call
+        # A run resumed at its end is not validated twice at the same step.
+        self.validated_step = self.history[-1]["step"] if self.history else -1
+        self.saved_step = -1
+
+    def _restore(self, state: dict[str, Any]) -> None:
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        self.generator.set_state(state["generator"])
+        self.step = state["step"]
+        self.patches_seen = state["patches_seen"]
+        self.hours_before = state["elapsed_hours"]
+        self.history = list(state["validation_history"])
+        self.best_rmse = state["best_validation_rmse_deg"]
+        self.best_step = state["best_step"]
+
+    # -- the loop --------------------------------------------------------------------------------
+
+    def run(self, progress: bool) -> Path:
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        (self.out_dir / CONFIG_FILE).write_text(json.dumps(self.config.to_dict(), indent=2))
+        log = _StepLog(self.out_dir / LOG_FILE, self.step)
+        bar = tqdm(
+            total=self.total_steps,
+            initial=self.step,
+            disable=not progress,
+            unit="step",
+            dynamic_ncols=True,
+        )
+        last_checkpoint = last_validation = self.started
+        rate = None
+        try:
+            while not self._should_stop():
+                began = time.perf_counter()
+                lr = self.optimizer.param_groups[0]["lr"]
+                batch = self.sampler.sample(self.config.batch_size).to(self.device)
+                terms = training_step(
+                    self.trained, self.optimizer, batch, self.config.loss, self.precision
+                )
+                self.scheduler.step()
+                self.step += 1
+                self.patches_seen += self.config.batch_size
+                seconds = time.perf_counter() - began
+                log.write(self.step, self.epoch, lr, terms, seconds)
+                current = self.config.batch_size / seconds
+                rate = (
+                    current
+                    if rate is None
+                    else _RATE_SMOOTHING * rate + (1 - _RATE_SMOOTHING) * current
+                )
+                bar.set_postfix(
+                    loss=f"{terms['loss']:.4f}",
+                    patches_s=f"{rate:.0f}",
+                    lr=f"{lr:.1e}",
+                    refresh=False,
+                )
+                bar.update(1)
+                now = time.monotonic()
+                if self._due(self.config.validation_interval, last_validation, now):
+                    self._validate()
+                    last_validation = now
+                if self._due(self.config.checkpoint_interval, last_checkpoint, now):
+                    self._save()
+                    last_checkpoint = now
+        finally:
+            bar.close()
+            log.close()
+        if self.validated_step != self.step:
+            self._validate()
+        if self.saved_step != self.step:
+            self._save()
+        return self.out_dir / LAST_CHECKPOINT
+
+    @property
+    def epoch(self) -> int:
+        """Completed epochs."""
+        return self.step // self.steps_per_epoch
+
+    def _elapsed_hours(self) -> float:
+        return (time.monotonic() - self.started) / _SECONDS_PER_HOUR
+
+    def _should_stop(self) -> bool:
+        c = self.config
+        return (
+            self.step >= self.total_steps
+            or (c.max_steps is not None and self.step >= c.max_steps)
+            or (
+                c.max_hours is not None
+                and self.step > self.first_step  # at least one step per call
+                and self._elapsed_hours() >= c.max_hours
+            )
+            or self.interrupt.requested
+        )
+
+    def _due(self, interval: Interval, last_time: float, now: float) -> bool:
+        if interval.unit == "minutes":
+            return now - last_time >= interval.amount * _SECONDS_PER_MINUTE
+        period = interval.amount * (self.steps_per_epoch if interval.unit == "epochs" else 1)
+        return self.step % period == 0
+
+    # -- validation and checkpoints --------------------------------------------------------------
+
+    def _validate(self) -> None:
+        result = validate(self.model, self.validation, self.config.batch_size)
+        entry = {
+            "step": self.step,
+            "epoch": self.epoch,
+            "elapsed_hours": self.hours_before + self._elapsed_hours(),
+            **result,
+        }
+        self.history.append(entry)
+        self.validated_step = self.step
+        if self.best_rmse is None or result["rmse_deg"] < self.best_rmse:
+            self.best_rmse, self.best_step = result["rmse_deg"], self.step
+            path = self.out_dir / BEST_CHECKPOINT
+            _save_atomic(path, lambda p: save_checkpoint(p, self.model, self._metadata()))
+
+    def _metadata(self) -> dict[str, Any]:
+        return {
+            "train_config": self.config.to_dict(),
+            "step": self.step,
+            "epoch": self.epoch,
+            "steps_per_epoch": self.steps_per_epoch,
+            "total_steps": self.total_steps,
+            "patches_seen": self.patches_seen,
+            "elapsed_hours": self.hours_before + self._elapsed_hours(),
+            "device": str(self.device),
+            "torch_version": str(torch.__version__),  # a str subclass weights_only rejects
+            "graphfit_version": graphfit_version,
+            "git_hash": self.git_hash,
+            "validation_history": [dict(entry) for entry in self.history],
+            "best_validation_rmse_deg": self.best_rmse,
+            "best_step": self.best_step,
+        }
+
+    def _save(self) -> None:
+        metadata = self._metadata()
+        state = {
+            "format_version": _STATE_FORMAT_VERSION,
+            "train_config": metadata["train_config"],
+            "model": self.model.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "generator": self.generator.get_state(),
+            "step": self.step,
+            "patches_seen": self.patches_seen,
+            "elapsed_hours": metadata["elapsed_hours"],
+            "validation_history": metadata["validation_history"],
+            "best_validation_rmse_deg": self.best_rmse,
+            "best_step": self.best_step,
+        }
+        _save_atomic(
+            self.out_dir / LAST_CHECKPOINT, lambda p: save_checkpoint(p, self.model, metadata)
+        )
+        _save_atomic(self.out_dir / STATE_FILE, lambda p: torch.save(state, p))
+        self.saved_step = self.step

@@ -1,0 +1,81 @@
+"""One training step and one validation pass: what the run loop repeats."""
+
+import math
+
+import torch
+
+from graphfit.data.sampler import PatchBatch
+from graphfit.losses import LossConfig, graphfit_loss
+from graphfit.metrics import PGP_THRESHOLDS_DEG, angle_errors_deg
+from graphfit.nn.model import GraphFit
+from graphfit.nn.precision import autocast_for
+
+__all__ = ["training_step", "validate"]
+
+
+def training_step(
+    model: torch.nn.Module,
+    optimizer: torch.optim.Optimizer,
+    batch: PatchBatch,
+    loss: LossConfig,
+    precision: str = "float32",
+) -> dict[str, float]:
+    """One optimisation step on a batch: forward, :func:`graphfit_loss`, backward, update.
+
+    Args:
+        model: the network (put in training mode), or its ``torch.compile`` wrapper.
+        optimizer: over the model's parameters.
+        batch: on the model's device.
+        loss: the loss weights.
+        precision: "float32", or "bfloat16" for the forward pass's network products under
+            autocast (the loss, the jet fit and the float32 weights untouched).
+
+    Returns:
+        ``{"loss": total, "normal": ..., "consistency": ..., "input_transform": ...,
+        "feature_transform": ...}`` as floats, the values before the update.
+
+    Raises:
+        FloatingPointError: if the loss is not finite; the parameters are then left unchanged.
+    """
+    model.train()
+    optimizer.zero_grad(set_to_none=True)
+    with autocast_for(precision, batch.points.device):
+        output = model(batch.points)
+    total, terms = graphfit_loss(output, batch.gt_normal, batch.gt_neighbor_normals, loss)
+    values = {"loss": total.item(), **{name: term.item() for name, term in terms.items()}}
+    if not math.isfinite(values["loss"]):
+        raise FloatingPointError(f"training_step: the loss is not finite: {values}")
+    total.backward()
+    optimizer.step()
+    return values
+
+
+@torch.no_grad()
+def validate(model: GraphFit, batch: PatchBatch, batch_size: int) -> dict[str, float]:
+    """Angle errors of the model's normals on fixed patches, in eval mode, without gradients.
+
+    Args:
+        model: the network; its training/eval mode is restored afterwards.
+        batch: the validation patches, on the model's device.
+        batch_size: patches per forward pass.
+
+    Returns:
+        ``{"rmse_deg": ..., "pgp5": ..., "pgp10": ...}``: the mean over shapes of each shape's
+        RMSE of the unoriented angle (the PCPNet protocol), and the shares of patches with an
+        error below 5 and 10 degrees (over all patches).
+    """
+    was_training = model.training
+    model.eval()
+    try:
+        normals = torch.cat([model(chunk).normal for chunk in batch.points.split(batch_size)])
+    finally:
+        model.train(was_training)
+    errors = angle_errors_deg(normals, batch.gt_normal).cpu()  # (V,) float64
+    shapes = batch.shape_index.cpu()
+    counts = torch.bincount(shapes)
+    sums = torch.zeros(len(counts), dtype=torch.float64).index_add_(0, shapes, errors.square())
+    present = counts > 0
+    result = {"rmse_deg": (sums[present] / counts[present]).sqrt().mean().item()}
+    for threshold in PGP_THRESHOLDS_DEG:
+        result[f"pgp{threshold:g}"] = (errors < threshold).double().mean().item()
+    return result
