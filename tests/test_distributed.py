@@ -653,3 +653,25 @@ def test_cli_estimate_in_tiles_on_a_scheduler(client, checkpoint, model, tmp_pat
         "graphfit estimate: error: --workers, --scheduler, --tile-points and --one-cloud take "
         "no --columns, --points-per-pass 4"
     )
+
+
+@pytest.mark.parametrize("noise", [0.0, 0.004, 0.02])
+def test_the_automatic_patches_of_a_big_cloud_are_chosen_from_whole_tiles(
+    checkpoint, model, tmp_path, noise
+):
+    """A cloud above SAMPLE_POINTS: the choice made on whole tiles (at the cloud's density) is
+    the single call's, clean, mildly and strongly noisy."""
+    from graphfit.distributed.tiles import SAMPLE_POINTS, choose_sampling
+    from graphfit.distributed.tiling import cell_counts, make_grid, plan_tiles
+
+    points = ellipsoid(2 * SAMPLE_POINTS, seed=20)
+    points += noise * np.random.default_rng(5).normal(size=points.shape)
+    np.save(tmp_path / "big.npy", points)
+    source = open_source(tmp_path / "big.npy")
+    grid = make_grid([source], 10_000)
+    tiles = plan_tiles(cell_counts(source, grid), grid, 10_000)
+    sampling, halo, _ = choose_sampling(
+        (source,), grid, tiles, str(checkpoint), "auto", False, "float32"
+    )
+    assert sampling == graphfit.patch_sampling(points, model=model)
+    assert halo > 0
