@@ -37,6 +37,7 @@ import torch
 from torch import Tensor
 
 from graphfit.ops import KDTree, Patches, jet_coefficient_count, jet_fit
+from graphfit.validation import check_sweep
 
 __all__ = [
     "CLASSICAL_KS",
@@ -82,35 +83,6 @@ def _order_and_min_k(method: str) -> tuple[int | None, int]:
         raise ValueError(f"unknown method {method!r}; expected one of {CLASSICAL_METHODS}")
     order = _METHOD_ORDERS[method]
     return order, _PCA_MIN_NEIGHBORS if order is None else jet_coefficient_count(order)
-
-
-def _check_sweep(
-    ks: Sequence[int], methods: Sequence[str]
-) -> tuple[tuple[int, ...], tuple[str, ...]]:
-    """Validated (sorted ks, methods); raises ValueError/TypeError naming the bad value."""
-    if isinstance(methods, str):
-        raise TypeError(f"expected methods to be a sequence of names, got the string {methods!r}")
-    methods = tuple(methods)
-    if not methods:
-        raise ValueError("expected at least one method, got none")
-    if len(set(methods)) != len(methods):
-        raise ValueError(f"expected distinct methods, got {methods}")
-    if isinstance(ks, int):
-        raise TypeError(f"expected ks to be a sequence of ints, got the int {ks!r}")
-    ks = tuple(ks)
-    if not ks:
-        raise ValueError("expected at least one k, got none")
-    if any(isinstance(k, bool) or not isinstance(k, int | np.integer) for k in ks):
-        raise TypeError(f"expected ks to be ints, got {ks}")
-    ks = tuple(int(k) for k in ks)
-    if len(set(ks)) != len(ks):
-        raise ValueError(f"expected distinct ks, got {ks}")
-    smallest = min(ks)
-    for method in methods:
-        minimum = min_neighbors(method)
-        if smallest < minimum:
-            raise ValueError(f"method {method!r} needs k >= {minimum}, got k={smallest}")
-    return tuple(sorted(ks)), methods
 
 
 def _as_cloud(points: ArrayT) -> tuple[Tensor, Callable[[Tensor], ArrayT]]:
@@ -238,7 +210,7 @@ def classical_normals(
             method's minimum, or a tree over other points. k > N and out-of-range indices raise
             the RuntimeError of graphfit::extract_patches.
     """
-    ks, methods = _check_sweep(ks, methods)
+    ks, methods = check_sweep(ks, methods, min_neighbors)
     cloud, back = _as_cloud(points)
     centers = _as_centers(indices, len(cloud))
     results = _sweep(cloud, centers, ks, methods, _checked_tree(tree, cloud), chunk_size)

@@ -39,9 +39,9 @@ from tqdm import tqdm
 from graphfit.baselines import (
     CLASSICAL_KS,
     CLASSICAL_METHODS,
-    _check_sweep,
     build_tree,
     classical_normals,
+    min_neighbors,
 )
 from graphfit.data.meshes import SETTINGS
 from graphfit.data.patches import make_patches, to_world_frame
@@ -51,6 +51,7 @@ from graphfit.inputs import normalise_cloud
 from graphfit.metrics import PGP_THRESHOLDS_DEG, pgp, rmse_deg
 from graphfit.nn import GraphFit
 from graphfit.ops import KDTree, jet_fit
+from graphfit.validation import check_sweep
 
 __all__ = [
     "AVERAGE",
@@ -655,7 +656,7 @@ def evaluate(
     if model is None and not classical:
         raise ValueError("nothing to evaluate: pass a model or classical=True")
     if classical:
-        ks, methods = _check_sweep(ks, methods)
+        ks, methods = check_sweep(ks, methods, min_neighbors)
     else:
         ks, methods = (), ()
     batch_size = _check_batch_size(batch_size)

@@ -14,13 +14,14 @@ import torch
 from torch import Tensor
 
 from graphfit.data.patches import make_patches, to_patch_frame, to_world_frame
-from graphfit.inputs import as_bool, as_indices, as_int, as_points, like_input, normalise_cloud
+from graphfit.inputs import as_indices, as_points, like_input, normalise_cloud
 from graphfit.nn import GraphFit, GraphFitConfig
 from graphfit.nn.layers import fold_batch_norm
 from graphfit.nn.precision import PRECISIONS, resolve_precision
 from graphfit.ops import KDTree, jet_coefficient_count, jet_curvatures, jet_normals_at
 from graphfit.orient import DEFAULT_ORIENTATION_NEIGHBORS, check_orientation, orient_normals
 from graphfit.support import PatchSampling, auto_patch_sampling
+from graphfit.validation import as_bool, as_int, check_at_least
 
 __all__ = [
     "DEFAULT_BATCH_SIZE",
@@ -90,8 +91,7 @@ def _threads(num_threads: int | None) -> Iterator[None]:
         yield
         return
     num_threads = as_int(num_threads, "num_threads", _OWNER)
-    if num_threads < 1:
-        raise ValueError(f"graphfit.estimate_normals: expected num_threads >= 1, got {num_threads}")
+    check_at_least(_OWNER, "num_threads", num_threads, 1)
     previous = torch.get_num_threads()
     torch.set_num_threads(num_threads)
     try:
@@ -236,8 +236,7 @@ def estimate_normals(
         orient, viewpoint, direction, queries.shape[0], name="orient", owner=_OWNER
     )
     precision = resolve_precision(_OWNER, precision)
-    if batch_size < 1:
-        raise ValueError(f"graphfit.estimate_normals: expected batch_size >= 1, got {batch_size}")
+    check_at_least(_OWNER, "batch_size", batch_size, 1)
     model = _checked_model(model, _OWNER)
     config = model.config
     if not 1 <= points_per_pass <= config.neighbors_per_patch:

@@ -1,5 +1,5 @@
 """The arguments of the public estimators, checked and converted: point containers of any kind,
-indices and masks, strict ints and bools, and an exact power-of-two normalisation of a cloud.
+indices and masks, and an exact power-of-two normalisation of a cloud.
 
 Point containers are duck-typed, so that no optional package is imported: numpy arrays and torch
 tensors, laspy ``LasData`` (``.xyz``), trimesh meshes and point clouds (``.vertices``), Open3D
@@ -7,7 +7,6 @@ tensors, laspy ``LasData`` (``.xyz``), trimesh meshes and point clouds (``.verti
 (lists, tuples, memoryviews).
 """
 
-import operator
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -16,9 +15,7 @@ from torch import Tensor
 
 __all__ = [
     "CloudNormalisation",
-    "as_bool",
     "as_indices",
-    "as_int",
     "as_points",
     "like_input",
     "normalise_cloud",
@@ -35,24 +32,6 @@ _REAL_KINDS = "fiu"
 _KEPT_NUMPY_DTYPES = (np.float32, np.float64)
 _KEPT_TORCH_DTYPES = (torch.float32, torch.float64)
 _INT64_MAX = np.iinfo(np.int64).max
-
-
-def as_int(value: Any, name: str, owner: str) -> int:
-    """``value`` as a Python int: ints, numpy integers and 0-d integer tensors, never bools or
-    floats. Raises TypeError naming ``name`` and the value otherwise."""
-    if not isinstance(value, bool | np.bool_):
-        try:
-            return operator.index(value)
-        except TypeError:
-            pass
-    raise TypeError(f"{owner}: expected {name} as an int, got {value!r}")
-
-
-def as_bool(value: Any, name: str, owner: str) -> bool:
-    """``value`` as a Python bool (bools and numpy bools only). Raises TypeError otherwise."""
-    if not isinstance(value, bool | np.bool_):
-        raise TypeError(f"{owner}: expected {name} as a bool (True or False), got {value!r}")
-    return bool(value)
 
 
 def _coordinates_of(points: Any, owner: str) -> np.ndarray | Tensor:

@@ -25,6 +25,7 @@ import torch
 from graphfit.nn import GraphFitConfig
 from graphfit.ops import KDTree, jet_coefficient_count, jet_fit
 from graphfit.synthetic import evaluate_height_field
+from graphfit.validation import check_at_least
 
 __all__ = [
     "CLEAN_LEVEL",
@@ -103,8 +104,7 @@ def noise_level(tree: KDTree, neighbors: int, samples: int = NOISE_SAMPLES) -> f
         raise ValueError(
             f"noise_level: expected neighbors in [1, {count}] (the cloud's points), got {neighbors}"
         )
-    if samples < 1:
-        raise ValueError(f"noise_level: expected samples >= 1, got {samples}")
+    check_at_least("noise_level", "samples", samples, 1)
     chosen = np.random.default_rng(_NOISE_SEED).choice(count, min(samples, count), replace=False)
     patches = tree.extract_patches(torch.from_numpy(np.sort(chosen)), neighbors).patches.double()
     weights = torch.ones(patches.shape[:2], dtype=torch.float64)

@@ -2,20 +2,19 @@
 
 Every size of the network is a field of :class:`GraphFitConfig`, so a checkpoint's
 ``config.to_dict()`` is enough to rebuild the model that produced its ``state_dict``. The loss
-weights are a separate :class:`LossConfig` (also exported by :mod:`graphfit.losses`): they are
-training hyperparameters that do not change the function the model computes, so changing them
-must not change the configuration that identifies a checkpoint's architecture, and an inference
-checkpoint does not need them.
+weights are :class:`graphfit.losses.LossConfig`, beside the loss: they are training
+hyperparameters that do not change the function the model computes, so they are not part of the
+configuration that identifies a checkpoint's architecture.
 """
 
 import dataclasses
-import math
 from dataclasses import dataclass
 from typing import Any, Self
 
 from graphfit.ops import jet_coefficient_count
+from graphfit.validation import check_bool, check_float, check_int
 
-__all__ = ["GraphFitConfig", "LossConfig", "SerializableConfig"]
+__all__ = ["GraphFitConfig", "SerializableConfig"]
 
 # Jet orders that graphfit.ops.jet_fit supports.
 _MIN_JET_ORDER = 1
@@ -57,31 +56,6 @@ class SerializableConfig:
 
 def _to_plain(value: Any) -> Any:
     return list(value) if isinstance(value, tuple) else value
-
-
-def _check_bool(owner: str, name: str, value: Any) -> None:
-    """Raises TypeError unless ``value`` is a real bool (not 0/1, not a string)."""
-    if not isinstance(value, bool):
-        raise TypeError(f"{owner}: expected {name} to be a bool, got {value!r}")
-
-
-def _check_int(owner: str, name: str, value: Any, minimum: int) -> None:
-    """Raises TypeError unless ``value`` is an int (bool excluded), ValueError if < minimum."""
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise TypeError(f"{owner}: expected {name} to be an int, got {value!r}")
-    if value < minimum:
-        raise ValueError(f"{owner}: expected {name} >= {minimum}, got {name}={value}")
-
-
-def _check_float(owner: str, name: str, value: Any, *, positive: bool) -> None:
-    """Raises TypeError unless ``value`` is a real number, ValueError unless it is finite and
-    > 0 (``positive``) or >= 0."""
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise TypeError(f"{owner}: expected {name} to be a number, got {value!r}")
-    bound_ok = value > 0 if positive else value >= 0
-    if not (math.isfinite(value) and bound_ok):
-        relation = "> 0" if positive else ">= 0"
-        raise ValueError(f"{owner}: expected a finite {name} {relation}, got {name}={value}")
 
 
 def _check_widths(owner: str, name: str, value: Any, *, allow_empty: bool) -> tuple[int, ...]:
@@ -174,35 +148,35 @@ class GraphFitConfig(SerializableConfig):
             )
             object.__setattr__(self, name, widths)  # frozen: normalise lists to tuples
         for name in ("block2_width", "last_point_width", "global_width", "gate_reduction"):
-            _check_int(owner, name, getattr(self, name), 1)
+            check_int(owner, name, getattr(self, name), 1)
         for name in (
             "use_input_transform",
             "use_feature_transform",
             "use_offsets",
             "use_reference_ops",
         ):
-            _check_bool(owner, name, getattr(self, name))
-        _check_float(owner, "weight_floor", self.weight_floor, positive=True)
+            check_bool(owner, name, getattr(self, name))
+        check_float(owner, "weight_floor", self.weight_floor, positive=True)
 
-        _check_int(owner, "jet_order", self.jet_order, _MIN_JET_ORDER)
+        check_int(owner, "jet_order", self.jet_order, _MIN_JET_ORDER)
         if self.jet_order > _MAX_JET_ORDER:
             raise ValueError(
                 f"{owner}: expected jet_order in [{_MIN_JET_ORDER}, {_MAX_JET_ORDER}], "
                 f"got jet_order={self.jet_order}"
             )
-        _check_int(owner, "points_per_patch", self.points_per_patch, 1)
+        check_int(owner, "points_per_patch", self.points_per_patch, 1)
         coefficients = jet_coefficient_count(self.jet_order)
         if self.points_per_patch < coefficients:
             raise ValueError(
                 f"{owner}: expected points_per_patch >= {coefficients} (the coefficients of an "
                 f"order-{self.jet_order} jet), got points_per_patch={self.points_per_patch}"
             )
-        _check_int(owner, "k2", self.k2, 1)
-        _check_int(owner, "k1", self.k1, 1)
+        check_int(owner, "k2", self.k2, 1)
+        check_int(owner, "k1", self.k1, 1)
         if self.k2 > self.k1:
             raise ValueError(f"{owner}: expected k2 <= k1 = {self.k1}, got k2={self.k2}")
         if self.patch_neighbors is not None:
-            _check_int(owner, "patch_neighbors", self.patch_neighbors, self.points_per_patch)
+            check_int(owner, "patch_neighbors", self.patch_neighbors, self.points_per_patch)
         if self.k1 > self.points_per_patch:
             raise ValueError(
                 f"{owner}: expected k1 <= points_per_patch = {self.points_per_patch}, "
@@ -282,31 +256,3 @@ class GraphFitConfig(SerializableConfig):
             stn_conv_widths=(16, 32),
             stn_fc_widths=(16,),
         )
-
-
-@dataclass(frozen=True)
-class LossConfig(SerializableConfig):
-    """Weights of the GraphFit training loss (paper, appendix; see :func:`graphfit_loss`).
-
-    ``total = sin(n_gt, n) + consistency(lambda_log_weight, lambda_consistency)
-    + lambda_input_transform * |I - A1 A1^T| + lambda_feature_transform * |I - A2 A2^T|``.
-
-    Attributes:
-        lambda_log_weight: lambda1, weight of the -mean log(w) term (keeps weights from
-            collapsing to the floor). Default 0.05.
-        lambda_consistency: lambda2, weight of mean w_j |n_gt,j x n_j|. Default 0.25.
-        lambda_input_transform: lambda3, weight of the orthogonality of A1. Default 0.1.
-        lambda_feature_transform: lambda4, weight of the orthogonality of A2. Default 0.01.
-
-    Raises:
-        TypeError, ValueError: for a weight that is not a finite number >= 0, naming it.
-    """
-
-    lambda_log_weight: float = 0.05
-    lambda_consistency: float = 0.25
-    lambda_input_transform: float = 0.1
-    lambda_feature_transform: float = 0.01
-
-    def __post_init__(self) -> None:
-        for field in dataclasses.fields(self):
-            _check_float(type(self).__name__, field.name, getattr(self, field.name), positive=False)

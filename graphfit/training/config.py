@@ -21,8 +21,9 @@ import torch
 
 from graphfit.data.prepare import TRAIN_LIST, VALIDATION_LIST
 from graphfit.losses import LossConfig
-from graphfit.nn.config import GraphFitConfig, SerializableConfig, _check_float, _check_int
+from graphfit.nn.config import GraphFitConfig, SerializableConfig
 from graphfit.nn.precision import resolve_precision
+from graphfit.validation import check_bool, check_float, check_int
 
 __all__ = [
     "FINE_TUNABLE_MODEL_FIELDS",
@@ -292,13 +293,13 @@ class TrainConfig(SerializableConfig):
             set_field(self, "init_checkpoint", _check_text("init_checkpoint", self.init_checkpoint))
         set_field(self, "model", _model_config(self.model))
         set_field(self, "loss", _loss_config(self.loss))
-        _check_int(_OWNER, "batch_size", self.batch_size, 2)
+        check_int(_OWNER, "batch_size", self.batch_size, 2)
         for name in ("patches_per_shape", "epochs", "validation_patches"):
-            _check_int(_OWNER, name, getattr(self, name), 1)
+            check_int(_OWNER, name, getattr(self, name), 1)
         for name in ("seed", "validation_seed"):
-            _check_int(_OWNER, name, getattr(self, name), 0)
-        _check_float(_OWNER, "learning_rate", self.learning_rate, positive=True)
-        _check_float(_OWNER, "lr_gamma", self.lr_gamma, positive=True)
+            check_int(_OWNER, name, getattr(self, name), 0)
+        check_float(_OWNER, "learning_rate", self.learning_rate, positive=True)
+        check_float(_OWNER, "lr_gamma", self.lr_gamma, positive=True)
         if self.lr_gamma > 1:
             raise ValueError(f"{_OWNER}: expected lr_gamma <= 1, got lr_gamma={self.lr_gamma}")
         set_field(self, "lr_milestones", self._checked_milestones())
@@ -307,17 +308,16 @@ class TrainConfig(SerializableConfig):
                 f"{_OWNER}: expected lr_schedule in {LR_SCHEDULES}, got {self.lr_schedule!r}"
             )
         _check_optional(
-            "lr_cycle_epochs", self.lr_cycle_epochs, lambda o, n, v: _check_int(o, n, v, 1)
+            "lr_cycle_epochs", self.lr_cycle_epochs, lambda o, n, v: check_int(o, n, v, 1)
         )
-        _check_int(_OWNER, "lr_cycle_mult", self.lr_cycle_mult, 1)
-        _check_float(_OWNER, "lr_min", self.lr_min, positive=False)
+        check_int(_OWNER, "lr_cycle_mult", self.lr_cycle_mult, 1)
+        check_float(_OWNER, "lr_min", self.lr_min, positive=False)
         resolve_precision(_OWNER, self.precision)
-        if not isinstance(self.compile, bool):
-            raise TypeError(f"{_OWNER}: expected compile to be a bool, got {self.compile!r}")
-        _check_optional("num_threads", self.num_threads, lambda o, n, v: _check_int(o, n, v, 1))
-        _check_optional("max_steps", self.max_steps, lambda o, n, v: _check_int(o, n, v, 1))
+        check_bool(_OWNER, "compile", self.compile)
+        _check_optional("num_threads", self.num_threads, lambda o, n, v: check_int(o, n, v, 1))
+        _check_optional("max_steps", self.max_steps, lambda o, n, v: check_int(o, n, v, 1))
         _check_optional(
-            "max_hours", self.max_hours, lambda o, n, v: _check_float(o, n, v, positive=True)
+            "max_hours", self.max_hours, lambda o, n, v: check_float(o, n, v, positive=True)
         )
         set_field(self, "device", self._checked_device())
         for name in ("checkpoint_every", "validate_every"):

@@ -24,7 +24,6 @@ from tqdm import tqdm
 from graphfit._version import __version__ as graphfit_version
 from graphfit.data.pcpnet import read_shape_list
 from graphfit.data.sampler import PatchSampler
-from graphfit.nn.config import _check_int
 from graphfit.nn.model import GraphFit, save_checkpoint
 from graphfit.nn.precision import resolve_precision
 from graphfit.training.config import (
@@ -34,6 +33,7 @@ from graphfit.training.config import (
     TrainConfig,
 )
 from graphfit.training.step import training_step, validate
+from graphfit.validation import check_int
 
 __all__ = [
     "BEST_CHECKPOINT",
@@ -97,7 +97,7 @@ def run_length(config: TrainConfig, train_shapes: int) -> RunLength:
         config: the run.
         train_shapes: number of shapes in the training list, >= 1.
     """
-    _check_int("run_length", "train_shapes", train_shapes, 1)
+    check_int("run_length", "train_shapes", train_shapes, 1)
     steps_per_epoch = math.ceil(train_shapes * config.patches_per_shape / config.batch_size)
     total = config.epochs * steps_per_epoch
     return RunLength(steps_per_epoch, total, tuple(round(f * total) for f in config.lr_milestones))

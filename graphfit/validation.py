@@ -1,0 +1,117 @@
+"""Argument and field checks shared by every layer, each raising with the owner, name and value.
+
+Two families, with the messages their callers have always given:
+
+- ``check_*`` validate a config field or an argument as it is (a strict int, a finite float, a
+  real bool) and raise ``"<owner>: expected <name> ..."``;
+- ``as_*`` convert a public argument to its Python type (numpy integers and 0-d integer tensors
+  are ints; numpy bools are bools) or raise TypeError.
+
+This module imports nothing of graphfit, so that the operators, the network, the data layer and
+everything above them can use it.
+"""
+
+import math
+import operator
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "as_bool",
+    "as_int",
+    "check_at_least",
+    "check_bool",
+    "check_float",
+    "check_int",
+    "check_sweep",
+]
+
+
+def check_bool(owner: str, name: str, value: Any) -> None:
+    """Raises TypeError unless ``value`` is a real bool (not 0/1, not a string)."""
+    if not isinstance(value, bool):
+        raise TypeError(f"{owner}: expected {name} to be a bool, got {value!r}")
+
+
+def check_int(owner: str, name: str, value: Any, minimum: int) -> None:
+    """Raises TypeError unless ``value`` is an int (bool excluded), ValueError if < minimum."""
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise TypeError(f"{owner}: expected {name} to be an int, got {value!r}")
+    if value < minimum:
+        raise ValueError(f"{owner}: expected {name} >= {minimum}, got {name}={value}")
+
+
+def check_float(owner: str, name: str, value: Any, *, positive: bool) -> None:
+    """Raises TypeError unless ``value`` is a real number, ValueError unless it is finite and
+    > 0 (``positive``) or >= 0."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise TypeError(f"{owner}: expected {name} to be a number, got {value!r}")
+    bound_ok = value > 0 if positive else value >= 0
+    if not (math.isfinite(value) and bound_ok):
+        relation = "> 0" if positive else ">= 0"
+        raise ValueError(f"{owner}: expected a finite {name} {relation}, got {name}={value}")
+
+
+def check_at_least(owner: str, name: str, value: int, minimum: int) -> None:
+    """Raises ValueError if the int ``value`` (already converted, see :func:`as_int`) is below
+    ``minimum``."""
+    if value < minimum:
+        raise ValueError(f"{owner}: expected {name} >= {minimum}, got {value}")
+
+
+def as_int(value: Any, name: str, owner: str) -> int:
+    """``value`` as a Python int: ints, numpy integers and 0-d integer tensors, never bools or
+    floats. Raises TypeError naming ``name`` and the value otherwise."""
+    if not isinstance(value, bool | np.bool_):
+        try:
+            return operator.index(value)
+        except TypeError:
+            pass
+    raise TypeError(f"{owner}: expected {name} as an int, got {value!r}")
+
+
+def as_bool(value: Any, name: str, owner: str) -> bool:
+    """``value`` as a Python bool (bools and numpy bools only). Raises TypeError otherwise."""
+    if not isinstance(value, bool | np.bool_):
+        raise TypeError(f"{owner}: expected {name} as a bool (True or False), got {value!r}")
+    return bool(value)
+
+
+def check_sweep(
+    ks: Sequence[int], methods: Sequence[str], min_neighbors: Callable[[str], int]
+) -> tuple[tuple[int, ...], tuple[str, ...]]:
+    """Validated (sorted ks, methods) of a sweep of estimators over neighbourhood sizes.
+
+    Args:
+        ks: distinct ints, each at least ``min_neighbors(method)`` for every method.
+        methods: distinct method names.
+        min_neighbors: the smallest k of a method; raises ValueError for an unknown one.
+
+    Raises:
+        TypeError, ValueError: naming the bad value.
+    """
+    if isinstance(methods, str):
+        raise TypeError(f"expected methods to be a sequence of names, got the string {methods!r}")
+    methods = tuple(methods)
+    if not methods:
+        raise ValueError("expected at least one method, got none")
+    if len(set(methods)) != len(methods):
+        raise ValueError(f"expected distinct methods, got {methods}")
+    if isinstance(ks, int):
+        raise TypeError(f"expected ks to be a sequence of ints, got the int {ks!r}")
+    ks = tuple(ks)
+    if not ks:
+        raise ValueError("expected at least one k, got none")
+    if any(isinstance(k, bool) or not isinstance(k, int | np.integer) for k in ks):
+        raise TypeError(f"expected ks to be ints, got {ks}")
+    ks = tuple(int(k) for k in ks)
+    if len(set(ks)) != len(ks):
+        raise ValueError(f"expected distinct ks, got {ks}")
+    smallest = min(ks)
+    for method in methods:
+        minimum = min_neighbors(method)
+        if smallest < minimum:
+            raise ValueError(f"method {method!r} needs k >= {minimum}, got k={smallest}")
+    return tuple(sorted(ks)), methods
