@@ -6,12 +6,16 @@ patch's normals in that same frame: the query normal and the point normals rotat
 patch's PCA frame by the rotation that made the patch (``graphfit.ops.extract_patches``).
 """
 
+import dataclasses
+from dataclasses import dataclass
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from graphfit.nn.config import LossConfig
+from graphfit.nn.config import SerializableConfig
 from graphfit.nn.model import GraphFitOutput
+from graphfit.validation import check_float
 
 __all__ = [
     "LossConfig",
@@ -20,6 +24,34 @@ __all__ = [
     "orthogonality_loss",
     "sine_loss",
 ]
+
+
+@dataclass(frozen=True)
+class LossConfig(SerializableConfig):
+    """Weights of the GraphFit training loss (paper, appendix; see :func:`graphfit_loss`).
+
+    ``total = sin(n_gt, n) + consistency(lambda_log_weight, lambda_consistency)
+    + lambda_input_transform * |I - A1 A1^T| + lambda_feature_transform * |I - A2 A2^T|``.
+
+    Attributes:
+        lambda_log_weight: lambda1, weight of the -mean log(w) term (keeps weights from
+            collapsing to the floor). Default 0.05.
+        lambda_consistency: lambda2, weight of mean w_j |n_gt,j x n_j|. Default 0.25.
+        lambda_input_transform: lambda3, weight of the orthogonality of A1. Default 0.1.
+        lambda_feature_transform: lambda4, weight of the orthogonality of A2. Default 0.01.
+
+    Raises:
+        TypeError, ValueError: for a weight that is not a finite number >= 0, naming it.
+    """
+
+    lambda_log_weight: float = 0.05
+    lambda_consistency: float = 0.25
+    lambda_input_transform: float = 0.1
+    lambda_feature_transform: float = 0.01
+
+    def __post_init__(self) -> None:
+        for field in dataclasses.fields(self):
+            check_float(type(self).__name__, field.name, getattr(self, field.name), positive=False)
 
 
 def sine_loss(pred: Tensor, gt: Tensor) -> Tensor:

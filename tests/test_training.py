@@ -16,8 +16,9 @@ import torch
 import graphfit.training.loop as train_module
 from graphfit.data.meshes import SETTINGS
 from graphfit.data.pcpnet import read_shape, read_shape_list, write_shape
+from graphfit.losses import LossConfig
 from graphfit.metrics import angle_errors_deg
-from graphfit.nn import GraphFit, GraphFitConfig, LossConfig
+from graphfit.nn import GraphFit, GraphFitConfig
 from graphfit.training import (
     BEST_CHECKPOINT,
     LAST_CHECKPOINT,
