@@ -10,13 +10,8 @@ the ``distributed`` extra (``pip install "graphfit[distributed]"``); ``import gr
 not import this package or Dask.
 """
 
-from graphfit.distributed.estimate import (
-    OUTPUT_FORMATS,
-    estimate_cloud,
-    estimate_file_pairs,
-    estimate_files,
-    estimate_normals,
-)
+from graphfit.distributed.estimate import estimate_cloud, estimate_normals
+from graphfit.distributed.files import OUTPUT_FORMATS, estimate_file_pairs, estimate_files
 from graphfit.distributed.runner import DEFAULT_TILE_POINTS, RunSummary
 
 __all__ = [
