@@ -8,7 +8,7 @@ import math
 import torch
 from torch import Tensor
 
-from graphfit.ops._jet import jet_monomials, jet_order_of
+from graphfit.ops import jet_monomials, jet_order_of
 
 __all__ = [
     "evaluate_height_field",

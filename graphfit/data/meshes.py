@@ -28,7 +28,6 @@ from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
-import trimesh
 
 __all__ = [
     "DENSITY_SETTINGS",
@@ -117,6 +116,8 @@ def load_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"mesh file not found: {path}")
+    import trimesh  # here, not at module level: it takes half a second and only meshes need it
+
     try:
         mesh = trimesh.load(path, process=False, force="mesh")
     except OSError:

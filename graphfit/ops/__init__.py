@@ -14,6 +14,7 @@ from graphfit.ops._jet import (
     jet_fit,
     jet_monomials,
     jet_normals_at,
+    jet_order_of,
 )
 from graphfit.ops._patches import KDTree, Patches, extract_patches
 
@@ -31,4 +32,5 @@ __all__ = [
     "jet_fit",
     "jet_monomials",
     "jet_normals_at",
+    "jet_order_of",
 ]

@@ -1,0 +1,170 @@
+"""The package's shape: a cheap ``import graphfit``, no import circle, no private name imported
+across modules. The modules are read as source (ast), never imported, so optional packages need
+not be installed."""
+
+import ast
+import importlib.util
+import pkgutil
+import subprocess
+import sys
+from pathlib import Path
+
+import graphfit
+
+PACKAGE_ROOT = Path(graphfit.__file__).resolve().parent
+# What `import graphfit` must not load: trimesh (half a second, for meshes only) and the training
+# and evaluation code (imported on first use of graphfit.train / graphfit.evaluate).
+NOT_AT_IMPORT = ("trimesh", "graphfit.training", "graphfit.evaluation")
+
+
+def _modules() -> dict[str, Path]:
+    """Every module of graphfit, by dotted name, found with pkgutil on the source folders."""
+    modules = {"graphfit": PACKAGE_ROOT / "__init__.py"}
+    folders = [("graphfit", PACKAGE_ROOT)]
+    while folders:
+        package, folder = folders.pop()
+        for info in pkgutil.iter_modules([str(folder)]):
+            name = f"{package}.{info.name}"
+            if info.ispkg:
+                modules[name] = folder / info.name / "__init__.py"
+                folders.append((name, folder / info.name))
+            else:
+                modules[name] = folder / f"{info.name}.py"
+    return {name: path for name, path in modules.items() if path.is_file()}
+
+
+MODULES = _modules()
+
+
+def _is_module(name: str) -> bool:
+    """Whether ``name`` is a module: a source file here, or a compiled one (graphfit._C)."""
+    if name in MODULES:
+        return True
+    try:
+        return importlib.util.find_spec(name) is not None
+    except ImportError:  # a module's attribute, not a submodule
+        return False
+
+
+def _is_private(part: str) -> bool:
+    return part.startswith("_") and not (part.startswith("__") and part.endswith("__"))
+
+
+def _imports(name: str, tree: ast.Module, top_level: bool):
+    """(imported module, imported names) of each import of graphfit in a module's source.
+
+    ``top_level``: only the statements that run at import time (function bodies and
+    ``if TYPE_CHECKING:`` blocks left out), else every import.
+    """
+    if top_level:
+        nodes, pending = [], list(tree.body)
+        while pending:
+            node = pending.pop()
+            if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test):
+                continue
+            if isinstance(node, ast.If | ast.Try):
+                pending.extend([*node.body, *node.orelse, *getattr(node, "handlers", [])])
+                pending.extend(getattr(node, "finalbody", []))
+            elif isinstance(node, ast.ExceptHandler):
+                pending.extend(node.body)
+            else:
+                nodes.append(node)
+    else:
+        nodes = list(ast.walk(tree))
+    is_package = MODULES[name].name == "__init__.py"
+    for node in nodes:
+        if isinstance(node, ast.Import):
+            for alias in node.names:
+                if alias.name.split(".")[0] == "graphfit":
+                    yield alias.name, []
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:  # relative: from the importer's package
+                base = name.split(".")
+                base = base[: len(base) - node.level + (1 if is_package else 0)]
+                module = ".".join([*base, *([node.module] if node.module else [])])
+            else:
+                module = node.module or ""
+            if module.split(".")[0] == "graphfit":
+                yield module, [alias.name for alias in node.names]
+
+
+def _targets(module: str, names: list[str]) -> list[str]:
+    """The graphfit modules an import runs: the submodules it names, else the module itself."""
+    submodules = [f"{module}.{n}" for n in names if f"{module}.{n}" in MODULES]
+    return submodules if submodules and len(submodules) == len(names) else [module, *submodules]
+
+
+def _graph() -> dict[str, set[str]]:
+    graph = {}
+    for name, path in MODULES.items():
+        tree = ast.parse(path.read_text(), str(path))
+        edges = set()
+        for module, names in _imports(name, tree, top_level=True):
+            edges.update(t for t in _targets(module, names) if t in MODULES and t != name)
+        graph[name] = edges
+    return graph
+
+
+def test_import_graphfit_loads_no_trimesh_training_or_evaluation():
+    done = subprocess.run(
+        [sys.executable, "-P", "-X", "importtime", "-c", "import graphfit"],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    # Lines are "import time: self | cumulative | <indent>module".
+    loaded = {line.rsplit("|", 1)[-1].strip() for line in done.stderr.splitlines() if "|" in line}
+    assert "graphfit" in loaded and "graphfit.inference" in loaded  # the parse found modules
+    found = sorted(m for m in loaded if any(m == n or m.startswith(n + ".") for n in NOT_AT_IMPORT))
+    assert found == []
+
+
+def test_lazy_names_resolve():
+    assert graphfit.train.__module__.startswith("graphfit.training")
+    assert graphfit.evaluate.__module__ == "graphfit.evaluation"
+    assert graphfit.TrainConfig.__name__ == "TrainConfig"
+    assert graphfit.load_train_config.__module__.startswith("graphfit.training")
+    assert {"train", "evaluate", "TrainConfig", "load_train_config"} <= set(graphfit.__all__)
+
+
+def test_no_import_circle():
+    graph = _graph()
+    assert len(graph) > 40 and "graphfit.training.loop" in graph  # the walk found the package
+    cycles = []
+    state: dict[str, str] = {}  # "open" while on the path, "done" once every edge is explored
+
+    def visit(module: str, path: list[str]) -> None:
+        state[module] = "open"
+        for target in sorted(graph[module]):
+            if state.get(target) == "open":
+                cycles.append([*path[path.index(target) :], target])
+            elif target not in state:
+                visit(target, [*path, target])
+        state[module] = "done"
+
+    for module in sorted(graph):
+        if module not in state:
+            visit(module, [module])
+    assert cycles == []
+
+
+def test_no_private_name_imported_across_modules():
+    violations = []
+    for name, path in MODULES.items():
+        tree = ast.parse(path.read_text(), str(path))
+        for module, names in _imports(name, tree, top_level=False):
+            parts = module.split(".")
+            # A private submodule (graphfit.ops._jet) belongs to its package (graphfit.ops):
+            # only that package and the modules inside it may import it or from it.
+            for depth, part in enumerate(parts):
+                owner = ".".join(parts[:depth])
+                if _is_private(part) and name != owner and not name.startswith(owner + "."):
+                    violations.append(f"{name}: {module}")
+            for imported in names:
+                if not _is_private(imported):
+                    continue
+                submodule = f"{module}.{imported}"
+                inside = name == module or name.startswith(module + ".")
+                if not _is_module(submodule) or not inside:
+                    violations.append(f"{name}: {module}.{imported}")
+    assert violations == []
