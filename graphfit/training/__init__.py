@@ -42,6 +42,7 @@ from graphfit.training.config import (
 )
 from graphfit.training.loop import (
     BEST_CHECKPOINT,
+    CONFIG_FILE,
     LAST_CHECKPOINT,
     LOG_FILE,
     STATE_FILE,
@@ -53,6 +54,7 @@ from graphfit.training.step import training_step, validate
 
 __all__ = [
     "BEST_CHECKPOINT",
+    "CONFIG_FILE",
     "LAST_CHECKPOINT",
     "LOG_FILE",
     "MESH_EXTENSIONS",
