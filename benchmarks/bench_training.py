@@ -131,7 +131,10 @@ def check(path: TrainingPath, result, expected) -> None:
         flat = torch.cat([g.flatten() for g in gradients.values()])
         expected_flat = torch.cat([g.flatten() for g in expected_gradients.values()])
         cosine = torch.nn.functional.cosine_similarity(flat, expected_flat, dim=0)
-        print(f"        {path.name}: gradient cosine {cosine:.2f} against float32's")
+        print(
+            f"check: {path.name}: loss {loss:.4f} against {expected_loss:.4f}, finite gradients, "
+            f"cosine {cosine:.2f} with float32's"
+        )
         return
     assert abs(loss - expected_loss) <= LOSS_RTOL * abs(expected_loss), (path, loss)
     # Gradients that vanish in exact arithmetic (a bias before BatchNorm) are rounding noise:
@@ -141,6 +144,7 @@ def check(path: TrainingPath, result, expected) -> None:
         reference = expected_gradients[name]
         error = (gradient - reference).norm() / torch.clamp(reference.norm(), min=floor)
         assert error <= GRADIENT_TOLERANCE, f"{path.name}: gradient of {name} off by {error:.2g}"
+    print(f"check: {path.name}: loss and gradients match the model as written")
 
 
 def step_gflop(config: GraphFitConfig, batch) -> float:
@@ -175,7 +179,7 @@ def run_preset(name: str, config: GraphFitConfig, quick: bool) -> None:
         f"{gflop:.3g} GFLOP per step (matrix products, forward and backward)"
     )
     print(
-        f"{'threads':>7} {'path':<38} {'patches/s':>10} {'x as written':>13} "
+        f"{'threads':>7} {'path':<38} {'patches/s':>10} {'speed-up':>9} "
         f"{'GFLOP/s':>8} {'matmul GFLOP/s':>15} {'share':>6} {'sampler':>8}"
     )
     for threads in thread_counts()[-1:] if quick else thread_counts():
@@ -201,11 +205,12 @@ def run_preset(name: str, config: GraphFitConfig, quick: bool) -> None:
             rate = gflop / seconds
             print(
                 f"{threads:>7} {path.name:<38} {batch_size / seconds:>10.1f} "
-                f"{baseline / seconds:>13.2f} {rate:>8.1f} {peaks[path.precision]:>15.1f} "
+                f"{baseline / seconds:>9.2f} {rate:>8.1f} {peaks[path.precision]:>15.1f} "
                 f"{rate / peaks[path.precision]:>6.1%} {sampling / seconds:>8.1%}"
             )
     print(
-        "share: the step's GFLOP/s over the matmul rate at the path's precision "
+        "speed-up: against the model as written; share: the step's GFLOP/s over the matmul "
+        "rate at the path's precision "
         f"({MATMUL_SIZE}x{MATMUL_SIZE} products, same run); sampler: drawing the batch's patches "
         "(kNN, frames, ground truth) over the step's time"
     )
