@@ -12,6 +12,7 @@ from graphfit.ops import (
     _jet,
     edge_features,
     edge_mlp_max,
+    extract_patches,
     feature_knn,
     jet_fit,
     reference,
@@ -115,3 +116,61 @@ def test_cuda_matches_cpu(generator):
         torch.testing.assert_close(
             getattr(actual, name).cpu(), getattr(expected, name), rtol=1e-4, atol=1e-4
         )
+
+
+def _bad_jet_inputs():
+    points = torch.rand(2, 16, 3)
+    weights = torch.rand(2, 16)
+    nan_weights = weights.clone()
+    nan_weights[1, 3] = float("nan")
+    return {
+        "NaN weights": (lambda: jet_fit(points, nan_weights, 2), "expected finite weights"),
+        "negative weights": (lambda: jet_fit(points, -weights, 2), "expected non-negative"),
+        "order 5": (lambda: jet_fit(points, weights, 5), r"expected order in \[1, 4\], got 5"),
+        "order 0": (lambda: jet_fit(points, weights, 0), r"expected order in \[1, 4\], got 0"),
+    }
+
+
+def _bad_feature_inputs():
+    features = torch.randn(2, 4, 10)
+    nan_features = features.clone()
+    nan_features[0, 1, 2] = float("nan")
+    return {
+        "k > P": (lambda: feature_knn(features, 11), r"expected k in \[1, 10\]"),
+        "edges k > P": (lambda: edge_features(features, 11), r"expected k in \[1, 10\]"),
+        "NaN features": (lambda: feature_knn(nan_features, 3), "expected finite features"),
+        "edges NaN": (lambda: edge_features(nan_features, 3), "expected finite features"),
+    }
+
+
+@pytest.mark.parametrize("case", [*_bad_jet_inputs(), *_bad_feature_inputs()])
+def test_bad_inputs_fail_alike_on_every_device(case, request):
+    """The twins that serve other devices get the kernels' checks first: the same error, not a
+    NaN, an IndexError or a broadcasting error from deep inside the twin."""
+    call, message = {**_bad_jet_inputs(), **_bad_feature_inputs()}[case]
+    with pytest.raises(RuntimeError, match=message) as on_cpu:
+        call()
+    request.getfixturevalue("routed_off_the_cpu")
+    with pytest.raises(RuntimeError, match=message) as routed:
+        call()
+    assert str(routed.value).split(": ", 1)[0] == str(on_cpu.value).split(": ", 1)[0]
+
+
+@pytest.mark.parametrize(
+    ("call", "error", "message"),
+    [
+        (lambda: jet_fit(torch.rand(1, 16, 3), torch.rand(1, 16), 2.7), TypeError,
+         r"graphfit.ops.jet_fit: expected order as an int, got 2.7"),
+        (lambda: feature_knn(torch.randn(1, 4, 10), 3.0), TypeError,
+         r"graphfit.ops.feature_knn: expected k as an int, got 3.0"),
+        (lambda: extract_patches(torch.rand(50, 3), torch.arange(3), 16.9), TypeError,
+         r"graphfit.ops.extract_patches: expected k as an int, got 16.9"),
+        (lambda: edge_features(torch.randn(1, 4, 10).numpy(), 4), TypeError,
+         r"graphfit.ops.edge_features: expected features to be a torch.Tensor, got ndarray"),
+        (lambda: jet_fit(torch.rand(1, 16, 3).numpy(), torch.rand(1, 16), 2), TypeError,
+         r"graphfit.ops.jet_fit: expected points to be a torch.Tensor, got ndarray"),
+    ],
+)  # fmt: skip
+def test_loose_argument_types(call, error, message):
+    with pytest.raises(error, match=message):
+        call()

@@ -6,7 +6,7 @@ import torch
 from torch import Tensor
 
 from graphfit.ops._autograd import refuse_double_backward
-from graphfit.ops._device import on_cpu
+from graphfit.ops._device import check_feature_inputs, int_argument, on_cpu, tensor_arguments
 
 __all__ = ["EdgeFeatures", "edge_features", "feature_knn"]
 
@@ -42,11 +42,14 @@ def edge_features(features: Tensor, k: int) -> EdgeFeatures:
         >>> out.edges.shape
         torch.Size([2, 16, 32, 4])
     """
+    tensor_arguments("edge_features", features=features)
+    k = int_argument("edge_features", "k", k)
     if not on_cpu(features):
         from graphfit.ops.reference import edge_features_ref  # it imports this module's types
 
-        return edge_features_ref(features, int(k))
-    edges, idx = torch.ops.graphfit.edge_features(features, int(k))
+        check_feature_inputs("edge_features", features, k)
+        return edge_features_ref(features, k)
+    edges, idx = torch.ops.graphfit.edge_features(features, k)
     return EdgeFeatures(idx, edges)
 
 
@@ -58,11 +61,14 @@ def feature_knn(features: Tensor, k: int) -> Tensor:
     For layers that apply a linear map before gathering: ``W [f_j - f_i, f_i]`` equals
     ``W1 f_j + (W2 - W1) f_i``, so the map runs once per point instead of once per edge.
     """
+    tensor_arguments("feature_knn", features=features)
+    k = int_argument("feature_knn", "k", k)
     if not on_cpu(features):
         from graphfit.ops.reference import feature_knn_ref  # it imports this module's types
 
-        return feature_knn_ref(features, int(k))
-    return torch.ops.graphfit.feature_knn(features, int(k))
+        check_feature_inputs("feature_knn", features, k)
+        return feature_knn_ref(features, k)
+    return torch.ops.graphfit.feature_knn(features, k)
 
 
 @torch.library.register_fake("graphfit::feature_knn")

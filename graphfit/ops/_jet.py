@@ -8,7 +8,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from graphfit.ops._autograd import refuse_double_backward
-from graphfit.ops._device import on_cpu
+from graphfit.ops._device import check_jet_fit_inputs, int_argument, on_cpu, tensor_arguments
 
 __all__ = [
     "MAX_JET_ORDER",
@@ -89,17 +89,21 @@ def jet_fit(points: Tensor, weights: Tensor, order: int = 3) -> JetFit:
         >>> fit.beta[0, 1:].tolist()  # doctest: +ELLIPSIS
         [0.3..., -0.2...]
     """
+    tensor_arguments("jet_fit", points=points, weights=weights)
+    order = int_argument("jet_fit", "order", order)
     if not on_cpu(points, weights):
         from graphfit.ops.reference import jet_fit_ref  # it imports this module's types
 
+        check_jet_fit_inputs(points, weights, order)
+
         # In float64, as the C++ kernel solves, so the order rule decides the same way.
-        fit = jet_fit_ref(points.double(), weights.double(), int(order))
+        fit = jet_fit_ref(points.double(), weights.double(), order)
         return fit._replace(
             beta=fit.beta.to(points.dtype),
             normal=fit.normal.to(points.dtype),
             neighbor_normals=fit.neighbor_normals.to(points.dtype),
         )
-    return JetFit(*torch.ops.graphfit.jet_fit(points, weights, int(order)))
+    return JetFit(*torch.ops.graphfit.jet_fit(points, weights, order))
 
 
 def _jet_order(beta: Tensor) -> int:

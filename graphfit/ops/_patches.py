@@ -5,6 +5,8 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
+from graphfit.ops._device import int_argument, tensor_arguments
+
 __all__ = ["KDTree", "Patches", "extract_patches"]
 
 # Centres per query of KDTree.nearest: bounds the memory of the patches each query also makes.
@@ -69,7 +71,9 @@ class KDTree:
         return self._tree.points()
 
     def extract_patches(self, center_idx: Tensor, k: int) -> Patches:
-        return Patches(*self._tree.extract_patches(center_idx, int(k)))
+        tensor_arguments("KDTree.extract_patches", center_idx=center_idx)
+        k = int_argument("KDTree.extract_patches", "k", k)
+        return Patches(*self._tree.extract_patches(center_idx, k))
 
     extract_patches.__doc__ = "Extracts the kNN patch of every centre.\n" + _PATCH_DOC
 
@@ -85,7 +89,9 @@ class KDTree:
 
 
 def extract_patches(points: Tensor, center_idx: Tensor, k: int) -> Patches:
-    return Patches(*torch.ops.graphfit.extract_patches(points, center_idx, int(k)))
+    tensor_arguments("extract_patches", points=points, center_idx=center_idx)
+    k = int_argument("extract_patches", "k", k)
+    return Patches(*torch.ops.graphfit.extract_patches(points, center_idx, k))
 
 
 extract_patches.__doc__ = (
