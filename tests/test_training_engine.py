@@ -1,16 +1,21 @@
 """The training engine: the compiled training step, precision chosen from the CPU, and the
 learning-rate schedules."""
 
+import copy
 import dataclasses
 
 import pytest
 import torch
 
+from graphfit.data.patches import make_patches, to_patch_frame
+from graphfit.inference import load_pretrained
 from graphfit.losses import LossConfig, graphfit_loss
 from graphfit.nn import GraphFit, GraphFitConfig
 from graphfit.nn import precision as precision_module
 from graphfit.nn.layers import MultiScaleGraphLayer, PointConv
 from graphfit.nn.precision import autocast_for, native_bfloat16, resolve_precision
+from graphfit.ops import KDTree
+from graphfit.synthetic import sphere_cloud
 from graphfit.training import PatchBatch, TrainConfig, training_step
 
 TINY = GraphFitConfig.tiny()
@@ -90,6 +95,31 @@ def test_training_step_in_bfloat16_updates_float32_weights():
     assert all(p.dtype == torch.float32 for p in model.parameters())
     assert any(not torch.equal(p, q) for p, q in zip(model.parameters(), before, strict=True))
     assert 0 < terms["loss"] < 10
+
+
+def test_bfloat16_gradients_follow_float32_on_the_shipped_weights():
+    """bfloat16 autocast keeps the descent direction of float32 at the trained operating point:
+    the whole gradient on a sphere's patches within a cosine of 0.95 (measured 0.995; 0.80 with
+    the front end on the raw points in bfloat16 too, whose own gradients then had cosines down to
+    0.34 on the benchmark's scan)."""
+    model = copy.deepcopy(load_pretrained())  # trained here: not the shared cached copy
+    config = model.config
+    cloud = sphere_cloud(20_000, torch.Generator().manual_seed(0))[0].float()
+    tree = KDTree(cloud)
+    patches = make_patches(tree, torch.arange(0, 20_000, 625), config.points_per_patch,
+                           config.neighbors_per_patch)  # fmt: skip
+    normal = torch.nn.functional.normalize(cloud, dim=-1)
+    batch = PatchBatch(
+        patches.points, to_patch_frame(normal[torch.arange(0, 20_000, 625)], patches.rotation),
+        to_patch_frame(normal[patches.idx], patches.rotation), patches.rotation,
+        torch.zeros(32, dtype=torch.int64), torch.zeros(32, dtype=torch.int64),
+    )  # fmt: skip
+    flat = {}
+    for precision in ("float32", "bfloat16"):
+        _, gradients = _gradients(model, batch, precision)
+        flat[precision] = torch.cat([g.flatten() for g in gradients.values()])
+    cosine = torch.nn.functional.cosine_similarity(flat["float32"], flat["bfloat16"], dim=0)
+    assert cosine > 0.95
 
 
 # --- precision ------------------------------------------------------------------------------

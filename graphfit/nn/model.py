@@ -133,16 +133,18 @@ class GraphFit(nn.Module):
         """Predicts the normal of each patch; see the class docstring for shapes and frames."""
         self._check_points(points)
         c = self.config
-        # Under autocast (reduced precision) only the network's products run in bfloat16: the
-        # geometry (the frame A1, the jet, the normals' way back) stays in the patches' dtype.
+        # Under autocast (reduced precision) only the network's products after the point convs
+        # run in bfloat16. The geometry (the frame A1, the jet, the normals' way back) stays in
+        # the patches' dtype, and so does the front end on the raw points (A1's transformer and
+        # the point convs, 7% of the FLOPs): in bfloat16 its gradients turned by up to 70
+        # degrees from float32's on the shipped weights (cosine 0.34; 0.96 kept in float32).
         rotation = None
         rotated = points  # (B, P, 3), in the jet's frame below
-        if self.input_transform is not None:
-            rotation = self.input_transform(points).to(points.dtype)  # (B, 3, 3)
-            with _without_autocast(points.device):
+        with _without_autocast(points.device):
+            if self.input_transform is not None:
+                rotation = self.input_transform(points)  # (B, 3, 3)
                 rotated = points @ rotation
-
-        features = self.point_mlp(rotated)  # (B, P, C1)
+            features = self.point_mlp(rotated)  # (B, P, C1)
         features = self.fusion1(features, self.graph1(features))
         transform = None
         if self.feature_transform is not None:
