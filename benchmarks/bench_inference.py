@@ -55,7 +55,7 @@ from graphfit.nn.layers import fold_batch_norm
 from graphfit.nn.precision import resolve_precision
 from graphfit.ops import KDTree
 
-from common import parse_args, print_environment, scan_like_cloud, thread_counts
+from common import matmul_gflops, parse_args, print_environment, scan_like_cloud, thread_counts
 
 FULL_SIZE = (1_000_000, 2048)  # cloud points, timed queries (both paths)
 QUICK_SIZE = (50_000, 128)
@@ -93,19 +93,6 @@ def peak_rss_during(fn) -> tuple[float, float]:
     seconds = time.perf_counter() - start
     line = next(x for x in _STATUS.read_text().splitlines() if x.startswith("VmHWM"))
     return seconds, int(line.split()[1]) / 1e6
-
-
-def matmul_gflops(
-    threads: int, dtype: torch.dtype = torch.float32, size: int = MATMUL_SIZE
-) -> float:
-    torch.set_num_threads(threads)
-    a = torch.randn(size, size, dtype=dtype)
-    a @ a
-    repeats = 5
-    start = time.perf_counter()
-    for _ in range(repeats):
-        a @ a
-    return 2 * size**3 * repeats / (time.perf_counter() - start) / 1e9
 
 
 def network_gflop_per_patch(model: GraphFit) -> float:
@@ -341,7 +328,7 @@ def main():
         reduced = precision == "bfloat16"
         forward_seconds = timed_forward(fold_batch_norm(model), patches, bfloat16=reduced)[0]
         achieved = gflop * BATCH_SIZE / forward_seconds
-        peak = matmul_gflops(threads, torch.bfloat16 if reduced else torch.float32)
+        peak = matmul_gflops(threads, torch.bfloat16 if reduced else torch.float32, MATMUL_SIZE)
         ours_rate, ref_rate = queries / seconds[0], queries / seconds[1]
         print(
             f"{threads:>7} {ours_rate:>15,.0f} {ref_rate:>16,.0f} {ours_rate / ref_rate:>9.2f} "
@@ -361,7 +348,7 @@ def main():
     threads = max(thread_counts())
     torch.set_num_threads(threads)
     step_patches = patches[:QUICK_STEP_PATCHES] if args.quick else patches
-    print_steps(model, reference, step_patches, matmul_gflops(threads))
+    print_steps(model, reference, step_patches, matmul_gflops(threads, torch.float32, MATMUL_SIZE))
     sweep = QUICK_BATCH_SWEEP if args.quick else BATCH_SWEEP
     print_batch_sizes(model, reference, tree, order, sweep)
     print_precisions(threads, model, step_patches)

@@ -47,7 +47,7 @@ from graphfit.nn import GraphFit, GraphFitConfig
 from graphfit.nn.precision import autocast_for, native_bfloat16
 from graphfit.ops import KDTree
 
-from common import cpu_description, scan_like_cloud, thread_counts
+from common import cpu_description, matmul_gflops, scan_like_cloud, thread_counts
 
 BATCH_SIZE = 64
 QUICK_BATCH_SIZE = 8
@@ -161,16 +161,6 @@ def step_gflop(config: GraphFitConfig, batch) -> float:
     return counter.get_total_flops() / 1e9
 
 
-def matmul_gflops(dtype: torch.dtype, size: int) -> float:
-    a = torch.randn(size, size, dtype=dtype)
-    a @ a
-    repeats = 5
-    start = time.perf_counter()
-    for _ in range(repeats):
-        a @ a
-    return 2 * size**3 * repeats / (time.perf_counter() - start) / 1e9
-
-
 def run_preset(name: str, config: GraphFitConfig, quick: bool) -> None:
     batch_size = QUICK_BATCH_SIZE if quick else BATCH_SIZE
     steps = QUICK_TIMED_STEPS if quick else TIMED_STEPS
@@ -188,7 +178,7 @@ def run_preset(name: str, config: GraphFitConfig, quick: bool) -> None:
     for threads in thread_counts()[-1:] if quick else thread_counts():
         torch.set_num_threads(threads)
         peaks = {
-            precision: matmul_gflops(dtype, QUICK_MATMUL_SIZE if quick else MATMUL_SIZE)
+            precision: matmul_gflops(threads, dtype, QUICK_MATMUL_SIZE if quick else MATMUL_SIZE)
             for precision, dtype in (("float32", torch.float32), ("bfloat16", torch.bfloat16))
         }
         expected, baseline = None, None

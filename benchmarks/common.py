@@ -4,6 +4,7 @@ import argparse
 import functools
 import os
 import platform
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -13,6 +14,7 @@ import torch.utils.benchmark as benchmark
 __all__ = [
     "Row",
     "cpu_description",
+    "matmul_gflops",
     "parse_args",
     "pass_cases",
     "print_environment",
@@ -65,6 +67,19 @@ def cpu_description() -> str:
         pass
     present = [flag for flag in VECTOR_FLAGS if flag in flags]
     return f"{cpu} ({' '.join(present) or 'no AVX2'})"
+
+
+def matmul_gflops(threads: int, dtype: torch.dtype, size: int) -> float:
+    """This machine's rate of (size, size) matrix products in ``dtype`` at ``threads``
+    threads (which it leaves set), in GFLOP/s: the yardstick of the network's rates."""
+    torch.set_num_threads(threads)
+    a = torch.randn(size, size, dtype=dtype)
+    a @ a
+    repeats = 5
+    start = time.perf_counter()
+    for _ in range(repeats):
+        a @ a
+    return 2 * size**3 * repeats / (time.perf_counter() - start) / 1e9
 
 
 def print_environment(dtype: torch.dtype) -> None:

@@ -266,8 +266,9 @@ def test_ctrl_c_exits_130_and_keeps_the_old_output(
 def test_module_entry_point_interrupt(tmp_path, sphere_file):
     """A real SIGINT to a running ``python -m graphfit``: one line, exit code 130."""
     script = (
-        "import os, signal, graphfit.cli.estimate as e\n"
-        "def stop(*_, **__): os.kill(os.getpid(), signal.SIGINT)\n"
+        "import os, signal, time, graphfit.cli.estimate as e\n"
+        # the signal arrives at some later bytecode: wait for it where the work would be
+        "def stop(*_, **__): os.kill(os.getpid(), signal.SIGINT); time.sleep(60)\n"
         "e.estimate_normals = stop\n"
         "from graphfit.cli import main\n"
         f"raise SystemExit(main(['estimate', {str(sphere_file)!r}, '-o', "

@@ -441,10 +441,11 @@ def test_points_per_pass_keeps_the_centres_and_batch_independence(tiny_model, cl
     assert alignment.min() > np.cos(np.radians(0.01))
 
 
-# One pass per 8 points on the shipped model: measured 1.98 deg RMSE against 1.55 for one pass
-# per point on such a sphere, which reads as clean and so gets 64-point patches (caps of about
-# 15 degrees; on its own 128 points from 160 neighbours: 1.35 and 1.33).
-SHARED_PASS_RMSE_DEG = 2.5
+# One pass per 8 points on the shipped model: measured 3.04 deg RMSE against 2.52 for one pass
+# per point on such a sphere, which reads as clean and so gets 64-point patches (the model
+# shipped before had 1.98 and 1.55: run 8 trained on 128-point patches only and lost on this
+# smooth shape what it gained on the held-out meshes).
+SHARED_PASS_RMSE_DEG = 3.5
 
 
 def test_pretrained_points_per_pass_on_a_noisy_sphere(generator):
