@@ -4,6 +4,7 @@
 #include <ATen/Parallel.h>
 
 #include <algorithm>
+#include <cmath>
 #include <limits>
 #include <nanoflann.hpp>
 #include <numeric>
@@ -58,8 +59,13 @@ class NearestNeighbors {
   NearestNeighbors(Entry* storage, size_t capacity) : heap_(storage), capacity_(capacity) {}
 
   bool full() const { return count_ == capacity_; }
+  // nanoflann offers a point only if its distance is below this bound, so a full set answers just
+  // above its worst distance: points tied with the worst are offered too, and addPoint keeps the
+  // lowest indices among equal distances. The kept set then depends on (distance, index) alone,
+  // not on the order the tree visits the points.
   scalar_t worstDist() const {
-    return full() ? heap_[0].first : std::numeric_limits<scalar_t>::max();
+    return full() ? std::nextafter(heap_[0].first, std::numeric_limits<scalar_t>::infinity())
+                  : std::numeric_limits<scalar_t>::max();
   }
   bool addPoint(scalar_t squared_distance, PointIndex index) {
     const Entry entry{squared_distance, index};

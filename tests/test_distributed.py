@@ -136,13 +136,11 @@ def test_las_like_quantised_coordinates_equal_one_call(client, checkpoint, model
     assert angle_errors_deg(normals, single_call(points, model)).max() <= SAME_NORMAL_DEG
 
 
-@pytest.mark.xfail(strict=True, reason="csrc kNN: ties at the K-th distance follow the tree")
-def test_ties_at_the_kth_distance_follow_the_kd_tree(client, checkpoint, model):
-    """Two grid steps between neighbours: a third of the nearest distances tie. A tie at a
-    patch's K-th distance is decided by the kd-tree's traversal in the C++ kNN (nanoflann passes
-    a leaf point to the result set only if strictly nearer than the worst one kept), and a
-    tile's tree is not the whole cloud's, so some patches differ (0.1-50 degrees measured). The
-    xfail is strict: a kNN that breaks every tie by index makes this pass, and shows here."""
+def test_ties_at_the_kth_distance_are_the_same_in_tiles(client, checkpoint, model):
+    """Two grid steps between neighbours: a third of the nearest distances tie. The C++ kNN
+    keeps, among points tied at a patch's K-th distance, the lowest indices, whatever order its
+    tree visits them in, and a tile keeps the cloud's order, so tiles take the same patches as
+    one call (before, nanoflann's traversal decided: 0.1-50 degrees apart)."""
     points = quantised_sheet(128)
     nearest = np.sort(np.linalg.norm(points[:200, None] - points[None], axis=-1), axis=1)[:, :32]
     assert (np.diff(nearest, axis=1) == 0).mean() > 0.3

@@ -255,3 +255,17 @@ def test_points_must_be_on_the_cpu():
         RuntimeError, match="graphfit::KDTree: expected points on the CPU, got device meta"
     ):
         KDTree(torch.zeros(4, 3, device="meta"))
+
+
+def test_ties_at_the_kth_distance_keep_the_lowest_indices():
+    """On an integer grid many neighbours tie at the K-th distance: the kept ones are those of
+    lowest index, as a stable sort by distance keeps them, whatever the order of the points in
+    the tree (the tiled estimation relies on it)."""
+    axis = torch.arange(12, dtype=torch.float32)
+    grid = torch.stack(torch.meshgrid(axis, axis, torch.zeros(1), indexing="ij"), -1).reshape(-1, 3)
+    centers = torch.arange(0, len(grid), 7)
+    for k in (5, 9, 13, 21):
+        idx = KDTree(grid).extract_patches(centers, k).idx
+        distances = (grid[centers, None] - grid[None]).square().sum(-1)
+        expected = torch.sort(distances, dim=1, stable=True).indices[:, :k]
+        assert torch.equal(idx.sort(1).values, expected.sort(1).values), k
