@@ -267,6 +267,8 @@ def test_module_entry_point_interrupt(tmp_path, sphere_file):
     """A real SIGINT to a running ``python -m graphfit``: one line, exit code 130."""
     script = (
         "import os, signal, time, graphfit.cli.estimate as e\n"
+        # as in a terminal, whatever this test's parent did (a background job ignores SIGINT)
+        "signal.signal(signal.SIGINT, signal.default_int_handler)\n"
         # the signal arrives at some later bytecode: wait for it where the work would be
         "def stop(*_, **__): os.kill(os.getpid(), signal.SIGINT); time.sleep(60)\n"
         "e.estimate_normals = stop\n"
