@@ -10,7 +10,7 @@ import numpy as np
 
 from graphfit.baselines import CLASSICAL_KS, CLASSICAL_METHODS, classical_normals
 from graphfit.data.meshes import NOISE_LEVELS, add_gaussian_noise, load_mesh, sample_surface
-from graphfit.evaluation import Scores
+from graphfit.evaluation_report import Scores
 from graphfit.inference import estimate_normals, load_pretrained, patch_sampling
 from graphfit.io import write_point_cloud
 from graphfit.metrics import angle_errors_deg

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
-from graphfit.evaluation import AVERAGE, EvaluationReport
+from graphfit.evaluation_report import AVERAGE, EvaluationReport
 from graphfit.render import save_figure
 
 __all__ = ["plot_evaluation"]
