@@ -67,16 +67,22 @@ def test_one_neighbor_is_the_point_itself(generator):
     torch.testing.assert_close(edge_mlp_max(per_neighbor, per_center, idx, [], [], SLOPE), expected)
 
 
-def test_independent_of_thread_count(generator):
-    args = make_inputs(generator, torch.float32, batch=9, points=64, widths=(32, 32, 32), k=10)
+def at_one_and_two_threads(args) -> list[torch.Tensor]:
+    """edge_mlp_max on ``args`` at 1 and at 2 threads (the caller's setting restored)."""
     previous = torch.get_num_threads()
     try:
-        torch.set_num_threads(1)
-        single = edge_mlp_max(*args, SLOPE)
-        torch.set_num_threads(2)
-        double = edge_mlp_max(*args, SLOPE)
+        results = []
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            results.append(edge_mlp_max(*args, SLOPE))
     finally:
         torch.set_num_threads(previous)
+    return results
+
+
+def test_independent_of_thread_count(generator):
+    args = make_inputs(generator, torch.float32, batch=9, points=64, widths=(32, 32, 32), k=10)
+    single, double = at_one_and_two_threads(args)
     assert torch.equal(single, double)
 
 
@@ -106,24 +112,19 @@ def test_bfloat16_matches_reference_within_its_rounding(widths, slope, generator
 
 
 def test_bfloat16_expanded_shifts_and_thread_count(generator):
+    """bfloat16 shifts given as expanded biases (stride 0, never copied) give what their
+    contiguous copies give, at any thread count."""
     per_neighbor, per_center, idx, weights, _ = make_inputs(
         generator, torch.float32, batch=9, points=64, widths=(32, 32, 32), k=10
     )
-    shifts = [torch.randn(w.shape[0], generator=generator).expand(9, 64, -1) for w in weights]
-    args = [per_neighbor, per_center, idx, weights, shifts]
-    half = [[t.bfloat16() for t in a] if isinstance(a, list) else a for a in args]
-    half[0], half[1] = per_neighbor.bfloat16(), per_center.bfloat16()
-    previous = torch.get_num_threads()
-    try:
-        torch.set_num_threads(1)
-        single = edge_mlp_max(*half, SLOPE)
-        torch.set_num_threads(2)
-        double = edge_mlp_max(*half, SLOPE)
-    finally:
-        torch.set_num_threads(previous)
+    biases = [torch.randn(w.shape[0], generator=generator).bfloat16() for w in weights]
+    shifts = [b.expand(9, 64, -1) for b in biases]
+    weights = [w.bfloat16() for w in weights]
+    args = [per_neighbor.bfloat16(), per_center.bfloat16(), idx, weights, shifts]
+    single, double = at_one_and_two_threads(args)
     assert torch.equal(single, double)
-    contiguous = [s.contiguous() for s in half[4]]
-    assert torch.equal(single, edge_mlp_max(*half[:4], contiguous, SLOPE))
+    contiguous = [s.contiguous() for s in shifts]
+    assert torch.equal(single, edge_mlp_max(*args[:4], contiguous, SLOPE))
 
 
 def test_autocast_runs_the_bfloat16_kernel(generator):
