@@ -5,6 +5,8 @@ import pytest
 import torch
 
 import graphfit  # noqa: F401  (loads the operator library)
+from graphfit.nn import GraphFit, GraphFitConfig, save_checkpoint
+from graphfit.synthetic import sphere_cloud
 
 SEED = 0
 
@@ -31,3 +33,26 @@ def thread_counts():
     previous = torch.get_num_threads()
     yield [1, max(2, previous)]
     torch.set_num_threads(previous)
+
+
+@pytest.fixture(scope="module")
+def tiny_model() -> GraphFit:
+    """A random tiny() network in eval mode, the same in every module."""
+    torch.manual_seed(0)
+    return GraphFit(GraphFitConfig.tiny()).eval()
+
+
+@pytest.fixture
+def cloud(generator) -> np.ndarray:
+    """600 points on the unit sphere, float64."""
+    points, _ = sphere_cloud(600, generator)
+    return points.numpy()
+
+
+@pytest.fixture
+def tiny_checkpoint(tmp_path):
+    """A checkpoint file of a random tiny() network."""
+    torch.manual_seed(0)
+    path = tmp_path / "tiny.pt"
+    save_checkpoint(path, GraphFit(GraphFitConfig.tiny()))
+    return path

@@ -17,19 +17,11 @@ from graphfit.cli import main
 from graphfit.evaluation import PCPNET_SUFFIXES, setting_of_shape
 from graphfit.inference import estimate_normals
 from graphfit.io import read_point_cloud, write_point_cloud
-from graphfit.nn import GraphFit, GraphFitConfig, save_checkpoint
+from graphfit.nn import GraphFit
 from graphfit.synthetic import sphere_cloud
 
 POINTS = 400
 NORMALS = ["x", "y", "z", "nx", "ny", "nz"]
-
-
-@pytest.fixture
-def tiny_checkpoint(tmp_path):
-    torch.manual_seed(0)
-    path = tmp_path / "tiny.pt"
-    save_checkpoint(path, GraphFit(GraphFitConfig.tiny()))
-    return path
 
 
 @pytest.fixture

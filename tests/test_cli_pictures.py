@@ -10,16 +10,7 @@ import graphfit.cli.evaluate
 import graphfit.cli.render
 from graphfit.cli import main
 from graphfit.io import read_point_cloud, write_point_cloud
-from graphfit.nn import GraphFit, GraphFitConfig, save_checkpoint
 from graphfit.synthetic import sphere_cloud
-
-
-@pytest.fixture
-def tiny_checkpoint(tmp_path):
-    torch.manual_seed(0)
-    path = tmp_path / "tiny.pt"
-    save_checkpoint(path, GraphFit(GraphFitConfig.tiny()))
-    return path
 
 
 @pytest.fixture

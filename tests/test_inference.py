@@ -17,18 +17,6 @@ from graphfit.support import PatchSampling
 from graphfit.synthetic import sphere_cloud
 
 
-@pytest.fixture(scope="module")
-def tiny_model() -> GraphFit:
-    torch.manual_seed(0)
-    return GraphFit(GraphFitConfig.tiny()).eval()
-
-
-@pytest.fixture
-def cloud(generator) -> np.ndarray:
-    points, _ = sphere_cloud(600, generator)
-    return points.numpy()
-
-
 @pytest.mark.parametrize("as_tensor", [False, True])
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
 def test_type_dtype_and_unit_length(tiny_model, cloud, as_tensor, dtype):

@@ -13,21 +13,8 @@ import torch
 from graphfit.inference import estimate_normals, patch_sampling
 from graphfit.inputs import as_points, normalise_cloud
 from graphfit.metrics import angle_errors_deg, rmse_deg
-from graphfit.nn import GraphFit, GraphFitConfig
 from graphfit.support import PatchSampling
 from graphfit.synthetic import sphere_cloud
-
-
-@pytest.fixture(scope="module")
-def tiny_model() -> GraphFit:
-    torch.manual_seed(0)
-    return GraphFit(GraphFitConfig.tiny()).eval()
-
-
-@pytest.fixture
-def cloud(generator) -> np.ndarray:
-    points, _ = sphere_cloud(600, generator)
-    return points.numpy()
 
 
 def estimate(points, model, **kwargs):
