@@ -19,6 +19,7 @@ from graphfit.nn import GraphFit, GraphFitConfig, save_checkpoint
 from graphfit.synthetic import sphere_cloud
 
 distributed = pytest.importorskip("dask.distributed")
+import cloudpickle  # noqa: E402  (a dependency of dask.distributed)
 import graphfit.distributed as gd  # noqa: E402  (after the skip: it needs dask)
 from graphfit.distributed.sources import open_source  # noqa: E402
 
@@ -31,6 +32,9 @@ TILE_POINTS = 300
 
 @pytest.fixture(scope="module")
 def client():
+    # The workers cannot import this test module (pytest imports it by path): send the
+    # functions it defines to them by value.
+    cloudpickle.register_pickle_by_value(sys.modules[__name__])
     with (
         distributed.LocalCluster(
             n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0"
