@@ -3,36 +3,33 @@
     >>> import graphfit
     >>> normals = graphfit.estimate_normals(points)          # the shipped pretrained model
 
-Importing the package loads the C++ operator library (``graphfit._C``) and the Python modules
-that estimating normals needs; it does no file I/O, thread setup or device probing.
-``graphfit.train``, ``graphfit.TrainConfig`` and ``graphfit.load_train_config`` (from
-:mod:`graphfit.training`) and ``graphfit.evaluate`` (from :mod:`graphfit.evaluation`) are
-imported on first use, so that ``import graphfit`` stays cheap.
+Importing the package sets ``__version__`` and nothing else: no torch, no file I/O, thread
+setup or device probing, so that the ``graphfit`` command can catch Ctrl-C before its first
+heavy import. Every public name (``estimate_normals``, ``GraphFit``, ``train``, the submodules
+``losses``, ``nn`` and ``ops``...) is imported on first access (PEP 562). The C++ operator
+library (``graphfit._C``, after torch) is loaded by :mod:`graphfit.ops`, which every module that
+runs an operator imports.
 """
 
 import importlib
-from typing import Any
 
-import torch  # noqa: F401  (libtorch must be loaded before the operator library)
-
-from graphfit import (
-    _C,  # noqa: F401  (registers the graphfit:: operators)
-    losses,
-    nn,
-    ops,
-)
 from graphfit._version import __version__
-from graphfit.inference import estimate_normals, load_pretrained, patch_sampling
-from graphfit.nn import GraphFit, GraphFitConfig
-from graphfit.orient import orient_normals
 
 # Names imported on first access (PEP 562): name -> the module that defines it.
 _LAZY_NAMES = {
+    "GraphFit": "graphfit.nn",
+    "GraphFitConfig": "graphfit.nn",
     "TrainConfig": "graphfit.training",
+    "estimate_normals": "graphfit.inference",
     "evaluate": "graphfit.evaluation",
+    "load_pretrained": "graphfit.inference",
     "load_train_config": "graphfit.training",
+    "orient_normals": "graphfit.orient",
+    "patch_sampling": "graphfit.inference",
     "train": "graphfit.training",
 }
+# Submodules that are public names of the package, imported on first access.
+_LAZY_SUBMODULES = ("losses", "nn", "ops")
 
 __all__ = [
     "GraphFit",
@@ -52,14 +49,17 @@ __all__ = [
 ]
 
 
-def __getattr__(name: str) -> Any:
-    """Imports the training and evaluation entry points when they are first used."""
-    if name not in _LAZY_NAMES:
+def __getattr__(name: str) -> object:
+    """Imports a public name (or submodule) of the package when it is first used."""
+    if name in _LAZY_SUBMODULES:
+        value = importlib.import_module(f"graphfit.{name}")
+    elif name in _LAZY_NAMES:
+        value = getattr(importlib.import_module(_LAZY_NAMES[name]), name)
+    else:
         raise AttributeError(f"module 'graphfit' has no attribute {name!r}")
-    value = getattr(importlib.import_module(_LAZY_NAMES[name]), name)
     globals()[name] = value  # later accesses skip this function
     return value
 
 
 def __dir__() -> list[str]:
-    return sorted({*globals(), *_LAZY_NAMES})
+    return sorted({*globals(), *_LAZY_NAMES, *_LAZY_SUBMODULES})

@@ -1,5 +1,5 @@
-"""``python -m graphfit``: the command-line interface (see graphfit.cli)."""
+"""``python -m graphfit``: the command-line interface (see graphfit.cli and graphfit._entry)."""
 
-from graphfit.cli import main
+from graphfit._entry import run
 
-raise SystemExit(main())
+raise SystemExit(run())

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-import graphfit  # noqa: F401  (loads the operator library)
+import graphfit.ops  # noqa: F401  (loads the operator library)
 from graphfit.nn import GraphFit, GraphFitConfig, save_checkpoint
 from graphfit.synthetic import sphere_cloud
 

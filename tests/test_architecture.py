@@ -9,12 +9,15 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 import graphfit
 
 PACKAGE_ROOT = Path(graphfit.__file__).resolve().parent
-# What `import graphfit` must not load: trimesh (half a second, for meshes only) and the training
-# and evaluation code (imported on first use of graphfit.train / graphfit.evaluate).
-NOT_AT_IMPORT = ("trimesh", "graphfit.training", "graphfit.evaluation")
+# What `import graphfit` must not load: torch and the operator library (a second or two, during
+# which the command line could not catch Ctrl-C), trimesh (half a second, for meshes only), and
+# every other module of the package (each public name is imported on first use).
+NOT_AT_IMPORT = ("torch", "trimesh", "graphfit._C", "graphfit.ops", "graphfit.inference")
 
 
 def _modules() -> dict[str, Path]:
@@ -105,26 +108,68 @@ def _graph() -> dict[str, set[str]]:
     return graph
 
 
-def test_import_graphfit_loads_no_trimesh_training_or_evaluation():
+def _loaded_by(statement: str) -> set[str]:
+    """The modules that ``statement`` imports in a fresh interpreter (``-X importtime``)."""
     done = subprocess.run(
-        [sys.executable, "-P", "-X", "importtime", "-c", "import graphfit"],
+        [sys.executable, "-P", "-X", "importtime", "-c", statement],
         capture_output=True,
         text=True,
         check=True,
     )
     # Lines are "import time: self | cumulative | <indent>module".
-    loaded = {line.rsplit("|", 1)[-1].strip() for line in done.stderr.splitlines() if "|" in line}
-    assert "graphfit" in loaded and "graphfit.inference" in loaded  # the parse found modules
+    return {line.rsplit("|", 1)[-1].strip() for line in done.stderr.splitlines() if "|" in line}
+
+
+def test_import_graphfit_loads_no_torch_and_no_other_module_of_graphfit():
+    loaded = _loaded_by("import graphfit")
+    assert "graphfit" in loaded and "graphfit._version" in loaded  # the parse found modules
     found = sorted(m for m in loaded if any(m == n or m.startswith(n + ".") for n in NOT_AT_IMPORT))
     assert found == []
+    assert sorted(m for m in loaded if m.startswith("graphfit")) == [
+        "graphfit",
+        "graphfit._version",
+    ]
 
 
-def test_lazy_names_resolve():
-    assert graphfit.train.__module__.startswith("graphfit.training")
-    assert graphfit.evaluate.__module__ == "graphfit.evaluation"
-    assert graphfit.TrainConfig.__name__ == "TrainConfig"
-    assert graphfit.load_train_config.__module__.startswith("graphfit.training")
-    assert {"train", "evaluate", "TrainConfig", "load_train_config"} <= set(graphfit.__all__)
+def test_graphfit_ops_loads_torch_then_the_operator_library():
+    loaded = _loaded_by("import graphfit.ops")
+    assert {"torch", "graphfit._C", "graphfit.ops._jet"} <= loaded
+    # The operators are registered once graphfit.ops is imported, by itself.
+    code = "import graphfit.ops, torch; print(torch.ops.graphfit.jet_fit.default.name())"
+    done = subprocess.run([sys.executable, "-P", "-c", code], capture_output=True, text=True)
+    assert done.stdout.strip() == "graphfit::jet_fit", done.stderr
+
+
+def test_every_public_name_resolves_on_first_use():
+    # In a fresh interpreter, where no test has imported the submodules already.
+    code = (
+        "import sys, graphfit\n"
+        "values = {name: getattr(graphfit, name) for name in graphfit.__all__}\n"
+        "print(*(getattr(v, '__module__', None) or getattr(v, '__name__', type(v).__name__)\n"
+        "        for v in values.values()))\n"
+        "print('graphfit._C' in sys.modules, set(graphfit.__all__) <= set(dir(graphfit)))\n"
+    )
+    done = subprocess.run([sys.executable, "-P", "-c", code], capture_output=True, text=True)
+    modules, checks = done.stdout.splitlines()
+    assert dict(zip(graphfit.__all__, modules.split(), strict=True)) == {
+        "GraphFit": "graphfit.nn.model",
+        "GraphFitConfig": "graphfit.nn.config",
+        "TrainConfig": "graphfit.training.config",
+        "__version__": "str",
+        "estimate_normals": "graphfit.inference",
+        "evaluate": "graphfit.evaluation",
+        "load_pretrained": "graphfit.inference",
+        "load_train_config": "graphfit.training.config",
+        "losses": "graphfit.losses",
+        "nn": "graphfit.nn",
+        "ops": "graphfit.ops",
+        "orient_normals": "graphfit.orient",
+        "patch_sampling": "graphfit.inference",
+        "train": "graphfit.training.loop",
+    }, done.stderr
+    assert checks == "True True"
+    with pytest.raises(AttributeError, match="module 'graphfit' has no attribute 'absent'"):
+        graphfit.absent  # noqa: B018
 
 
 def test_no_import_circle():

@@ -2,8 +2,13 @@
 with exit code 1, Ctrl-C with exit code 130, and outputs that never lose data."""
 
 import re
+import shutil
+import signal
 import subprocess
 import sys
+import sysconfig
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -118,7 +123,7 @@ ESTIMATE_ERRORS = [
     ),
     (
         ["{sphere}", "-o", "{tmp}/o.ply", "--orient", "viewpoint"],
-        "--orient viewpoint needs --viewpoint X Y Z, got none",
+        "--orient viewpoint needs --viewpoint X Y Z or --viewpoint-columns NAMES, got neither",
     ),
     (
         ["{sphere}", "-o", "{tmp}/o.ply", "--viewpoint", "0", "0", "1"],
@@ -127,6 +132,44 @@ ESTIMATE_ERRORS = [
     (
         ["{sphere}", "-o", "{tmp}/o.ply", "--orient", "viewpoint", "--viewpoint", "nan", "0", "1"],
         "expected a finite --viewpoint, got nan 0.0 1.0",
+    ),
+    (
+        ["{sphere}", "-o", "{tmp}/o.ply", "--viewpoint-columns", "sx,sy,sz"],
+        "--viewpoint-columns is only used with --orient viewpoint, got --orient None",
+    ),
+    (
+        ["{sphere}", "-o", "{tmp}/o.ply", "--orient", "viewpoint", "--viewpoint-columns", "sx,sy"],
+        "argument --viewpoint-columns: expected three distinct comma-separated column names such as sensor_x,sensor_y,sensor_z, got 'sx,sy'",
+    ),
+    (
+        [
+            "{sphere}",
+            "-o",
+            "{tmp}/o.ply",
+            "--orient",
+            "viewpoint",
+            "--viewpoint-columns",
+            "sx,sx,sz",
+        ],
+        "argument --viewpoint-columns: expected three distinct comma-separated column names such as sensor_x,sensor_y,sensor_z, got 'sx,sx,sz'",
+    ),
+    (
+        ["{sphere}", "-o", "{tmp}/o.ply", "--orient", "viewpoint", "--viewpoint", "0", "0", "1"]
+        + ["--viewpoint-columns", "sx,sy,sz"],
+        "argument --viewpoint-columns: not allowed with argument --viewpoint",
+    ),
+    (
+        [
+            "{sphere}",
+            "-o",
+            "{tmp}/o.ply",
+            "--orient",
+            "viewpoint",
+            "--viewpoint-columns",
+            "sx,sy,sz",
+        ]
+        + ["--workers", "2"],
+        "--workers, --scheduler, --tile-points and --one-cloud take no --viewpoint-columns",
     ),
     (
         ["{sphere}", "-o", "{tmp}/o.ply", "--orient", "sideways"],
@@ -275,6 +318,93 @@ def test_module_entry_point_interrupt(tmp_path, sphere_file):
     assert not (tmp_path / "o.ply").exists()
 
 
+# Ctrl-C at any moment of a real ``graphfit`` process. The moments are told by what the child
+# has loaded (Linux's /proc/PID/maps), not by fixed delays, which a loaded machine would shift:
+# torch's library alone (the command line's imports, before graphfit.cli.main runs), the
+# operator library too (the rest of those imports), and a while later (the command at work).
+_TORCH_LIBRARY = "libtorch_cpu"
+_OPERATOR_LIBRARY = "/graphfit/_C."
+# After the operator library is loaded: the remaining imports take well under a second here,
+# the estimate below (the shipped model, one thread) many seconds.
+_WORK_SECONDS = 3.0
+_POLL_SECONDS = 0.005
+# A cloud that the shipped model takes many seconds to do on one thread.
+_SLOW_POINTS = 4000
+
+
+def _mapped(pid: int) -> str:
+    """The files a running process has mapped (empty once it has exited)."""
+    try:
+        return Path(f"/proc/{pid}/maps").read_text()
+    except (FileNotFoundError, ProcessLookupError):
+        return ""
+
+
+def _wait_until_mapped(child: subprocess.Popen, library: str) -> str:
+    while library not in (maps := _mapped(child.pid)):
+        assert child.poll() is None, child.communicate()
+        time.sleep(_POLL_SECONDS)
+    return maps
+
+
+def _default_sigint() -> None:
+    """In the child before exec: SIGINT to its default action, so that Python installs its
+    KeyboardInterrupt handler. A child of a background job (as CI and this project's runs
+    start pytest) inherits an ignored SIGINT, and Python leaves an ignored SIGINT ignored; a
+    console script's code cannot be changed to restore it, as the test above does."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+def _console_script() -> str:
+    script = shutil.which("graphfit", path=sysconfig.get_path("scripts"))
+    if script is None:
+        pytest.skip("no graphfit console script beside this interpreter")
+    return script
+
+
+@pytest.mark.skipif(not Path("/proc/self/maps").is_file(), reason="needs Linux's /proc/PID/maps")
+@pytest.mark.parametrize("entry", ["python -m graphfit", "console script"])
+@pytest.mark.parametrize(
+    ("moment", "message"),
+    [
+        ("importing torch", "graphfit: interrupted\n"),
+        ("importing graphfit", "graphfit: interrupted\n"),
+        ("estimating", "graphfit estimate: interrupted\n"),
+    ],
+)
+def test_ctrl_c_at_any_moment_is_one_line_and_exit_130(tmp_path, generator, entry, moment, message):
+    source = tmp_path / "scan.xyz"
+    write_point_cloud(source, sphere_cloud(_SLOW_POINTS, generator)[0].numpy())
+    out = tmp_path / "out"
+    out.mkdir()
+    command = [sys.executable, "-P", "-m", "graphfit"]
+    if entry == "console script":
+        command = [_console_script()]
+    arguments = ["estimate", str(source), "-o", str(out / "o.ply"), "--threads", "1", "-q"]
+    child = subprocess.Popen(
+        [*command, *arguments],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=_default_sigint,
+    )
+    try:
+        maps = _wait_until_mapped(child, _TORCH_LIBRARY)
+        if moment == "importing torch":
+            assert _OPERATOR_LIBRARY not in maps  # the signal comes before graphfit._C loads
+        else:
+            _wait_until_mapped(child, _OPERATOR_LIBRARY)
+        if moment == "estimating":
+            time.sleep(_WORK_SECONDS)
+        assert child.poll() is None  # still running when the signal is sent
+        child.send_signal(signal.SIGINT)
+        stdout, stderr = child.communicate(timeout=60)
+    finally:
+        child.kill()
+    assert (child.returncode, stderr, stdout) == (130, message, "")
+    assert list(out.iterdir()) == []  # no output, not even a temporary file
+
+
 @pytest.mark.parametrize(
     ("damage", "message"),
     [
@@ -315,6 +445,106 @@ def test_estimate_with_orientation(tmp_path, tiny_checkpoint, sphere_file):
     assert code == 0
     cloud = read_point_cloud(output)
     assert (np.einsum("ij,ij->i", cloud.normals, cloud.points) <= 0).all()
+
+
+def _sensor_positions(points: np.ndarray) -> np.ndarray:
+    """(N, 3) per-point viewpoints on a unit sphere's points: outside it for the upper half,
+    its centre for the lower half, so that no single viewpoint orients like them."""
+    outside = 3.0 * points
+    return np.where(points[:, 2:] > 0, outside, 0.0)
+
+
+@pytest.mark.parametrize("container", ["text", "ply"])
+def test_estimate_with_viewpoint_columns(tmp_path, tiny_checkpoint, sphere_points, container):
+    """Each normal faces its own point's sensor position, read from columns of the input."""
+    sensors = _sensor_positions(sphere_points)
+    if container == "text":  # headerless: --columns names the columns
+        source = tmp_path / "scan.xyz"
+        np.savetxt(source, np.hstack([sphere_points, sensors]))
+        options = ("--columns", "x,y,z,sx,sy,sz", "--viewpoint-columns", "sx,sy,sz")
+    else:  # PLY properties, as in Paris-Lille-3D's files
+        from plyfile import PlyData, PlyElement
+
+        names = ["x", "y", "z", "x_origin", "y_origin", "z_origin"]
+        rows = np.hstack([sphere_points, sensors])
+        vertex = np.rec.fromarrays(rows.T, names=names)
+        source = tmp_path / "scan.ply"
+        PlyData([PlyElement.describe(vertex, "vertex")]).write(str(source))
+        options = ("--viewpoint-columns", "x_origin,y_origin,z_origin")
+    output = tmp_path / "out.ply"
+    assert run_estimate(source, output, tiny_checkpoint, "--orient", "viewpoint", *options) == 0
+    written = read_point_cloud(output)
+    np.testing.assert_array_equal(written.points, sphere_points)
+    facing = np.einsum("ij,ij->i", written.normals, sensors - sphere_points)
+    assert (facing >= 0).all()
+    upper = sphere_points[:, 2] > 0
+    assert upper.any() and (~upper).any()  # both halves: outward and inward normals
+    assert (np.einsum("ij,ij->i", written.normals, sphere_points)[upper] > 0).all()
+    assert (np.einsum("ij,ij->i", written.normals, sphere_points)[~upper] < 0).all()
+
+
+@pytest.mark.parametrize(
+    ("table", "message"),
+    [
+        (
+            "x y z sx sy\n",
+            "{source}: --viewpoint-columns sx,sy,sz: no column 'sz' (its columns besides x, y, z "
+            "and normals: sx, sy)",
+        ),
+        (
+            "x y z sx sy sz\n",
+            "{source}: --viewpoint-columns sx,sy,sz: expected finite viewpoints, got "
+            "[0.0, nan, 1.0] at row 2",
+        ),
+        (
+            "structured",
+            "{source}: --viewpoint-columns sx,sy,sz: expected one number per point in column "
+            "'sz', got dtype <U4 of shape (400,)",
+        ),
+    ],
+)
+def test_viewpoint_columns_errors_come_before_the_estimate(
+    tmp_path, tiny_checkpoint, sphere_points, capsys, monkeypatch, table, message
+):
+    """A file whose viewpoint columns are missing, not numbers or not finite is refused once read,
+    before its normals are computed, naming the file, the argument and the value."""
+
+    def forbidden(*_, **__):
+        raise AssertionError("the normals were computed before the viewpoints were checked")
+
+    monkeypatch.setattr(graphfit.cli.estimate, "estimate_normals", forbidden)
+    monkeypatch.setattr(graphfit.cli.estimate, "patch_sampling", forbidden)
+    sensors = np.zeros((POINTS, 3)) + [0.0, 0.0, 1.0]
+    sensors[2, 1] = np.nan
+    if table == "structured":
+        source = tmp_path / "scan.npy"
+        fields = [(name, "f8") for name in ("x", "y", "z", "sx", "sy")] + [("sz", "U4")]
+        array = np.zeros(POINTS, dtype=fields)
+        for i, name in enumerate("xyz"):
+            array[name] = sphere_points[:, i]
+        array["sz"] = "high"
+        np.save(source, array)
+    else:
+        source = tmp_path / "scan.csv"
+        columns = len(table.split())
+        rows = np.hstack([sphere_points, sensors])[:, :columns]
+        np.savetxt(source, rows, delimiter=",", header=",".join(table.split()), comments="")
+    output = tmp_path / "out.ply"
+    assert (
+        run_estimate(
+            source,
+            output,
+            tiny_checkpoint,
+            "--orient",
+            "viewpoint",
+            "--viewpoint-columns",
+            "sx,sy,sz",
+        )
+        == 1
+    )
+    error = capsys.readouterr().err
+    assert error == f"graphfit estimate: error: {message.format(source=source)}\n"
+    assert not output.exists()
 
 
 @pytest.mark.parametrize(

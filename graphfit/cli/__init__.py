@@ -22,6 +22,7 @@ from collections.abc import Sequence
 from typing import NoReturn
 
 from graphfit import __version__
+from graphfit._entry import INTERRUPTED_EXIT_CODE
 from graphfit.cli.common import FORMATTER, add_quiet
 from graphfit.cli.estimate import add_estimate_command
 from graphfit.cli.evaluate import add_evaluate_command
@@ -29,8 +30,6 @@ from graphfit.cli.render import add_render_command
 
 __all__ = ["ERROR_EXIT_CODE", "INTERRUPTED_EXIT_CODE", "ArgumentParser", "build_parser", "main"]
 
-#: Exit code of a run stopped by Ctrl-C (128 + SIGINT, as shells report it).
-INTERRUPTED_EXIT_CODE = 130
 #: Exit code of every error, usage errors included.
 ERROR_EXIT_CODE = 1
 

@@ -26,6 +26,7 @@ from graphfit.io import (
     SUPPORTED_EXTENSIONS,
     TEXT_EXTENSIONS,
     WRITABLE_EXTENSIONS,
+    PointCloud,
     check_output_path,
     read_point_cloud,
     write_point_cloud,
@@ -43,6 +44,7 @@ __all__ = [
     "estimate_file",
     "output_paths",
     "run_estimate",
+    "viewpoints_from_columns",
 ]
 
 #: Added to an input's stem to name its output in an output folder.
@@ -51,6 +53,8 @@ OUTPUT_SUFFIX = "_normals"
 _FALLBACK_EXTENSION = ".ply"
 # Inputs whose columns --columns may name.
 _UNNAMED_COLUMNS = (*TEXT_EXTENSIONS, ".npy")
+# numpy dtype kinds of a column that holds numbers (signed, unsigned, float).
+_NUMERIC_KINDS = "iuf"
 
 
 class FileSummary(NamedTuple):
@@ -84,6 +88,7 @@ def estimate_file(
     options: dict[str, Any],
     *,
     columns: Sequence[str] | None = None,
+    viewpoint_columns: Sequence[str] | None = None,
     curvatures: bool = False,
     overwrite: bool = False,
 ) -> FileSummary:
@@ -97,6 +102,9 @@ def estimate_file(
         options: keyword arguments of :func:`graphfit.inference.estimate_normals`
             (``patch_neighbors`` included; not ``model`` or ``return_curvatures``).
         columns: names of the input's columns (text and .npy), or None.
+        viewpoint_columns: three names of the input's columns that hold each point's sensor
+            position, the (N, 3) per-point viewpoints of ``orient="viewpoint"``
+            (:func:`viewpoints_from_columns`), or None.
         curvatures: also write the principal curvatures.
         overwrite: allow ``target`` to be ``source``.
 
@@ -105,13 +113,15 @@ def estimate_file(
 
     Raises:
         the errors of :func:`graphfit.io.read_point_cloud` and
-        :func:`graphfit.io.write_point_cloud`, and those of
-        :func:`graphfit.inference.estimate_normals` with ``source`` in front (a cloud with
-        non-finite coordinates, or too few points).
+        :func:`graphfit.io.write_point_cloud`, those of :func:`viewpoints_from_columns`, and
+        those of :func:`graphfit.inference.estimate_normals` with ``source`` in front (a cloud
+        with non-finite coordinates, or too few points).
     """
     source, target = Path(source), Path(target)
     start = time.perf_counter()
     cloud = read_point_cloud(source, columns=columns)
+    if viewpoint_columns is not None:
+        options = {**options, "viewpoint": viewpoints_from_columns(cloud, viewpoint_columns)}
     read_done = time.perf_counter()
     requested = options.get("patch_neighbors", "auto")
     try:
@@ -139,6 +149,45 @@ def estimate_file(
         estimated - read_done,
         time.perf_counter() - estimated,
     )
+
+
+def viewpoints_from_columns(cloud: PointCloud, names: Sequence[str]) -> np.ndarray:
+    """The per-point viewpoints (sensor positions) that three columns of a cloud hold.
+
+    Args:
+        cloud: a cloud read from a file; its ``attributes`` hold the columns.
+        names: the three column names (``--viewpoint-columns``), x then y then z.
+
+    Returns:
+        (N, 3) float64 viewpoints, row i that of point i.
+
+    Raises:
+        ValueError: a name that is not a column of the cloud (naming its columns), a column
+            that does not hold one number per point, or a non-finite viewpoint (naming its
+            row), each message naming the file and ``--viewpoint-columns``.
+    """
+    flag = f"{cloud.path}: --viewpoint-columns {','.join(names)}"
+    missing = [name for name in names if name not in cloud.attributes]
+    if missing:
+        found = ", ".join(cloud.attributes) or "none"
+        raise ValueError(
+            f"{flag}: no column {missing[0]!r} (its columns besides x, y, z and normals: {found})"
+        )
+    for name in names:
+        values = cloud.attributes[name]
+        if values.ndim != 1 or values.dtype.kind not in _NUMERIC_KINDS:
+            raise ValueError(
+                f"{flag}: expected one number per point in column {name!r}, got dtype "
+                f"{values.dtype} of shape {values.shape}"
+            )
+    viewpoints = np.stack([cloud.attributes[name] for name in names], 1).astype(np.float64)
+    finite = np.isfinite(viewpoints).all(1)  # (N,)
+    if not finite.all():
+        row = int(np.argmin(finite))
+        raise ValueError(
+            f"{flag}: expected finite viewpoints, got {viewpoints[row].tolist()} at row {row}"
+        )
+    return viewpoints
 
 
 def _expand_inputs(inputs: Sequence[str]) -> list[Path]:
@@ -226,10 +275,28 @@ def _parse_columns(text: str) -> list[str]:
     return names
 
 
+def _parse_viewpoint_columns(text: str) -> list[str]:
+    """--viewpoint-columns: three distinct comma-separated names."""
+    names = [name.strip() for name in text.split(",")]
+    if len(names) != len("xyz") or not all(names) or len(set(names)) != len(names):
+        raise argparse.ArgumentTypeError(
+            f"expected three distinct comma-separated column names such as "
+            f"sensor_x,sensor_y,sensor_z, got {text!r}"
+        )
+    return names
+
+
 def _check_estimate_arguments(args: argparse.Namespace) -> None:
     """The checks argparse cannot make alone, before anything is read."""
-    if args.orient == "viewpoint" and args.viewpoint is None:
-        raise ValueError("--orient viewpoint needs --viewpoint X Y Z, got none")
+    per_point = args.viewpoint_columns is not None
+    if args.orient == "viewpoint" and args.viewpoint is None and not per_point:
+        raise ValueError(
+            "--orient viewpoint needs --viewpoint X Y Z or --viewpoint-columns NAMES, got neither"
+        )
+    if per_point and args.orient != "viewpoint":
+        raise ValueError(
+            f"--viewpoint-columns is only used with --orient viewpoint, got --orient {args.orient}"
+        )
     if args.viewpoint is not None:
         if args.orient != "viewpoint":
             raise ValueError(
@@ -267,6 +334,9 @@ def _run_tiled(args: argparse.Namespace, pairs: list[tuple[Path, Path]]) -> int:
         flag
         for flag, given in (
             ("--columns", args.columns is not None),
+            # Tiles read only coordinates from the inputs; per-point viewpoints in tiles:
+            # graphfit.distributed.estimate_normals.
+            ("--viewpoint-columns", args.viewpoint_columns is not None),
             (f"--points-per-pass {args.points_per_pass}", args.points_per_pass != 1),
         )
         if given
@@ -323,6 +393,7 @@ def run_estimate(args: argparse.Namespace) -> int:
             model,
             options,
             columns=args.columns,
+            viewpoint_columns=args.viewpoint_columns,
             curvatures=args.curvatures,
             overwrite=args.overwrite,
         )
@@ -354,6 +425,10 @@ Examples:
   graphfit estimate scans/ -o out/ --orient mst  # every point cloud file of a folder
   graphfit estimate cloud.xyz -o cloud.ply --columns x,y,z,intensity --curvatures
   graphfit estimate room.ply -o room.ply --overwrite --orient viewpoint --viewpoint 0 0 1.5
+  graphfit estimate drive.ply -o out/ --orient viewpoint \\
+      --viewpoint-columns x_origin,y_origin,z_origin  # a viewpoint per point, from the input
+  graphfit estimate drive.txt -o out/ --columns x,y,z,sx,sy,sz --orient viewpoint \\
+      --viewpoint-columns sx,sy,sz                    # the same from named text columns
   graphfit estimate survey/ -o out/ --workers 16  # in tiles on Dask, out of core
   graphfit estimate survey/ -o out/ --scheduler tcp://host:8786 --tile-points 500000
 """
@@ -415,15 +490,24 @@ def add_estimate_command(commands) -> None:
         "--orient",
         choices=ORIENTATIONS,
         help="orient the normals: mst (consistent: closed shapes outward, open surfaces such as "
-        "terrain towards --direction), viewpoint (facing --viewpoint) or direction (along "
-        "--direction) (default: unoriented)",
+        "terrain towards --direction), viewpoint (facing --viewpoint or --viewpoint-columns) or "
+        "direction (along --direction) (default: unoriented)",
     )
-    estimate.add_argument(
+    viewpoint = estimate.add_mutually_exclusive_group()
+    viewpoint.add_argument(
         "--viewpoint",
         type=float,
         nargs=3,
         metavar=("X", "Y", "Z"),
         help="the position the normals face, for --orient viewpoint",
+    )
+    viewpoint.add_argument(
+        "--viewpoint-columns",
+        type=_parse_viewpoint_columns,
+        metavar="NAMES",
+        help="for --orient viewpoint, one viewpoint per point: three columns of each input "
+        "that hold the point's sensor position, e.g. x_origin,y_origin,z_origin (LAS "
+        "dimensions, PLY properties, text/.npy columns; see --columns)",
     )
     estimate.add_argument(
         "--direction",

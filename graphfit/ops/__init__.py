@@ -2,9 +2,15 @@
 of inference) and jet fitting.
 
 Each is a C++ torch operator (namespace ``graphfit``) with a pure-PyTorch twin in
-:mod:`graphfit.ops.reference`.
+:mod:`graphfit.ops.reference`. Importing this package loads the operator library
+(``graphfit._C``, which registers the ``graphfit::`` operators) before its wrappers, which
+register fake kernels and autograd formulas on those operators: ``import graphfit`` alone
+loads neither.
 """
 
+import torch  # noqa: F401  (libtorch must be loaded before the operator library)
+
+from graphfit import _C  # noqa: F401  (registers the graphfit:: operators)
 from graphfit.ops._edge_mlp import edge_mlp_max
 from graphfit.ops._edges import EdgeFeatures, edge_features, feature_knn
 from graphfit.ops._jet import (
