@@ -324,12 +324,13 @@ def test_module_entry_point_interrupt(tmp_path, sphere_file):
 # operator library too (the rest of those imports), and a while later (the command at work).
 _TORCH_LIBRARY = "libtorch_cpu"
 _OPERATOR_LIBRARY = "/graphfit/_C."
-# After the operator library is loaded: the remaining imports take well under a second here,
-# the estimate below (the shipped model, one thread) many seconds.
+# After the operator library is loaded: the remaining imports take under a second here, then
+# the estimate begins.
 _WORK_SECONDS = 3.0
 _POLL_SECONDS = 0.005
-# A cloud that the shipped model takes many seconds to do on one thread.
-_SLOW_POINTS = 4000
+# A cloud that the shipped model takes far longer than that to do on one thread (25 s here, at
+# 650 normals/s), so that the signal comes while it works.
+_SLOW_POINTS = 16_000
 
 
 def _mapped(pid: int) -> str:
@@ -454,33 +455,50 @@ def _sensor_positions(points: np.ndarray) -> np.ndarray:
     return np.where(points[:, 2:] > 0, outside, 0.0)
 
 
-@pytest.mark.parametrize("container", ["text", "ply"])
-def test_estimate_with_viewpoint_columns(tmp_path, tiny_checkpoint, sphere_points, container):
-    """Each normal faces its own point's sensor position, read from columns of the input."""
-    sensors = _sensor_positions(sphere_points)
+def _write_with_sensors(folder, container: str, points: np.ndarray, sensors: np.ndarray):
+    """A file of ``points`` with their ``sensors`` (both (N, 3)) as three more columns; returns
+    (path, the estimate options that name the columns)."""
     if container == "text":  # headerless: --columns names the columns
-        source = tmp_path / "scan.xyz"
-        np.savetxt(source, np.hstack([sphere_points, sensors]))
-        options = ("--columns", "x,y,z,sx,sy,sz", "--viewpoint-columns", "sx,sy,sz")
-    else:  # PLY properties, as in Paris-Lille-3D's files
+        source = folder / "scan.xyz"
+        np.savetxt(source, np.hstack([points, sensors]))
+        return source, ("--columns", "x,y,z,sx,sy,sz", "--viewpoint-columns", "sx,sy,sz")
+    if container == "ply":  # vertex properties, as Paris-Lille-3D names them
         from plyfile import PlyData, PlyElement
 
         names = ["x", "y", "z", "x_origin", "y_origin", "z_origin"]
-        rows = np.hstack([sphere_points, sensors])
-        vertex = np.rec.fromarrays(rows.T, names=names)
-        source = tmp_path / "scan.ply"
+        vertex = np.rec.fromarrays(np.hstack([points, sensors]).T, names=names)
+        source = folder / "scan.ply"
         PlyData([PlyElement.describe(vertex, "vertex")]).write(str(source))
-        options = ("--viewpoint-columns", "x_origin,y_origin,z_origin")
+        return source, ("--viewpoint-columns", "x_origin,y_origin,z_origin")
+    import laspy  # extra dimensions of a LAS file
+
+    names = ["SensorX", "SensorY", "SensorZ"]
+    header = laspy.LasHeader(point_format=6, version="1.4")
+    header.add_extra_dims([laspy.ExtraBytesParams(name, "f8") for name in names])
+    header.scales, header.offsets = [1e-6] * 3, [0.0] * 3
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = points.T
+    for name, values in zip(names, sensors.T, strict=True):
+        las[name] = values
+    source = folder / "scan.las"
+    las.write(str(source))
+    return source, ("--viewpoint-columns", ",".join(names))
+
+
+@pytest.mark.parametrize("container", ["text", "ply", "las"])
+def test_estimate_with_viewpoint_columns(tmp_path, tiny_checkpoint, sphere_points, container):
+    """Each normal faces its own point's sensor position, read from columns of the input."""
+    sensors = _sensor_positions(sphere_points)
+    source, options = _write_with_sensors(tmp_path, container, sphere_points, sensors)
     output = tmp_path / "out.ply"
     assert run_estimate(source, output, tiny_checkpoint, "--orient", "viewpoint", *options) == 0
     written = read_point_cloud(output)
-    np.testing.assert_array_equal(written.points, sphere_points)
-    facing = np.einsum("ij,ij->i", written.normals, sensors - sphere_points)
-    assert (facing >= 0).all()
+    np.testing.assert_allclose(written.points, sphere_points, atol=1e-6)  # LAS: its scale
+    assert (np.einsum("ij,ij->i", written.normals, sensors - written.points) >= 0).all()
     upper = sphere_points[:, 2] > 0
     assert upper.any() and (~upper).any()  # both halves: outward and inward normals
-    assert (np.einsum("ij,ij->i", written.normals, sphere_points)[upper] > 0).all()
-    assert (np.einsum("ij,ij->i", written.normals, sphere_points)[~upper] < 0).all()
+    outward = np.einsum("ij,ij->i", written.normals, written.points)  # (N,)
+    assert (outward[upper] > 0).all() and (outward[~upper] < 0).all()
 
 
 @pytest.mark.parametrize(
