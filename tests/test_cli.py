@@ -565,6 +565,35 @@ def test_viewpoint_columns_errors_come_before_the_estimate(
     assert not output.exists()
 
 
+def test_viewpoint_columns_of_every_input_are_checked_before_the_first_estimate(
+    tmp_path, tiny_checkpoint, sphere_points, capsys, monkeypatch
+):
+    def forbidden(*_, **__):
+        raise AssertionError("an estimate began before every input's viewpoints were checked")
+
+    monkeypatch.setattr(graphfit.cli.estimate, "estimate_normals", forbidden)
+    monkeypatch.setattr(graphfit.cli.estimate, "patch_sampling", forbidden)
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    sensors = _sensor_positions(sphere_points)
+    np.savetxt(scans / "a.xyz", np.hstack([sphere_points, sensors]))
+    sensors[POINTS - 1] = np.inf
+    np.savetxt(scans / "b.xyz", np.hstack([sphere_points, sensors]))
+    out = tmp_path / "out"
+    out.mkdir()
+    options = ("--columns", "x,y,z,sx,sy,sz", "--orient", "viewpoint")
+    code = run_estimate(
+        scans, f"{out}/", tiny_checkpoint, *options, "--viewpoint-columns", "sx,sy,sz"
+    )
+    assert code == 1
+    bad = sensors[POINTS - 1].tolist()
+    assert capsys.readouterr().err == (
+        f"graphfit estimate: error: {scans / 'b.xyz'}: --viewpoint-columns sx,sy,sz: expected "
+        f"finite viewpoints, got {bad} at row {POINTS - 1}\n"
+    )
+    assert list(out.iterdir()) == []
+
+
 @pytest.mark.parametrize(
     ("flag", "value", "option"),
     [

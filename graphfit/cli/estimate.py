@@ -326,6 +326,18 @@ def _check_columns(columns: list[str] | None, sources: Sequence[Path]) -> None:
         )
 
 
+def _check_viewpoint_columns(args: argparse.Namespace, sources: Sequence[Path]) -> None:
+    """--viewpoint-columns of several inputs: every input read and its viewpoints checked
+    (:func:`viewpoints_from_columns`) before the first estimate, so that a bad file stops the run
+    before any output is written. Reading is a small cost next to estimating (a LAS file reads
+    millions of points a second, the model estimates hundreds); a single input is checked in
+    :func:`estimate_file` as it is read, before its estimate."""
+    for source in sources:
+        viewpoints_from_columns(
+            read_point_cloud(source, columns=args.columns), args.viewpoint_columns
+        )
+
+
 def _run_tiled(args: argparse.Namespace, pairs: list[tuple[Path, Path]]) -> int:
     """--workers, --scheduler, --tile-points or --one-cloud: the files in tiles on a Dask cluster
     (:func:`graphfit.distributed.estimate_file_pairs`), with a progress bar over tiles and a
@@ -374,6 +386,8 @@ def run_estimate(args: argparse.Namespace) -> int:
     _check_columns(args.columns, [source for source, _ in pairs])
     if args.workers or args.scheduler or args.tile_points or args.one_cloud:
         return _run_tiled(args, pairs)
+    if args.viewpoint_columns is not None and len(pairs) > 1:
+        _check_viewpoint_columns(args, [source for source, _ in pairs])
     model = load_model(args.checkpoint)
     options = {
         "batch_size": args.batch_size,
