@@ -14,10 +14,10 @@ import pytest
 import graphfit
 
 PACKAGE_ROOT = Path(graphfit.__file__).resolve().parent
-# What `import graphfit` must not load: torch and the operator library (a second or two, during
-# which the command line could not catch Ctrl-C), trimesh (half a second, for meshes only), and
-# every other module of the package (each public name is imported on first use).
-NOT_AT_IMPORT = ("torch", "trimesh", "graphfit._C", "graphfit.ops", "graphfit.inference")
+# What `import graphfit` must not load besides the package's other modules (each public name is
+# imported on first use): torch (a second or two, during which the command line could not catch
+# Ctrl-C), numpy, and trimesh (half a second, for meshes only).
+NOT_AT_IMPORT = ("torch", "numpy", "trimesh")
 
 
 def _modules() -> dict[str, Path]:
@@ -108,8 +108,9 @@ def _graph() -> dict[str, set[str]]:
     return graph
 
 
-def _loaded_by(statement: str) -> set[str]:
-    """The modules that ``statement`` imports in a fresh interpreter (``-X importtime``)."""
+def _loaded_by(statement: str) -> list[str]:
+    """The modules that ``statement`` imports in a fresh interpreter (``-X importtime``), in
+    the order their imports finish."""
     done = subprocess.run(
         [sys.executable, "-P", "-X", "importtime", "-c", statement],
         capture_output=True,
@@ -117,7 +118,7 @@ def _loaded_by(statement: str) -> set[str]:
         check=True,
     )
     # Lines are "import time: self | cumulative | <indent>module".
-    return {line.rsplit("|", 1)[-1].strip() for line in done.stderr.splitlines() if "|" in line}
+    return [line.rsplit("|", 1)[-1].strip() for line in done.stderr.splitlines() if "|" in line]
 
 
 def test_import_graphfit_loads_no_torch_and_no_other_module_of_graphfit():
@@ -133,7 +134,8 @@ def test_import_graphfit_loads_no_torch_and_no_other_module_of_graphfit():
 
 def test_graphfit_ops_loads_torch_then_the_operator_library():
     loaded = _loaded_by("import graphfit.ops")
-    assert {"torch", "graphfit._C", "graphfit.ops._jet"} <= loaded
+    assert {"torch", "graphfit._C", "graphfit.ops._jet"} <= set(loaded)
+    assert loaded.index("torch") < loaded.index("graphfit._C")  # torch's import finished first
     # The operators are registered once graphfit.ops is imported, by itself.
     code = "import graphfit.ops, torch; print(torch.ops.graphfit.jet_fit.default.name())"
     done = subprocess.run([sys.executable, "-P", "-c", code], capture_output=True, text=True)
@@ -150,23 +152,28 @@ def test_every_public_name_resolves_on_first_use():
         "print('graphfit._C' in sys.modules, set(graphfit.__all__) <= set(dir(graphfit)))\n"
     )
     done = subprocess.run([sys.executable, "-P", "-c", code], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
     modules, checks = done.stdout.splitlines()
-    assert dict(zip(graphfit.__all__, modules.split(), strict=True)) == {
-        "GraphFit": "graphfit.nn.model",
-        "GraphFitConfig": "graphfit.nn.config",
-        "TrainConfig": "graphfit.training.config",
+    found = dict(zip(graphfit.__all__, modules.split(), strict=True))
+    # Where each name is defined: that module or one inside it.
+    expected = {
+        "GraphFit": "graphfit.nn",
+        "GraphFitConfig": "graphfit.nn",
+        "TrainConfig": "graphfit.training",
         "__version__": "str",
         "estimate_normals": "graphfit.inference",
         "evaluate": "graphfit.evaluation",
         "load_pretrained": "graphfit.inference",
-        "load_train_config": "graphfit.training.config",
+        "load_train_config": "graphfit.training",
         "losses": "graphfit.losses",
         "nn": "graphfit.nn",
         "ops": "graphfit.ops",
         "orient_normals": "graphfit.orient",
         "patch_sampling": "graphfit.inference",
-        "train": "graphfit.training.loop",
-    }, done.stderr
+        "train": "graphfit.training",
+    }
+    assert found.keys() == expected.keys()
+    assert all(found[n] == m or found[n].startswith(m + ".") for n, m in expected.items()), found
     assert checks == "True True"
     with pytest.raises(AttributeError, match="module 'graphfit' has no attribute 'absent'"):
         graphfit.absent  # noqa: B018

@@ -12,8 +12,8 @@ Commands:
                                           a picture of the normals stored in a file
 
 Errors are one line on stderr with exit code 1 (usage errors too); Ctrl-C stops with one line
-and exit code 130, leaving no partial output file. "graphfit COMMAND --help" shows a
-command's options, defaults and examples.
+and exit code 130 at any moment (while torch loads too), leaving no partial output file.
+"graphfit COMMAND --help" shows a command's options, defaults and examples.
 """
 
 import argparse
