@@ -2,7 +2,9 @@ cmake_minimum_required(VERSION 3.25)
 project(graphfit LANGUAGES CXX)
 
 option(GRAPHFIT_DEBUG "Build the operators with -O0 -g" OFF)
-option(GRAPHFIT_NATIVE "Optimise for the CPU that builds the package (-march=native)" ON)
+# Off by default, so that a wheel built here runs on any x86-64 CPU; ON tunes the operators for
+# the building CPU only (README, Development: Build, has the measured difference).
+option(GRAPHFIT_NATIVE "Optimise for the CPU that builds the package (-march=native)" OFF)
 
 set(CMAKE_CXX_STANDARD 20)
 set(CMAKE_CXX_STANDARD_REQUIRED ON)
@@ -19,20 +21,22 @@ find_package(nanoflann 1.4 REQUIRED CONFIG)
 if(nanoflann_VERSION VERSION_GREATER_EQUAL 1.5)
   message(FATAL_ERROR "graphfit needs nanoflann 1.4.x, found ${nanoflann_VERSION}")
 endif()
-find_package(OpenMP REQUIRED COMPONENTS CXX)
 
 Python_add_library(_C MODULE WITH_SOABI
   csrc/registration.cpp
+  csrc/knn.cpp
   csrc/extract_patches.cpp
   csrc/kdtree.cpp
-  csrc/edge_features.cpp
+  csrc/feature_knn.cpp
   csrc/edge_mlp.cpp
   csrc/jet_fit.cpp
   csrc/jet_fit_backward.cpp)
 target_include_directories(_C PRIVATE csrc)
 # Only libtorch (not libtorch_python) is needed: the ops register through TORCH_LIBRARY.
-target_link_libraries(_C PRIVATE torch Eigen3::Eigen nanoflann::nanoflann OpenMP::OpenMP_CXX)
+target_link_libraries(_C PRIVATE torch Eigen3::Eigen nanoflann::nanoflann)
 target_compile_definitions(_C PRIVATE EIGEN_DONT_PARALLELIZE)
+# `#pragma omp simd` only: threads come from at::parallel_for, so no OpenMP runtime is linked.
+target_compile_options(_C PRIVATE -fopenmp-simd)
 
 if(GRAPHFIT_DEBUG)
   target_compile_options(_C PRIVATE -O0 -g)

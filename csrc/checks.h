@@ -48,6 +48,18 @@ inline void check_same_dtype(const at::Tensor& tensor, const at::Tensor& referen
               "), got ", tensor.scalar_type());
 }
 
+// Checks that every value of the integer `tensor` lies in [0, size): indices into `size` points,
+// or orders 0..n with size n + 1. The message names the range of the values received.
+inline void check_index_range(const at::Tensor& tensor, int64_t size, const char* op,
+                              const char* name) {
+  if (tensor.numel() == 0) return;
+  const auto [lowest, highest] = at::aminmax(tensor);
+  const int64_t low = lowest.item<int64_t>();
+  const int64_t high = highest.item<int64_t>();
+  TORCH_CHECK(low >= 0 && high < size, "graphfit::", op, ": expected ", name, " in [0, ", size,
+              "), got values in [", low, ", ", high, "]");
+}
+
 // Raises if `tensor` holds a NaN or an infinity, naming the first offending entry. The common case
 // costs one reduction pass (min and max propagate NaN and expose infinities); only a failing check
 // searches for the entry.

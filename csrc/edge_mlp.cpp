@@ -292,13 +292,7 @@ void check_inputs(const at::Tensor& per_neighbor, const at::Tensor& per_center,
   detail::check_shape(idx, kOp, "idx", {batch, points, kAnySize}, "(B, P, k)");
   TORCH_CHECK(idx.size(2) >= 1, "graphfit::", kOp, ": expected idx with k >= 1 neighbours, got ",
               idx.sizes());
-  if (idx.numel() > 0) {
-    const auto [lowest, highest] = at::aminmax(idx);
-    const int64_t low = lowest.item<int64_t>();
-    const int64_t high = highest.item<int64_t>();
-    TORCH_CHECK(low >= 0 && high < points, "graphfit::", kOp, ": expected idx in [0, ", points,
-                "), got values in [", low, ", ", high, "]");
-  }
+  detail::check_index_range(idx, points, kOp, "idx");
   TORCH_CHECK(weights.size() == shifts.size(), "graphfit::", kOp,
               ": expected as many shifts as weights (", weights.size(), "), got ", shifts.size());
   int64_t width = channels;

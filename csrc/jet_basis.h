@@ -22,11 +22,50 @@ constexpr int kGridSize = kMaxJetOrder + 1;
 
 constexpr int coefficient_count(int order) { return (order + 1) * (order + 2) / 2; }
 
-// Position of the monomial x^a y^b in the coefficient vector.
-constexpr int monomial_index(int x_power, int y_power) {
-  const int degree = x_power + y_power;
-  return degree * (degree + 1) / 2 + y_power;
-}
+// One monomial x^a y^b of a jet and its position in the coefficient vector.
+struct Monomial {
+  int index;
+  int x_power;
+  int y_power;
+  constexpr int degree() const { return x_power + y_power; }
+};
+
+// The monomials of total degree <= order in coefficient order, the one loop over a jet's basis:
+//     for (const Monomial m : monomials(order)) ...
+class Monomials {
+ public:
+  class Iterator {
+   public:
+    constexpr explicit Iterator(Monomial monomial) : current_(monomial) {}
+    constexpr Monomial operator*() const { return current_; }
+    // Next power of y within the degree (x^a y^b -> x^(a-1) y^(b+1)), then x^(d+1).
+    constexpr Iterator& operator++() {
+      ++current_.index;
+      if (current_.x_power == 0) {
+        current_ = {current_.index, current_.y_power + 1, 0};
+      } else {
+        --current_.x_power;
+        ++current_.y_power;
+      }
+      return *this;
+    }
+    constexpr bool operator==(const Iterator& other) const {
+      return current_.index == other.current_.index;
+    }
+
+   private:
+    Monomial current_;
+  };
+
+  constexpr explicit Monomials(int order) : order_(order) {}
+  constexpr Iterator begin() const { return Iterator({0, 0, 0}); }
+  constexpr Iterator end() const { return Iterator({coefficient_count(order_), 0, 0}); }
+
+ private:
+  int order_;
+};
+
+constexpr Monomials monomials(int order) { return Monomials(order); }
 
 using CoefficientGrid = Eigen::Matrix<double, kGridSize, kGridSize>;
 

@@ -14,6 +14,9 @@ constexpr const char* kOp = "jet_fit";
 // Patches per task of at::parallel_for; a patch of 256 points takes a few microseconds.
 constexpr int64_t kPatchesPerTask = 16;
 
+// The per-point buffers of the forward pass (detail::PatchWorkspace).
+enum Buffers : int { kSlopeX, kSlopeY, kInverseLength, kCount };
+
 template <typename scalar_t>
 void fit_patches(const at::Tensor& points, const at::Tensor& weights, int order, at::Tensor& beta,
                  at::Tensor& normal, at::Tensor& neighbor_normals, at::Tensor& fitted_order) {
@@ -30,21 +33,19 @@ void fit_patches(const at::Tensor& points, const at::Tensor& weights, int order,
   // Each patch is solved independently and written to its own rows: the result does not depend on
   // the number of threads or on how patches are split between them.
   at::parallel_for(0, batch, kPatchesPerTask, [&](int64_t begin, int64_t end) {
-    detail::PatchWorkspace ws;
+    detail::PatchWorkspace<Buffers> ws;
     ws.reserve(point_count, order);
-    double* slope_x = ws.scratch(0);
-    double* slope_y = ws.scratch(1);
-    double* inverse_length = ws.scratch(2);
+    double* slope_x = ws.buffer(kSlopeX);
+    double* slope_y = ws.buffer(kSlopeY);
+    double* inverse_length = ws.buffer(kInverseLength);
     for (int64_t b = begin; b < end; ++b) {
       const detail::PatchJet jet = detail::solve_patch(
           points_data + 3 * point_count * b, weights_data + point_count * b, order, -1, ws);
       order_data[b] = jet.fitted_order;
       const double h = jet.scale_h;
-      for (int degree = 0, k = 0; degree <= order; ++degree) {
-        for (int y_power = 0; y_power <= degree; ++y_power, ++k) {
-          beta_data[coefficients * b + k] =
-              static_cast<scalar_t>(jet.gamma(degree - y_power, y_power) / std::pow(h, degree));
-        }
+      for (const detail::Monomial m : detail::monomials(order)) {
+        beta_data[coefficients * b + m.index] =
+            static_cast<scalar_t>(jet.gamma(m.x_power, m.y_power) / std::pow(h, m.degree()));
       }
       const double query_slope[2] = {jet.gamma(1, 0) / h, jet.gamma(0, 1) / h};
       double query_inverse_length;

@@ -45,10 +45,10 @@ inline Eigen::Vector2d normal_backward(double slope_x, double slope_y, const Eig
   return {grad_t.x(), grad_t.y()};
 }
 
-// Names of the per-point buffers of the workspace used by the backward pass.
-enum Buffer : int {
+// The per-point buffers of the backward pass (detail::PatchWorkspace).
+enum Buffers : int {
   kSlopeX, kSlopeY, kGradSlopeU, kGradSlopeV, kCurvatureUU, kCurvatureUV, kCurvatureVV,
-  kAdjoint, kAdjointU, kAdjointV, kResidual, kGradU, kGradV
+  kAdjoint, kAdjointU, kAdjointV, kResidual, kGradU, kGradV, kCount
 };
 
 template <typename scalar_t>
@@ -69,9 +69,8 @@ void backward_patches(const at::Tensor& grad_beta, const at::Tensor& grad_normal
   scalar_t* grad_weights_data = grad_weights.data_ptr<scalar_t>();
 
   at::parallel_for(0, batch, kPatchesPerTask, [&](int64_t begin, int64_t end) {
-    detail::PatchWorkspace ws;
+    detail::PatchWorkspace<Buffers> ws;
     ws.reserve(point_count, order);
-    const auto buffer = [&](Buffer which) { return ws.scratch(which); };
     for (int64_t b = begin; b < end; ++b) {
       const int fitted = static_cast<int>(order_data[b]);
       const detail::PatchJet jet = detail::solve_patch(
@@ -89,11 +88,9 @@ void backward_patches(const at::Tensor& grad_beta, const at::Tensor& grad_normal
 
       // g_gamma from beta and from the normal at the origin.
       detail::CoefficientGrid grad_gamma = detail::CoefficientGrid::Zero();
-      for (int degree = 0, k = 0; degree <= order; ++degree) {
-        for (int y_power = 0; y_power <= degree; ++y_power, ++k) {
-          grad_gamma(degree - y_power, y_power) =
-              grad_beta_data[coefficients * b + k] / std::pow(h, degree);
-        }
+      for (const detail::Monomial m : detail::monomials(order)) {
+        grad_gamma(m.x_power, m.y_power) =
+            grad_beta_data[coefficients * b + m.index] / std::pow(h, m.degree());
       }
       const Eigen::Vector3d grad_n(grad_normal_data[3 * b], grad_normal_data[3 * b + 1],
                                    grad_normal_data[3 * b + 2]);
@@ -102,10 +99,10 @@ void backward_patches(const at::Tensor& grad_beta, const at::Tensor& grad_normal
       grad_gamma(0, 1) -= grad_t.y() / h;
 
       // Neighbour normals: their slopes depend on gamma and on the point itself.
-      double* slope_x = buffer(kSlopeX);
-      double* slope_y = buffer(kSlopeY);
-      double* grad_slope_u = buffer(kGradSlopeU);
-      double* grad_slope_v = buffer(kGradSlopeV);
+      double* slope_x = ws.buffer(kSlopeX);
+      double* slope_y = ws.buffer(kSlopeY);
+      double* grad_slope_u = ws.buffer(kGradSlopeU);
+      double* grad_slope_v = ws.buffer(kGradSlopeV);
       detail::evaluate_grid(f_u / h, fitted, ws, slope_x);
       detail::evaluate_grid(f_v / h, fitted, ws, slope_y);
       const scalar_t* grad_neighbor_row = grad_neighbor_data + 3 * point_count * b;
@@ -116,22 +113,22 @@ void backward_patches(const at::Tensor& grad_beta, const at::Tensor& grad_normal
         grad_slope_u[i] = -gt.x() / h;
         grad_slope_v[i] = -gt.y() / h;
       }
-      for (int a = 0; a <= fitted; ++a) {
-        for (int c = 0; a + c <= fitted; ++c) {
-          if (a > 0) {
-            grad_gamma(a, c) +=
-                a * detail::dot(point_count, grad_slope_u, ws.u_power(a - 1), ws.v_power(c));
-          }
-          if (c > 0) {
-            grad_gamma(a, c) +=
-                c * detail::dot(point_count, grad_slope_v, ws.u_power(a), ws.v_power(c - 1));
-          }
+      for (const detail::Monomial m : detail::monomials(fitted)) {
+        const int a = m.x_power;
+        const int c = m.y_power;
+        if (a > 0) {
+          grad_gamma(a, c) +=
+              a * detail::dot(point_count, grad_slope_u, ws.u_power(a - 1), ws.v_power(c));
+        }
+        if (c > 0) {
+          grad_gamma(a, c) +=
+              c * detail::dot(point_count, grad_slope_v, ws.u_power(a), ws.v_power(c - 1));
         }
       }
       detail::truncate_grid(grad_gamma, fitted);
-      double* curvature_uu = buffer(kCurvatureUU);
-      double* curvature_uv = buffer(kCurvatureUV);
-      double* curvature_vv = buffer(kCurvatureVV);
+      double* curvature_uu = ws.buffer(kCurvatureUU);
+      double* curvature_uv = ws.buffer(kCurvatureUV);
+      double* curvature_vv = ws.buffer(kCurvatureVV);
       detail::evaluate_grid(detail::derivative_grid(f_u, true), fitted, ws, curvature_uu);
       detail::evaluate_grid(detail::derivative_grid(f_u, false), fitted, ws, curvature_uv);
       detail::evaluate_grid(detail::derivative_grid(f_v, false), fitted, ws, curvature_vv);
@@ -140,18 +137,18 @@ void backward_patches(const at::Tensor& grad_beta, const at::Tensor& grad_normal
       const detail::SystemVector lambda_vector =
           jet.factor.solve(detail::grid_to_vector(grad_gamma, fitted)) / jet.weight_sum;
       const detail::CoefficientGrid lambda = detail::vector_to_grid(lambda_vector, fitted);
-      double* adjoint = buffer(kAdjoint);
-      double* adjoint_u = buffer(kAdjointU);
-      double* adjoint_v = buffer(kAdjointV);
-      double* residual = buffer(kResidual);
+      double* adjoint = ws.buffer(kAdjoint);
+      double* adjoint_u = ws.buffer(kAdjointU);
+      double* adjoint_v = ws.buffer(kAdjointV);
+      double* residual = ws.buffer(kResidual);
       detail::evaluate_grid(lambda, fitted, ws, adjoint);
       detail::evaluate_grid(detail::derivative_grid(lambda, true), fitted, ws, adjoint_u);
       detail::evaluate_grid(detail::derivative_grid(lambda, false), fitted, ws, adjoint_v);
       detail::evaluate_grid(jet.gamma, fitted, ws, residual);
       const double* z = ws.z();
       const double* w = ws.w();
-      double* grad_u = buffer(kGradU);
-      double* grad_v = buffer(kGradV);
+      double* grad_u = ws.buffer(kGradU);
+      double* grad_v = ws.buffer(kGradV);
 #pragma omp simd
       for (int64_t i = 0; i < point_count; ++i) {
         residual[i] = z[i] - residual[i];
@@ -198,13 +195,7 @@ std::tuple<at::Tensor, at::Tensor> jet_fit_backward_cpu(
                                       {&grad_neighbor_normals, "grad_neighbor_normals"}}) {
     detail::check_same_dtype(*tensor, points, kOp, name, "points");
   }
-  if (batch > 0) {
-    const int64_t lowest = fitted_order.min().item<int64_t>();
-    const int64_t highest = fitted_order.max().item<int64_t>();
-    TORCH_CHECK(lowest >= 0 && highest <= order, "graphfit::", kOp,
-                ": expected fitted_order in [0, ", order, "], got values in [", lowest, ", ",
-                highest, "]");
-  }
+  detail::check_index_range(fitted_order, order + 1, kOp, "fitted_order");
 
   at::Tensor grad_points = at::empty({batch, point_count, 3}, points.options());
   at::Tensor grad_weights = at::empty({batch, point_count}, points.options());

@@ -48,7 +48,10 @@ inline double dot(int64_t count, const double* a, const Rows*... rows) {
   return sum;
 }
 
-// Scratch buffers of one thread, reused across the patches it handles.
+// Scratch buffers of one thread, reused across the patches it handles. Besides the powers, heights
+// and weights of solve_patch, a kernel gets `Buffers::kCount` per-point buffers named by its enum
+// `Buffers` (kSlopeX, ...), so that each intermediate has one buffer and one name.
+template <typename Buffers>
 class PatchWorkspace {
  public:
   // Sizes the buffers for patches of `point_count` points and jets up to `max_order`.
@@ -72,30 +75,28 @@ class PatchWorkspace {
   double* w() { return w_.data(); }
   const double* z() const { return z_.data(); }
   const double* w() const { return w_.data(); }
-  // Per-point buffers for the callers' intermediate values.
-  double* scratch(int which) { return scratch_[which].data(); }
-  static constexpr int kScratchBuffers = 16;
+  // The caller's per-point buffer `which`.
+  double* buffer(Buffers which) { return scratch_[which].data(); }
 
  private:
   int64_t count_ = 0;
   std::vector<double> u_powers_, v_powers_, weighted_u_powers_, z_, w_;
-  std::vector<double> scratch_[kScratchBuffers];
+  std::vector<double> scratch_[Buffers::kCount];
 };
 
 // Writes to `out` the values at every point of the polynomial held in `grid` (degree <= order).
-inline void evaluate_grid(const CoefficientGrid& grid, int order, const PatchWorkspace& ws,
-                          double* out) {
+template <typename Buffers>
+void evaluate_grid(const CoefficientGrid& grid, int order, const PatchWorkspace<Buffers>& ws,
+                   double* out) {
   const int64_t n = ws.count();
   std::fill(out, out + n, 0.0);
-  for (int a = 0; a <= order; ++a) {
-    for (int b = 0; a + b <= order; ++b) {
-      const double c = grid(a, b);
-      if (c == 0.0) continue;
-      const double* u = ws.u_power(a);
-      const double* v = ws.v_power(b);
+  for (const Monomial m : monomials(order)) {
+    const double c = grid(m.x_power, m.y_power);
+    if (c == 0.0) continue;
+    const double* u = ws.u_power(m.x_power);
+    const double* v = ws.v_power(m.y_power);
 #pragma omp simd
-      for (int64_t i = 0; i < n; ++i) out[i] += c * u[i] * v[i];
-    }
+    for (int64_t i = 0; i < n; ++i) out[i] += c * u[i] * v[i];
   }
 }
 
@@ -113,13 +114,10 @@ struct PatchJet {
 inline SystemMatrix normal_matrix(const MomentGrid& moments, int order) {
   const int count = coefficient_count(order);
   SystemMatrix matrix(count, count);
-  for (int degree_k = 0, k = 0; degree_k <= order; ++degree_k) {
-    for (int bk = 0; bk <= degree_k; ++bk, ++k) {
-      for (int degree_l = 0, l = 0; degree_l <= order; ++degree_l) {
-        for (int bl = 0; bl <= degree_l; ++bl, ++l) {
-          matrix(k, l) = moments(degree_k - bk + degree_l - bl, bk + bl);
-        }
-      }
+  for (const Monomial row : monomials(order)) {
+    for (const Monomial column : monomials(order)) {
+      matrix(row.index, column.index) =
+          moments(row.x_power + column.x_power, row.y_power + column.y_power);
     }
   }
   return matrix;
@@ -127,17 +125,13 @@ inline SystemMatrix normal_matrix(const MomentGrid& moments, int order) {
 
 inline SystemVector grid_to_vector(const CoefficientGrid& grid, int order) {
   SystemVector vector(coefficient_count(order));
-  for (int degree = 0; degree <= order; ++degree) {
-    for (int b = 0; b <= degree; ++b) vector(monomial_index(degree - b, b)) = grid(degree - b, b);
-  }
+  for (const Monomial m : monomials(order)) vector(m.index) = grid(m.x_power, m.y_power);
   return vector;
 }
 
 inline CoefficientGrid vector_to_grid(const SystemVector& vector, int order) {
   CoefficientGrid grid = CoefficientGrid::Zero();
-  for (int degree = 0; degree <= order; ++degree) {
-    for (int b = 0; b <= degree; ++b) grid(degree - b, b) = vector(monomial_index(degree - b, b));
-  }
+  for (const Monomial m : monomials(order)) grid(m.x_power, m.y_power) = vector(m.index);
   return grid;
 }
 
@@ -149,9 +143,9 @@ inline bool factor_is_acceptable(const Eigen::LLT<SystemMatrix>& factor) {
 // Fits one patch. points: P x 3 row-major, weights: P; `ws` must be reserved for P and max_order.
 // With fixed_order < 0 the order is chosen by the rule documented in jet_fit.h, starting from
 // max_order; otherwise exactly fixed_order is used (the backward pass replays the forward decision).
-template <typename scalar_t>
+template <typename scalar_t, typename Buffers>
 PatchJet solve_patch(const scalar_t* points, const scalar_t* weights, int max_order,
-                     int fixed_order, PatchWorkspace& ws) {
+                     int fixed_order, PatchWorkspace<Buffers>& ws) {
   const int64_t n = ws.count();
   double* u = ws.u_power(1);
   double* v = ws.v_power(1);
@@ -200,17 +194,15 @@ PatchJet solve_patch(const scalar_t* points, const scalar_t* weights, int max_or
     for (int64_t i = 0; i < n; ++i) target[i] = w[i] * inverse_weight_sum * source[i];
   }
   const int highest = fixed_order >= 0 ? fixed_order : max_order;
+  // The moments of the normal equations are those of the monomials up to twice the order.
   MomentGrid moments = MomentGrid::Zero();
-  for (int p = 0; p <= 2 * highest; ++p) {
-    for (int q = 0; p + q <= 2 * highest; ++q) {
-      moments(p, q) = dot(n, ws.weighted_u_power(p), ws.v_power(q));
-    }
+  for (const Monomial m : monomials(2 * highest)) {
+    moments(m.x_power, m.y_power) = dot(n, ws.weighted_u_power(m.x_power), ws.v_power(m.y_power));
   }
   CoefficientGrid height_moments = CoefficientGrid::Zero();
-  for (int a = 0; a <= highest; ++a) {
-    for (int b = 0; a + b <= highest; ++b) {
-      height_moments(a, b) = dot(n, ws.weighted_u_power(a), ws.v_power(b), z);
-    }
+  for (const Monomial m : monomials(highest)) {
+    height_moments(m.x_power, m.y_power) =
+        dot(n, ws.weighted_u_power(m.x_power), ws.v_power(m.y_power), z);
   }
 
   const int lowest = fixed_order >= 0 ? fixed_order : kMinJetOrder;

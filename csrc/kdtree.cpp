@@ -1,4 +1,5 @@
-// nanoflann kd-tree over a point cloud and the parallel patch query of KDTree::extract_patches.
+// nanoflann kd-tree over a point cloud and its parallel queries, KDTree::knn and
+// KDTree::extract_patches.
 #include "kdtree.h"
 
 #include <ATen/Parallel.h>
@@ -17,7 +18,8 @@
 namespace graphfit {
 namespace {
 
-constexpr const char* kOp = "extract_patches";
+constexpr const char* kKnnOp = "knn";
+constexpr const char* kPatchesOp = "extract_patches";
 // Points per kd-tree leaf. Patches are large (k in the hundreds), so bigger leaves than nanoflann's
 // default of 10 cut the traversal overhead; 32 measured fastest for k = 256 on 1M points.
 constexpr size_t kLeafMaxSize = 32;
@@ -149,13 +151,18 @@ struct TypedIndex {
       : cloud{xyz, count},
         tree(3, cloud, nanoflann::KDTreeSingleIndexAdaptorParams(kLeafMaxSize)) {}
 
-  void extract(const int64_t* centers, int64_t query_count, int64_t k, int64_t* idx_out,
-               scalar_t* patch_out, scalar_t* rotation_out, scalar_t* scale_out) const {
+  // Runs the kNN query of every centre in parallel and hands each one's neighbours (the centre
+  // first) and squared distances to write(q, neighbors, squared_distances), from the thread that
+  // answered it. Queries go in Morton order; each writes only its own output rows, so results do
+  // not depend on the thread count.
+  template <typename Write>
+  void query(const char* op, const int64_t* centers, int64_t query_count, int64_t k,
+             const Write& write) const {
     const std::vector<int64_t> order = morton_order(cloud.xyz, centers, query_count);
-    // Each query writes only its own output rows: results do not depend on the thread count.
     at::parallel_for(0, query_count, kQueriesPerTask, [&](int64_t begin, int64_t end) {
       std::vector<typename NearestNeighbors<scalar_t>::Entry> heap(k);
       std::vector<PointIndex> neighbors(k);
+      std::vector<scalar_t> squared_distances(k);
       const nanoflann::SearchParams exact_search;
       for (int64_t position = begin; position < end; ++position) {
         const int64_t q = order[position];
@@ -163,24 +170,58 @@ struct TypedIndex {
         NearestNeighbors<scalar_t> result(heap.data(), k);
         tree.findNeighbors(result, cloud.xyz + 3 * static_cast<int64_t>(center), exact_search);
         // Fewer than k candidates are kept only when squared distances overflow the dtype.
-        TORCH_CHECK(result.full(), "graphfit::", kOp, ": expected point coordinates whose squared ",
+        TORCH_CHECK(result.full(), "graphfit::", op, ": expected point coordinates whose squared ",
                     "distances are finite in ", sizeof(scalar_t) == 4 ? "float32" : "float64",
                     ", got a cloud whose distances overflow (centre index ", center, ")");
         result.sort();
-        for (int64_t j = 0; j < k; ++j) neighbors[j] = heap[j].second;
+        for (int64_t j = 0; j < k; ++j) {
+          neighbors[j] = heap[j].second;
+          squared_distances[j] = heap[j].first;
+        }
+        // The centre moves among points at distance 0 only, so the distances stay as sorted.
         put_center_first(neighbors, center);
-        for (int64_t j = 0; j < k; ++j) idx_out[k * q + j] = neighbors[j];
-        detail::write_patch_frame(cloud.xyz, neighbors.data(), k, patch_out + 3 * k * q,
-                                  rotation_out + 9 * q, scale_out + q);
+        write(q, neighbors.data(), squared_distances.data());
       }
     });
   }
+
+  void knn(const int64_t* centers, int64_t query_count, int64_t k, int64_t* idx_out,
+           scalar_t* sqdist_out) const {
+    query(kKnnOp, centers, query_count, k,
+          [&](int64_t q, const PointIndex* neighbors, const scalar_t* squared_distances) {
+            std::copy(neighbors, neighbors + k, idx_out + k * q);
+            std::copy(squared_distances, squared_distances + k, sqdist_out + k * q);
+          });
+  }
+
+  void extract(const int64_t* centers, int64_t query_count, int64_t k, int64_t* idx_out,
+               scalar_t* patch_out, scalar_t* rotation_out, scalar_t* scale_out) const {
+    query(kPatchesOp, centers, query_count, k,
+          [&](int64_t q, const PointIndex* neighbors, const scalar_t*) {
+            std::copy(neighbors, neighbors + k, idx_out + k * q);
+            detail::write_patch_frame(cloud.xyz, neighbors, k, patch_out + 3 * k * q,
+                                      rotation_out + 9 * q, scale_out + q);
+          });
+  }
 };
+
+using AnyIndex = std::variant<TypedIndex<float>, TypedIndex<double>>;
+
+// Calls visit(index, scalar_t{}) with the tree of the points' dtype.
+template <typename Visit>
+void visit_typed(const AnyIndex& typed, const Visit& visit) {
+  std::visit(
+      [&](const auto& index) {
+        using scalar_t = std::remove_cv_t<std::remove_reference_t<decltype(*index.cloud.xyz)>>;
+        visit(index, scalar_t{});
+      },
+      typed);
+}
 
 }  // namespace
 
 struct KDTree::Index {
-  std::variant<TypedIndex<float>, TypedIndex<double>> typed;
+  AnyIndex typed;
   template <typename scalar_t>
   Index(const scalar_t* xyz, size_t count)
       : typed(std::in_place_type<TypedIndex<scalar_t>>, xyz, count) {}
@@ -203,35 +244,44 @@ KDTree::KDTree(const at::Tensor& points) {
 
 KDTree::~KDTree() = default;
 
-PatchTensors KDTree::extract_patches(const at::Tensor& center_idx, int64_t k) const {
-  TORCH_CHECK(center_idx.device().is_cpu(), "graphfit::", kOp,
+at::Tensor KDTree::checked_centers(const at::Tensor& center_idx, int64_t k, const char* op) const {
+  TORCH_CHECK(center_idx.device().is_cpu(), "graphfit::", op,
               ": expected center_idx on the CPU, got device ", center_idx.device());
-  detail::check_shape(center_idx, kOp, "center_idx", {detail::kAnySize}, "(Q,)");
-  detail::check_dtype(center_idx, at::kLong, kOp, "center_idx");
+  detail::check_shape(center_idx, op, "center_idx", {detail::kAnySize}, "(Q,)");
+  detail::check_dtype(center_idx, at::kLong, op, "center_idx");
   const int64_t point_count = size();
-  TORCH_CHECK(k >= 1 && k <= point_count, "graphfit::", kOp, ": expected k in [1, ", point_count,
+  TORCH_CHECK(k >= 1 && k <= point_count, "graphfit::", op, ": expected k in [1, ", point_count,
               "] (the number of points), got k=", k);
-  const at::Tensor centers = center_idx.contiguous();
+  detail::check_index_range(center_idx, point_count, op, "center_idx");
+  return center_idx.contiguous();
+}
+
+KnnTensors KDTree::knn(const at::Tensor& center_idx, int64_t k) const {
+  const at::Tensor centers = checked_centers(center_idx, k, kKnnOp);
   const int64_t query_count = centers.size(0);
-  if (query_count > 0) {
-    const int64_t lowest = centers.min().item<int64_t>();
-    const int64_t highest = centers.max().item<int64_t>();
-    TORCH_CHECK(lowest >= 0 && highest < point_count, "graphfit::", kOp,
-                ": expected center_idx in [0, ", point_count, "), got ",
-                lowest < 0 ? lowest : highest);
-  }
+  at::Tensor idx = at::empty({query_count, k}, centers.options());
+  at::Tensor sqdist = at::empty({query_count, k}, points_.options());
+  visit_typed(index_->typed, [&](const auto& typed, auto zero) {
+    using scalar_t = decltype(zero);
+    typed.knn(centers.data_ptr<int64_t>(), query_count, k, idx.data_ptr<int64_t>(),
+              sqdist.data_ptr<scalar_t>());
+  });
+  return {idx, sqdist};
+}
+
+PatchTensors KDTree::extract_patches(const at::Tensor& center_idx, int64_t k) const {
+  const at::Tensor centers = checked_centers(center_idx, k, kPatchesOp);
+  const int64_t query_count = centers.size(0);
   at::Tensor idx = at::empty({query_count, k}, centers.options());
   at::Tensor patches = at::empty({query_count, k, 3}, points_.options());
   at::Tensor rotation = at::empty({query_count, 3, 3}, points_.options());
   at::Tensor scale = at::empty({query_count}, points_.options());
-  std::visit(
-      [&](const auto& typed) {
-        using scalar_t = std::remove_cv_t<std::remove_reference_t<decltype(*typed.cloud.xyz)>>;
-        typed.extract(centers.data_ptr<int64_t>(), query_count, k, idx.data_ptr<int64_t>(),
-                      patches.data_ptr<scalar_t>(), rotation.data_ptr<scalar_t>(),
-                      scale.data_ptr<scalar_t>());
-      },
-      index_->typed);
+  visit_typed(index_->typed, [&](const auto& typed, auto zero) {
+    using scalar_t = decltype(zero);
+    typed.extract(centers.data_ptr<int64_t>(), query_count, k, idx.data_ptr<int64_t>(),
+                  patches.data_ptr<scalar_t>(), rotation.data_ptr<scalar_t>(),
+                  scale.data_ptr<scalar_t>());
+  });
   return {idx, patches, rotation, scale};
 }
 

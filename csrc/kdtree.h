@@ -1,6 +1,6 @@
-// graphfit::KDTree: a nanoflann kd-tree over one point cloud, built once and queried for patches
-// many times. Registered as the TorchScript class torch.classes.graphfit.KDTree; the op
-// graphfit::extract_patches builds one per call.
+// graphfit::KDTree: a nanoflann kd-tree over one point cloud, built once and queried for neighbours
+// or patches many times. Registered as the TorchScript class torch.classes.graphfit.KDTree; the ops
+// graphfit::knn and graphfit::extract_patches build one per call.
 #pragma once
 
 #include <ATen/ATen.h>
@@ -11,6 +11,7 @@
 
 namespace graphfit {
 
+using KnnTensors = std::tuple<at::Tensor, at::Tensor>;
 using PatchTensors = std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor>;
 
 class KDTree : public torch::CustomClassHolder {
@@ -20,6 +21,21 @@ class KDTree : public torch::CustomClassHolder {
   explicit KDTree(const at::Tensor& points);
   ~KDTree() override;
 
+  // The k nearest neighbours of every centre, without patches or frames.
+  //
+  // Args:
+  //   center_idx: (Q,) int64, indices into the points, each in [0, N).
+  //   k:          neighbours per centre, 1 <= k <= N; the centre counts as one of them.
+  //
+  // Returns (idx, sqdist):
+  //   idx:    (Q, k) int64, the idx of extract_patches (the same selection and order: by
+  //           increasing squared distance, ties by increasing index, the centre first; among
+  //           points tied at the k-th distance the lowest indices are kept).
+  //   sqdist: (Q, k) dtype of points, the squared Euclidean distances from the centre to idx, as
+  //           the tree computes them (in the dtype of points), non-decreasing along each row.
+  // Queries run in parallel in space-filling-curve order; results do not depend on the thread count.
+  KnnTensors knn(const at::Tensor& center_idx, int64_t k) const;
+
   // Extracts the k-nearest-neighbour patch of every centre.
   //
   // Args:
@@ -28,8 +44,8 @@ class KDTree : public torch::CustomClassHolder {
   //
   // Returns (idx, patches, rotation, scale):
   //   idx:      (Q, k) int64 neighbour indices sorted by increasing distance, ties by increasing
-  //             index, with the centre itself first (also when duplicates of it exist). Which of
-  //             several points tied at the k-th distance are kept is deterministic but unspecified.
+  //             index, with the centre itself first (also when duplicates of it exist). Of
+  //             several points tied at the k-th distance, the lowest indices are kept.
   //   patches:  (Q, k, 3) dtype of points: the neighbours in the patch frame,
   //                 patches[q, j] = rotation[q]^T (points[idx[q, j]] - points[center_idx[q]]) / scale[q]
   //             so the centre is at the origin and the patch lies in the unit ball.
@@ -53,6 +69,9 @@ class KDTree : public torch::CustomClassHolder {
 
  private:
   struct Index;
+  // Checks the arguments of a query of `op` (knn or extract_patches); returns center_idx
+  // contiguous.
+  at::Tensor checked_centers(const at::Tensor& center_idx, int64_t k, const char* op) const;
   at::Tensor points_;
   std::shared_ptr<const Index> index_;
 };

@@ -13,13 +13,11 @@ extern "C" PyObject* PyInit__C() {
 }
 
 TORCH_LIBRARY(graphfit, m) {
-  // Patches: see kdtree.h. Outputs are data, not differentiable.
+  // Neighbours and patches of a point cloud: see kdtree.h. Outputs are data, not differentiable.
+  m.def("knn(Tensor points, Tensor center_idx, int k) -> (Tensor idx, Tensor sqdist)");
   m.def("extract_patches(Tensor points, Tensor center_idx, int k) -> "
         "(Tensor idx, Tensor patches, Tensor rotation, Tensor scale)");
-  // Feature-space kNN and EdgeConv inputs: see edge_features.h. The float output comes first
-  // (opcheck's autograd test sums the outputs in order and cannot start from an integer one).
-  m.def("edge_features(Tensor features, int k) -> (Tensor edges, Tensor idx)");
-  m.def("_edge_features_backward(Tensor grad_edges, Tensor idx) -> Tensor grad_features");
+  // Feature-space kNN: see feature_knn.h.
   m.def("feature_knn(Tensor features, int k) -> Tensor idx");
   // A shared MLP over kNN edges, max-pooled per point, for inference: see edge_mlp.h.
   m.def("edge_mlp_max(Tensor per_neighbor, Tensor per_center, Tensor idx, Tensor[] weights, "
@@ -33,6 +31,7 @@ TORCH_LIBRARY(graphfit, m) {
 
   m.class_<graphfit::KDTree>("KDTree")
       .def(torch::init<at::Tensor>())
+      .def("knn", &graphfit::KDTree::knn)
       .def("extract_patches", &graphfit::KDTree::extract_patches)
       .def("points", &graphfit::KDTree::points)
       .def("size", &graphfit::KDTree::size);

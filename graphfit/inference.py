@@ -516,7 +516,7 @@ def _cover(tree: KDTree, cloud_size: int, queries: Tensor, points_per_pass: int)
     position = np.full(cloud_size, -1)
     position[queries.numpy()] = np.arange(count)
     # (M, points_per_pass) query positions, -1 for points that were not requested
-    nearest = position[tree.nearest(queries, points_per_pass).numpy()]
+    nearest = position[tree.knn(queries, points_per_pass).idx.numpy()]
     served = np.zeros(count, dtype=bool)
     rows = np.full((count, points_per_pass), -1)
     passes = 0

@@ -200,7 +200,7 @@ def orient_normals(
 def _neighbor_graph(points: np.ndarray, neighbors: int) -> np.ndarray:
     """(N, neighbors - 1) int64 indices of each point's nearest neighbours, itself left out."""
     tree = KDTree(torch.from_numpy(points).float())
-    return tree.nearest(torch.arange(len(points)), neighbors)[:, 1:].numpy()
+    return tree.knn(torch.arange(len(points)), neighbors).idx[:, 1:].numpy()
 
 
 def _propagated_signs(

@@ -15,7 +15,8 @@ BENCHMARKS = Path(__file__).resolve().parent.parent / "benchmarks"
     [
         "bench_jet_fit.py",
         "bench_extract_patches.py",
-        "bench_edge_features.py",
+        "bench_knn.py",
+        "bench_feature_knn.py",
         "bench_edge_mlp.py",
         "bench_inference.py",
         "bench_training.py",

@@ -8,9 +8,8 @@ import torch
 from graphfit.nn import GraphFit, GraphFitConfig
 from graphfit.ops import (
     _edge_mlp,
-    _edges,
+    _feature_knn,
     _jet,
-    edge_features,
     edge_mlp_max,
     extract_patches,
     feature_knn,
@@ -20,8 +19,8 @@ from graphfit.ops import (
 from graphfit.synthetic import height_field_patches
 
 TINY = GraphFitConfig.tiny()
-OP_MODULES = (_edge_mlp, _edges, _jet)
-REFERENCES = ("feature_knn_ref", "edge_features_ref", "jet_fit_ref", "edge_mlp_max_ref")
+OP_MODULES = (_edge_mlp, _feature_knn, _jet)
+REFERENCES = ("feature_knn_ref", "jet_fit_ref", "edge_mlp_max_ref")
 
 
 @pytest.fixture
@@ -54,36 +53,30 @@ def test_the_reference_route_matches_the_kernels(generator, request):
     by_point = features.transpose(1, 2)
     kernels = (
         feature_knn(features, 6),
-        edge_features(features, 6),
         jet_fit(points, weights, 3),
         edge_mlp_max(by_point, by_point, idx, *layer, 0.2),
     )
     calls = request.getfixturevalue("routed_off_the_cpu")
     routed = (
         feature_knn(features, 6),
-        edge_features(features, 6),
         jet_fit(points, weights, 3),
         edge_mlp_max(by_point, by_point, idx, *layer, 0.2),
     )
     assert torch.equal(routed[0], kernels[0])
-    assert torch.equal(routed[1].idx, kernels[1].idx)
-    assert torch.equal(routed[1].edges, kernels[1].edges)
     for name in ("beta", "normal", "neighbor_normals"):
-        actual, expected = getattr(routed[2], name), getattr(kernels[2], name)
+        actual, expected = getattr(routed[1], name), getattr(kernels[1], name)
         assert actual.dtype == torch.float32, name  # solved in float64, returned as the input
         torch.testing.assert_close(actual, expected, rtol=1e-5, atol=1e-5, msg=name)
-    assert torch.equal(routed[2].fitted_order, kernels[2].fitted_order)
-    torch.testing.assert_close(routed[3], kernels[3], rtol=1e-5, atol=1e-5)
+    assert torch.equal(routed[1].fitted_order, kernels[1].fitted_order)
+    torch.testing.assert_close(routed[2], kernels[2], rtol=1e-5, atol=1e-5)
     assert all(count >= 1 for count in calls.values()), calls
 
 
 def test_the_reference_route_is_differentiable(generator, routed_off_the_cpu):
-    """Training off the CPU: gradients through the routed jet fit and edge features."""
+    """Training off the CPU: gradients through the routed jet fit."""
     points = torch.randn(2, 32, 3, generator=generator, dtype=torch.float64, requires_grad=True)
     weights = torch.rand(2, 32, generator=generator, dtype=torch.float64, requires_grad=True)
     torch.autograd.gradcheck(lambda p, w: jet_fit(p, w, 2).normal, (points, weights))
-    features = torch.randn(2, 4, 12, generator=generator, dtype=torch.float64, requires_grad=True)
-    torch.autograd.gradcheck(lambda f: edge_features(f, 3).edges, (features,))
 
 
 def test_model_runs_on_another_device():
@@ -137,9 +130,12 @@ def _bad_feature_inputs():
     nan_features[0, 1, 2] = float("nan")
     return {
         "k > P": (lambda: feature_knn(features, 11), r"expected k in \[1, 10\]"),
-        "edges k > P": (lambda: edge_features(features, 11), r"expected k in \[1, 10\]"),
         "NaN features": (lambda: feature_knn(nan_features, 3), "expected finite features"),
-        "edges NaN": (lambda: edge_features(nan_features, 3), "expected finite features"),
+        "not (B, C, P)": (lambda: feature_knn(features[0], 3), "expected features of shape"),
+        "integer features": (
+            lambda: feature_knn(features.long(), 3),
+            "expected features of dtype float32 or float64",
+        ),
     }
 
 
@@ -165,8 +161,8 @@ def test_bad_inputs_fail_alike_on_every_device(case, request):
          r"graphfit.ops.feature_knn: expected k as an int, got 3.0"),
         (lambda: extract_patches(torch.rand(50, 3), torch.arange(3), 16.9), TypeError,
          r"graphfit.ops.extract_patches: expected k as an int, got 16.9"),
-        (lambda: edge_features(torch.randn(1, 4, 10).numpy(), 4), TypeError,
-         r"graphfit.ops.edge_features: expected features to be a torch.Tensor, got ndarray"),
+        (lambda: feature_knn(torch.randn(1, 4, 10).numpy(), 4), TypeError,
+         r"graphfit.ops.feature_knn: expected features to be a torch.Tensor, got ndarray"),
         (lambda: jet_fit(torch.rand(1, 16, 3).numpy(), torch.rand(1, 16), 2), TypeError,
          r"graphfit.ops.jet_fit: expected points to be a torch.Tensor, got ndarray"),
     ],

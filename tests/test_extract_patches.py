@@ -8,7 +8,6 @@ import pytest
 import torch
 from scipy.spatial import cKDTree
 
-import graphfit.ops._patches
 from graphfit.ops import KDTree, extract_patches
 from graphfit.ops.reference import extract_patches_ref
 
@@ -97,18 +96,6 @@ def test_kdtree_reuse_matches_free_function(generator):
             tree.extract_patches(centers, 12), extract_patches(points, centers, 12), strict=False
         ):
             assert torch.equal(ours, expected)
-
-
-def test_nearest_is_the_patch_indices_in_chunks(generator, monkeypatch):
-    """KDTree.nearest gives extract_patches' idx, whatever the chunk size, and handles no
-    centres."""
-    points = torch.rand(500, 3, generator=generator)
-    tree = KDTree(points)
-    centers = torch.randperm(500, generator=generator)[:300]
-    expected = tree.extract_patches(centers, 9).idx
-    monkeypatch.setattr(graphfit.ops._patches, "_CENTERS_PER_QUERY", 64)
-    assert torch.equal(tree.nearest(centers, 9), expected)
-    assert tree.nearest(centers[:0], 9).shape == (0, 9)
 
 
 def test_thread_count_invariance(generator, thread_counts):
@@ -225,8 +212,18 @@ def test_k_equals_n_and_empty_queries(generator):
             2,
             r"expected center_idx of shape \(Q,\), got \[2, 2\]",
         ),
-        (torch.rand(10, 3), torch.tensor([0, 10]), 2, r"expected center_idx in \[0, 10\), got 10"),
-        (torch.rand(10, 3), torch.tensor([-1, 3]), 2, r"expected center_idx in \[0, 10\), got -1"),
+        (
+            torch.rand(10, 3),
+            torch.tensor([0, 10]),
+            2,
+            r"expected center_idx in \[0, 10\), got values in \[0, 10\]",
+        ),
+        (
+            torch.rand(10, 3),
+            torch.tensor([-1, 3]),
+            2,
+            r"expected center_idx in \[0, 10\), got values in \[-1, 3\]",
+        ),
     ],
 )
 def test_errors(points, centers, k, message):

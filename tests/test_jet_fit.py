@@ -398,7 +398,7 @@ def backward_args(**overrides):
         ({"fitted_order": torch.full((2,), 2.0)}, "expected fitted_order of dtype Long, got Float"),
         (
             {"fitted_order": torch.tensor([2, 3])},
-            r"expected fitted_order in \[0, 2\], got values in \[2, 3\]",
+            r"expected fitted_order in \[0, 3\), got values in \[2, 3\]",
         ),
         (
             {"weights": torch.ones(2, 5, dtype=torch.float64)},

@@ -18,12 +18,10 @@ def jet_samples():
             yield (points.requires_grad_(requires_grad), weights.requires_grad_(requires_grad), 3)
 
 
-def edge_samples():
+def feature_samples():
     generator = torch.Generator().manual_seed(0)
-    for requires_grad in (False, True):
-        for dtype in (torch.float32, torch.float64):
-            features = torch.randn(3, 6, 20, generator=generator, dtype=dtype)
-            yield (features.requires_grad_(requires_grad), 5)
+    for dtype in (torch.float32, torch.float64):
+        yield (torch.randn(3, 6, 20, generator=generator, dtype=dtype), 5)
 
 
 @pytest.mark.parametrize("args", list(jet_samples()))
@@ -40,22 +38,15 @@ def test_jet_fit_backward():
     )
 
 
-@pytest.mark.parametrize("args", list(edge_samples()))
-def test_edge_features(args):
-    torch.library.opcheck(torch.ops.graphfit.edge_features.default, args)
-
-
-def test_edge_features_backward():
-    features, k = next(edge_samples())
-    edges, idx = torch.ops.graphfit.edge_features(features, k)
-    torch.library.opcheck(
-        torch.ops.graphfit._edge_features_backward.default, (torch.randn_like(edges), idx)
-    )
-
-
-@pytest.mark.parametrize("args", list(edge_samples()))
+@pytest.mark.parametrize("args", list(feature_samples()))
 def test_feature_knn(args):
-    torch.library.opcheck(torch.ops.graphfit.feature_knn.default, (args[0].detach(), args[1]))
+    torch.library.opcheck(torch.ops.graphfit.feature_knn.default, args)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_knn(dtype):
+    points = torch.randn(200, 3, dtype=dtype)
+    torch.library.opcheck(torch.ops.graphfit.knn.default, (points, torch.arange(0, 200, 3), 12))
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])

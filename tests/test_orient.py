@@ -4,7 +4,6 @@ viewpoints, one or one per point; directions; errors."""
 import numpy as np
 import pytest
 
-import graphfit.ops._patches
 from graphfit.orient import orient_normals
 
 
@@ -69,14 +68,6 @@ def test_many_parts(rng):
     outward = np.broadcast_to(sphere_out, (500, 40, 3)).reshape(-1, 3)
     oriented = orient_normals(points, scramble(outward, rng), neighbors=6)
     assert (np.einsum("ij,ij->i", oriented, outward) > 0).mean() > 0.99
-
-
-def test_neighbor_queries_in_chunks_change_nothing(rng, monkeypatch):
-    points, outward = ellipsoid(rng, 3000)
-    normals = scramble(outward, rng, 0.1)
-    expected = orient_normals(points, normals)
-    monkeypatch.setattr(graphfit.ops._patches, "_CENTERS_PER_QUERY", 257)
-    np.testing.assert_array_equal(orient_normals(points, normals), expected)
 
 
 def terrain(rng, count=4000):

@@ -197,7 +197,7 @@ def _kth_neighbor_distances(points: np.ndarray, rows: np.ndarray, neighbors: int
     """(len(rows),) float64 distance from each point of ``rows`` to its ``neighbors``-th nearest
     neighbour among ``points`` (itself the first)."""
     tree = KDTree(torch.from_numpy(points - points.mean(0)).float())
-    nearest = tree.nearest(torch.from_numpy(rows), neighbors)[:, -1].numpy()
+    nearest = tree.knn(torch.from_numpy(rows), neighbors).idx[:, -1].numpy()
     return np.linalg.norm(points[nearest] - points[rows], axis=1)
 
 
@@ -279,7 +279,7 @@ def _mst_within(region, indices, normals, curvatures, job: TileJob) -> dict:
     curvatures[:] = flip_curvatures(curvatures, flipped)
     count = min(DEFAULT_ORIENTATION_NEIGHBORS, len(points))
     tree = KDTree(torch.from_numpy(points - points.mean(0)).float())
-    nearest = tree.nearest(torch.from_numpy(rows), count)[:, 1:].numpy()  # (n, count - 1)
+    nearest = tree.knn(torch.from_numpy(rows), count).idx[:, 1:].numpy()  # (n, count - 1)
     foreign = ~own[nearest]
     own_position, _ = np.nonzero(foreign)
     others = nearest[foreign]

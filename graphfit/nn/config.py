@@ -11,14 +11,10 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any, Self
 
-from graphfit.ops import jet_coefficient_count
+from graphfit.ops import MAX_JET_ORDER, MIN_JET_ORDER, jet_coefficient_count
 from graphfit.validation import check_bool, check_float, check_int
 
 __all__ = ["GraphFitConfig", "SerializableConfig"]
-
-# Jet orders that graphfit.ops.jet_fit supports.
-_MIN_JET_ORDER = 1
-_MAX_JET_ORDER = 4
 
 
 class SerializableConfig:
@@ -158,10 +154,10 @@ class GraphFitConfig(SerializableConfig):
             check_bool(owner, name, getattr(self, name))
         check_float(owner, "weight_floor", self.weight_floor, positive=True)
 
-        check_int(owner, "jet_order", self.jet_order, _MIN_JET_ORDER)
-        if self.jet_order > _MAX_JET_ORDER:
+        check_int(owner, "jet_order", self.jet_order, MIN_JET_ORDER)
+        if self.jet_order > MAX_JET_ORDER:
             raise ValueError(
-                f"{owner}: expected jet_order in [{_MIN_JET_ORDER}, {_MAX_JET_ORDER}], "
+                f"{owner}: expected jet_order in [{MIN_JET_ORDER}, {MAX_JET_ORDER}], "
                 f"got jet_order={self.jet_order}"
             )
         check_int(owner, "points_per_patch", self.points_per_patch, 1)

@@ -1,5 +1,5 @@
-"""The graphfit operators: patch extraction, feature-space edge features (and the fused edge MLP
-of inference) and jet fitting.
+"""The graphfit operators: kNN queries and patch extraction on a cloud, feature-space kNN graphs
+(and the fused edge MLP of inference) and jet fitting.
 
 Each is a C++ torch operator (namespace ``graphfit``) with a pure-PyTorch twin in
 :mod:`graphfit.ops.reference`. Importing this package loads the operator library
@@ -12,8 +12,10 @@ import torch  # noqa: F401  (libtorch must be loaded before the operator library
 
 from graphfit import _C  # noqa: F401  (registers the graphfit:: operators)
 from graphfit.ops._edge_mlp import edge_mlp_max
-from graphfit.ops._edges import EdgeFeatures, edge_features, feature_knn
+from graphfit.ops._feature_knn import feature_knn
 from graphfit.ops._jet import (
+    MAX_JET_ORDER,
+    MIN_JET_ORDER,
     JetFit,
     jet_coefficient_count,
     jet_curvatures,
@@ -22,14 +24,15 @@ from graphfit.ops._jet import (
     jet_normals_at,
     jet_order_of,
 )
-from graphfit.ops._patches import KDTree, Patches, extract_patches
+from graphfit.ops._patches import KDTree, Knn, Patches, extract_patches, knn
 
 __all__ = [
-    "EdgeFeatures",
+    "MAX_JET_ORDER",
+    "MIN_JET_ORDER",
     "JetFit",
     "KDTree",
+    "Knn",
     "Patches",
-    "edge_features",
     "edge_mlp_max",
     "extract_patches",
     "feature_knn",
@@ -39,4 +42,5 @@ __all__ = [
     "jet_monomials",
     "jet_normals_at",
     "jet_order_of",
+    "knn",
 ]

@@ -10,10 +10,9 @@ with the same messages as csrc/checks.h, so a bad input fails the same way on ev
 import torch
 from torch import Tensor
 
+from graphfit.ops._jet_orders import MAX_JET_ORDER, MIN_JET_ORDER
 from graphfit.validation import as_int
 
-# The jet orders graphfit::jet_fit solves (csrc/jet_solver.h).
-_MIN_JET_ORDER, _MAX_JET_ORDER = 1, 4
 _FLOATING = (torch.float32, torch.float64)
 
 
@@ -70,8 +69,8 @@ def check_jet_fit_inputs(points: Tensor, weights: Tensor, order: int) -> None:
         _fail(op, f"expected weights of shape (B, P), got {list(weights.shape)}")
     if weights.dtype != points.dtype:
         _fail(op, f"expected weights of the same dtype as points, got {weights.dtype}")
-    if not _MIN_JET_ORDER <= order <= _MAX_JET_ORDER:
-        _fail(op, f"expected order in [{_MIN_JET_ORDER}, {_MAX_JET_ORDER}], got {order}")
+    if not MIN_JET_ORDER <= order <= MAX_JET_ORDER:
+        _fail(op, f"expected order in [{MIN_JET_ORDER}, {MAX_JET_ORDER}], got {order}")
     _check_finite(op, "points", points)
     _check_finite(op, "weights", weights)
     if _has_values(weights) and float(weights.min()) < 0:
@@ -79,7 +78,7 @@ def check_jet_fit_inputs(points: Tensor, weights: Tensor, order: int) -> None:
 
 
 def check_feature_inputs(op: str, features: Tensor, k: int) -> None:
-    """The checks of graphfit::feature_knn's and edge_features' kernels, for their twins."""
+    """The checks of graphfit::feature_knn's kernel, for its twin off the CPU."""
     if features.dim() != 3:
         _fail(op, f"expected features of shape (B, C, P), got {list(features.shape)}")
     _check_floating(op, "features", features)

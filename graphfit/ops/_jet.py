@@ -9,9 +9,11 @@ from torch import Tensor
 
 from graphfit.ops._autograd import refuse_double_backward
 from graphfit.ops._device import check_jet_fit_inputs, int_argument, on_cpu, tensor_arguments
+from graphfit.ops._jet_orders import MAX_JET_ORDER, MIN_JET_ORDER
 
 __all__ = [
     "MAX_JET_ORDER",
+    "MIN_JET_ORDER",
     "JetFit",
     "jet_coefficient_count",
     "jet_curvatures",
@@ -20,9 +22,6 @@ __all__ = [
     "jet_normals_at",
     "jet_order_of",
 ]
-
-#: The highest jet order graphfit::jet_fit solves.
-MAX_JET_ORDER = 4
 
 
 class JetFit(NamedTuple):

@@ -1,4 +1,5 @@
-"""kNN patch extraction: ``graphfit::extract_patches`` and the reusable :class:`KDTree`."""
+"""kNN queries and patch extraction on a point cloud: ``graphfit::knn``,
+``graphfit::extract_patches`` and the reusable :class:`KDTree`."""
 
 from typing import NamedTuple
 
@@ -7,10 +8,36 @@ from torch import Tensor
 
 from graphfit.ops._device import int_argument, tensor_arguments
 
-__all__ = ["KDTree", "Patches", "extract_patches"]
+__all__ = ["KDTree", "Knn", "Patches", "extract_patches", "knn"]
 
-# Centres per query of KDTree.nearest: bounds the memory of the patches each query also makes.
-_CENTERS_PER_QUERY = 1 << 16
+
+class Knn(NamedTuple):
+    """The k nearest neighbours of each centre.
+
+    Attributes:
+        idx: (Q, k) int64 neighbour indices, sorted by increasing distance (ties by index), the
+            centre first: the ``idx`` of :class:`Patches`.
+        sqdist: (Q, k) squared Euclidean distances from the centre to ``idx``, in the dtype of
+            the points, non-decreasing along each row.
+    """
+
+    idx: Tensor
+    sqdist: Tensor
+
+
+_KNN_DOC = """
+    Args:
+        center_idx: (Q,) int64 indices of the query points, each in [0, N).
+        k: neighbours per query, 1 <= k <= N; the query point is one of them.
+
+    Returns:
+        :class:`Knn`, the selection and order of :func:`extract_patches`' ``idx``: by increasing
+        squared distance, ties by increasing index, the query point first (also when duplicates
+        of it exist); of points tied at the k-th distance the lowest indices are kept, whatever
+        the tree's traversal. ``sqdist`` is computed by the tree in the dtype of the points.
+        Results do not depend on the thread count. Outputs are not differentiable (gather
+        ``points[idx]`` for differentiable offsets).
+"""
 
 
 class Patches(NamedTuple):
@@ -48,13 +75,16 @@ _PATCH_DOC = """
 
 
 class KDTree:
-    """A kd-tree (nanoflann) over one cloud, built once and queried for patches many times.
+    """A kd-tree (nanoflann) over one cloud, built once and queried for neighbours or patches
+    many times.
 
     Args:
         points: (N, 3) float32 or float64 CPU tensor, finite. Not copied when contiguous.
 
     Example:
         >>> tree = KDTree(torch.rand(1000, 3))
+        >>> tree.knn(torch.arange(10), k=16).idx.shape
+        torch.Size([10, 16])
         >>> tree.extract_patches(torch.arange(10), k=16).patches.shape
         torch.Size([10, 16, 3])
     """
@@ -70,6 +100,13 @@ class KDTree:
         """(N, 3) the indexed points."""
         return self._tree.points()
 
+    def knn(self, center_idx: Tensor, k: int) -> Knn:
+        tensor_arguments("KDTree.knn", center_idx=center_idx)
+        k = int_argument("KDTree.knn", "k", k)
+        return Knn(*self._tree.knn(center_idx, k))
+
+    knn.__doc__ = "The k nearest neighbours of every query point, without patches.\n" + _KNN_DOC
+
     def extract_patches(self, center_idx: Tensor, k: int) -> Patches:
         tensor_arguments("KDTree.extract_patches", center_idx=center_idx)
         k = int_argument("KDTree.extract_patches", "k", k)
@@ -77,15 +114,17 @@ class KDTree:
 
     extract_patches.__doc__ = "Extracts the kNN patch of every centre.\n" + _PATCH_DOC
 
-    def nearest(self, center_idx: Tensor, k: int) -> Tensor:
-        """The ``idx`` of :meth:`extract_patches` alone: (Q, k) int64 neighbour indices, by
-        increasing distance (ties by index), the centre first. Queried in chunks of centres,
-        so that the patches and frames a query also makes never exist for all Q at once."""
-        chunks = [
-            self.extract_patches(center_idx[start : start + _CENTERS_PER_QUERY], k).idx
-            for start in range(0, center_idx.shape[0], _CENTERS_PER_QUERY)
-        ]
-        return torch.cat(chunks) if chunks else center_idx.new_empty((0, k))
+
+def knn(points: Tensor, center_idx: Tensor, k: int) -> Knn:
+    tensor_arguments("knn", points=points, center_idx=center_idx)
+    k = int_argument("knn", "k", k)
+    return Knn(*torch.ops.graphfit.knn(points, center_idx, k))
+
+
+knn.__doc__ = (
+    "The k nearest neighbours in ``points`` (N, 3) of the points ``center_idx``, building a "
+    "kd-tree for this call (use :class:`KDTree` to query one cloud many times).\n" + _KNN_DOC
+)
 
 
 def extract_patches(points: Tensor, center_idx: Tensor, k: int) -> Patches:
@@ -109,3 +148,9 @@ def _(points: Tensor, center_idx: Tensor, k: int):
         points.new_empty((queries, 3, 3)),
         points.new_empty((queries,)),
     )
+
+
+@torch.library.register_fake("graphfit::knn")
+def _(points: Tensor, center_idx: Tensor, k: int):
+    queries = center_idx.shape[0]
+    return center_idx.new_empty((queries, k)), points.new_empty((queries, k))

@@ -2,31 +2,47 @@
 
 They are the ground truth of the tests, the baseline of the benchmarks and a readable statement of
 the math. They favour clarity over speed (``extract_patches_ref`` is brute force) and are
-differentiable by autograd where the C++ operator is.
+differentiable by autograd where the C++ operator is. :func:`edge_features_ref` has no C++
+operator: it writes out the EdgeConv input, for the model's reference route, and is what
+:func:`edge_mlp_max_ref` computes without forming it.
 """
+
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from graphfit.ops._edges import EdgeFeatures
 from graphfit.ops._jet import JetFit, jet_coefficient_count, jet_monomials
-from graphfit.ops._patches import Patches
+from graphfit.ops._patches import Knn, Patches
 
 __all__ = [
     "MIN_JET_PIVOT",
+    "EdgeFeatures",
     "edge_features_ref",
     "edge_mlp_max_ref",
     "extract_patches_ref",
     "feature_knn_ref",
     "jet_fit_ref",
+    "knn_ref",
 ]
 
 # Smallest squared Cholesky pivot of the normalised normal equations at which a jet order is
 # accepted (kMinJetPivot in csrc/jet_solver.h).
 MIN_JET_PIVOT = 1e-12
-# Centres per chunk of the brute-force distance matrix of extract_patches_ref (bounds its memory).
+# Centres per chunk of the brute-force distance matrix of knn_ref and extract_patches_ref (bounds
+# its memory).
 _CENTERS_PER_CHUNK = 1024
+
+
+class EdgeFeatures(NamedTuple):
+    """Attributes:
+    idx: (B, P, k) int64 feature-space neighbours, the point itself first.
+    edges: (B, 2C, P, k) the EdgeConv input ``[f_j - f_i, f_i]``.
+    """
+
+    idx: Tensor
+    edges: Tensor
 
 
 def _canonical_sign(axes: Tensor) -> Tensor:
@@ -36,13 +52,17 @@ def _canonical_sign(axes: Tensor) -> Tensor:
     return axes * sign
 
 
+def knn_ref(points: Tensor, center_idx: Tensor, k: int) -> Knn:
+    """Brute-force twin of :func:`graphfit.ops.knn` (see it for the contract): all distances
+    and a stable sort, so ties go to the lower index."""
+    idx = _nearest_chunked(points, center_idx, k)
+    sqdist = (points[idx] - points[center_idx][:, None, :]).square().sum(-1)  # (Q, k)
+    return Knn(idx, sqdist)
+
+
 def extract_patches_ref(points: Tensor, center_idx: Tensor, k: int) -> Patches:
     """Brute-force twin of :func:`graphfit.ops.extract_patches` (see it for the contract)."""
-    chunks = [
-        _nearest(points, center_idx[start : start + _CENTERS_PER_CHUNK], k)
-        for start in range(0, center_idx.shape[0], _CENTERS_PER_CHUNK)
-    ]
-    idx = torch.cat(chunks) if chunks else center_idx.new_empty((0, k))
+    idx = _nearest_chunked(points, center_idx, k)
 
     cloud = points.double()
     offsets = cloud[idx] - cloud[idx[:, :1]]  # (Q, k, 3), the centre first
@@ -59,6 +79,15 @@ def extract_patches_ref(points: Tensor, center_idx: Tensor, k: int) -> Patches:
     patches = offsets @ frame / scale[:, None, None]
     dtype = points.dtype
     return Patches(idx, patches.to(dtype), frame.to(dtype), scale.to(dtype))
+
+
+def _nearest_chunked(points: Tensor, center_idx: Tensor, k: int) -> Tensor:
+    """:func:`_nearest` in chunks of :data:`_CENTERS_PER_CHUNK` centres."""
+    chunks = [
+        _nearest(points, center_idx[start : start + _CENTERS_PER_CHUNK], k)
+        for start in range(0, center_idx.shape[0], _CENTERS_PER_CHUNK)
+    ]
+    return torch.cat(chunks) if chunks else center_idx.new_empty((0, k))
 
 
 def _nearest(points: Tensor, centers: Tensor, k: int) -> Tensor:
@@ -80,8 +109,18 @@ def feature_knn_ref(features: Tensor, k: int) -> Tensor:
 
 
 def edge_features_ref(features: Tensor, k: int) -> EdgeFeatures:
-    """DGCNN-style twin of :func:`graphfit.ops.edge_features`: distances by a matrix product,
-    a sort, and gathers (differentiable by autograd)."""
+    """The EdgeConv input of DGCNN (Wang et al. 2019) on the :func:`feature_knn_ref` graph, by
+    gathers (differentiable by autograd with respect to ``features``).
+
+    Args:
+        features: (B, C, P) float, the features of the P points of B patches.
+        k: neighbours per point, 1 <= k <= P, the point itself included.
+
+    Returns:
+        :class:`EdgeFeatures`: ``idx`` (B, P, k) as :func:`graphfit.ops.feature_knn` returns
+        it, and ``edges`` (B, 2C, P, k) with ``edges[b, :C, i, n] = f[b, :, idx[b, i, n]] -
+        f[b, :, i]`` and ``edges[b, C:, i, n] = f[b, :, i]``.
+    """
     batch, channels, points = features.shape
     idx = feature_knn_ref(features, k)
     by_point = features.transpose(1, 2)  # (B, P, C)
