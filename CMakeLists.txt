@@ -29,6 +29,7 @@ Python_add_library(_C MODULE WITH_SOABI
   csrc/kdtree.cpp
   csrc/feature_knn.cpp
   csrc/edge_mlp.cpp
+  csrc/edge_mlp_train.cpp
   csrc/jet_fit.cpp
   csrc/jet_fit_backward.cpp)
 target_include_directories(_C PRIVATE csrc)
