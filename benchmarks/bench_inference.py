@@ -14,11 +14,13 @@ projected from the same runs: the kd-tree, timed on its own, is built once per c
 rest of each call's time counts as per-point work.
 
 Then the network alone, one speed-up step at a time, on the same batch of patches (the default
-batch size): the model as written on the reference operators; BatchNorm folded; the C++
-operators with the EdgeConv and head decompositions (the path taken with gradients on); the
-fused edge kernel, with the max-pooled layers run chunk by chunk and their bias added after the
-max (what estimate_normals runs). Then both paths at other batch sizes, and bfloat16 against
-float32 matrix products (the evidence for the precision default).
+batch size): the model as written on the reference operators; BatchNorm folded; the model
+itself in eval mode (BatchNorm unfolded, graph layers as written, the C++ jet fit and the head's
+per-patch decomposition); its inference copy (``model.for_inference()``: BatchNorm folded, the
+fused edge kernel, the max-pooled layers run chunk by chunk and their bias added after the max:
+what estimate_normals runs). The timed estimate_normals calls are given the inference copies,
+made once, as a program that estimates many times keeps them. Then both paths at other batch
+sizes, and bfloat16 against float32 matrix products (the evidence for the precision default).
 
 Last, the speed/accuracy trade-off of ``points_per_pass`` (one network pass serving several
 nearby points through the centre's jet) on the demo cloud (the pinion mesh, sharp gear teeth,
@@ -51,7 +53,6 @@ from graphfit.inference import (
 )
 from graphfit.metrics import angle_errors_deg, rmse_deg
 from graphfit.nn import GraphFit, GraphFitOutput
-from graphfit.nn.layers import fold_batch_norm
 from graphfit.nn.precision import resolve_precision
 from graphfit.ops import KDTree
 
@@ -103,43 +104,33 @@ def network_gflop_per_patch(model: GraphFit) -> float:
 
 
 def timed_forward(
-    model: GraphFit, patches: torch.Tensor, *, grad: bool = False, bfloat16: bool = False
+    model: GraphFit, patches: torch.Tensor, *, bfloat16: bool = False
 ) -> tuple[float, GraphFitOutput]:
-    """Seconds and output of one forward pass, after a warm-up pass. ``grad=True`` runs it with
-    gradients on (nothing requires them), which selects the unfused decomposed layers;
+    """Seconds and output of one forward pass without gradients, after a warm-up pass;
     ``bfloat16=True`` under CPU autocast, as estimate_normals' ``precision="bfloat16"``."""
-    context = torch.enable_grad() if grad else torch.inference_mode()
-    with context, torch.autocast("cpu", torch.bfloat16, enabled=bfloat16):
+    with torch.inference_mode(), torch.autocast("cpu", torch.bfloat16, enabled=bfloat16):
         model(patches)
         start = time.perf_counter()
         output = model(patches)
         return time.perf_counter() - start, output
 
 
-def frozen(model: GraphFit) -> GraphFit:
-    """``model`` with no parameter requiring grad, so that a forward with gradients on records
-    no graph."""
-    for parameter in model.parameters():
-        parameter.requires_grad_(False)
-    return model
-
-
 def print_steps(model: GraphFit, reference: GraphFit, patches: torch.Tensor, peak: float):
     """The network's patches/s and GFLOP/s after each speed-up step, at the current threads."""
     steps = [
-        ("as written, reference ops", reference, False),
-        ("+ BatchNorm folded", fold_batch_norm(reference), False),
-        ("+ C++ ops, decomposed layers", frozen(fold_batch_norm(model)), True),
-        ("+ fused edge kernel, pooling (ours)", fold_batch_norm(model), False),
+        ("as written, reference ops", reference),
+        ("+ BatchNorm folded", reference.for_inference()),
+        ("+ C++ jet, decomposed head, unfolded", model.eval()),
+        ("+ fused edge kernel, pooling (ours)", model.for_inference()),
     ]
     print(
         f"\nnetwork alone, {patches.shape[0]} patches per pass, {torch.get_num_threads()} threads"
     )
     print(f"{'step':<35} {'GFLOP/patch':>11} {'patches/s':>10} {'GFLOP/s':>8} {'vs first':>9}")
     first_rate = None
-    for name, network, grad in steps:
+    for name, network in steps:
         gflop = network_gflop_per_patch(network)
-        rate = patches.shape[0] / timed_forward(network, patches, grad=grad)[0]
+        rate = patches.shape[0] / timed_forward(network, patches)[0]
         first_rate = first_rate or rate
         speed_up = rate / first_rate
         print(f"{name:<35} {gflop:>11.3f} {rate:>10,.0f} {gflop * rate:>8.1f} {speed_up:>9.2f}")
@@ -155,7 +146,7 @@ def print_batch_sizes(
 ):
     """Patches/s of the fused network and of the reference at each batch size (patches per
     pass): the ratio at the size each path runs best, not only at the default."""
-    network = fold_batch_norm(model)
+    network = model.for_inference()
     gflop = network_gflop_per_patch(network)
     config = model.config
     print(
@@ -191,7 +182,7 @@ def print_precisions(threads: int, model: GraphFit, patches: torch.Tensor):
         + ", ".join(f"{str(d).removeprefix('torch.')} {r:.1f} GFLOP/s" for d, r in rates.items())
         + f" (bfloat16 / float32 = {rates[torch.bfloat16] / rates[torch.float32]:.2f})"
     )
-    network = fold_batch_norm(model)
+    network = model.for_inference()
     exact_seconds, exact = timed_forward(network, patches)
     reduced_seconds, reduced = timed_forward(network, patches, bfloat16=True)
     angles = angle_errors_deg(reduced.normal, exact.normal)
@@ -277,6 +268,8 @@ def main():
     model = load_pretrained()
     reference = GraphFit(replace(model.config, use_reference_ops=True)).eval()
     reference.load_state_dict(model.state_dict())
+    # The inference copies, made once as a program that estimates many times keeps them.
+    fast, slow = model.for_inference(), reference.for_inference()
 
     check = order[:CHECK_QUERIES]
     exact = {"progress": False, "patch_neighbors": SAMPLING, "precision": "float32"}
@@ -311,7 +304,7 @@ def main():
     projections = []
     for threads in thread_counts():
         seconds, peaks = [], []
-        for network, network_precision in ((model, precision), (reference, "float32")):
+        for network, network_precision in ((fast, precision), (slow, "float32")):
             call = functools.partial(
                 estimate_normals, cloud, order[:queries], network, num_threads=threads,
                 progress=False, patch_neighbors=SAMPLING, precision=network_precision,
@@ -326,7 +319,7 @@ def main():
         whole = [cloud_size / (build + cloud_size * (s - build) / queries) for s in seconds]
         projections.append((threads, build, *whole))
         reduced = precision == "bfloat16"
-        forward_seconds = timed_forward(fold_batch_norm(model), patches, bfloat16=reduced)[0]
+        forward_seconds = timed_forward(fast, patches, bfloat16=reduced)[0]
         achieved = gflop * BATCH_SIZE / forward_seconds
         peak = matmul_gflops(threads, torch.bfloat16 if reduced else torch.float32, MATMUL_SIZE)
         ours_rate, ref_rate = queries / seconds[0], queries / seconds[1]
@@ -353,11 +346,11 @@ def main():
     print_batch_sizes(model, reference, tree, order, sweep)
     print_precisions(threads, model, step_patches)
     print_open3d(cloud, check)
-    print_large_cloud(*(QUICK_LARGE_CLOUD if args.quick else LARGE_CLOUD), model, threads)
+    print_large_cloud(*(QUICK_LARGE_CLOUD if args.quick else LARGE_CLOUD), fast, threads)
     if args.quick:
-        print_sharing(model, threads, QUICK_SHARING_CLOUD, QUICK_SHARING)
+        print_sharing(fast, threads, QUICK_SHARING_CLOUD, QUICK_SHARING)
     else:
-        print_sharing(model, threads, SHARING_CLOUD, SHARING)
+        print_sharing(fast, threads, SHARING_CLOUD, SHARING)
 
 
 if __name__ == "__main__":

@@ -1,10 +1,10 @@
 """Normal estimation for whole point clouds with a trained GraphFit model."""
 
 import contextlib
+import copy
 import functools
 import operator
 import sys
-import weakref
 from collections.abc import Iterator
 from importlib import resources
 from pathlib import Path
@@ -16,7 +16,6 @@ from torch import Tensor
 from graphfit.data.patches import make_patches, to_patch_frame, to_world_frame
 from graphfit.inputs import as_indices, as_points, like_input, normalise_cloud
 from graphfit.nn import GraphFit, GraphFitConfig
-from graphfit.nn.layers import fold_batch_norm
 from graphfit.nn.precision import PRECISIONS, resolve_precision
 from graphfit.ops import KDTree, jet_coefficient_count, jet_curvatures, jet_normals_at
 from graphfit.orient import DEFAULT_ORIENTATION_NEIGHBORS, check_orientation, orient_normals
@@ -79,7 +78,8 @@ def load_pretrained() -> GraphFit:
     """The pretrained GraphFit model shipped with the package, in eval mode, on the CPU.
 
     Reads ``graphfit/pretrained/graphfit_small.pt`` from the installed package: no network access.
-    The same model object is returned on every call (do not train it in place).
+    The same model object is returned on every call (do not train it in place:
+    ``estimate_normals(model=None)`` keeps its inference copy, made on first use).
     """
     return _cached_pretrained()
 
@@ -148,8 +148,11 @@ def estimate_normals(
         indices: the points whose normals are wanted, the whole cloud still their
             neighbourhood: (M,) integers in [0, N) (repeats give repeated rows) or a boolean
             mask of length N. Default: every point.
-        model: a GraphFit model; default :func:`load_pretrained`. A model in another float
-            dtype (``model.double()``) runs as a float32 copy (the patches are float32).
+        model: a GraphFit model; default :func:`load_pretrained`. The call runs the model's
+            inference copy (:meth:`GraphFit.for_inference`, made for the call), or the model
+            itself if it is one already: make it once (``model.for_inference()``) for many
+            calls. A model in another float dtype (``model.double()``) runs as a float32 copy
+            (the patches are float32).
         batch_size: patches per network pass, an int >= 1.
         num_threads: torch threads for the call (an int >= 1, restored afterwards); default:
             unchanged.
@@ -237,6 +240,7 @@ def estimate_normals(
     )
     precision = resolve_precision(_OWNER, precision)
     check_at_least(_OWNER, "batch_size", batch_size, 1)
+    given = model
     model = _checked_model(model, _OWNER)
     config = model.config
     if not 1 <= points_per_pass <= config.neighbors_per_patch:
@@ -257,7 +261,7 @@ def estimate_normals(
             )
             per_pass = min(points_per_pass, sampling.patch_neighbors)
             served = _cover(tree, cloud.shape[0], unique, per_pass)
-            network = _inference_network(model).resampled(*sampling)
+            network = _inference_network(given).resampled(*sampling)
             with torch.inference_mode():
                 for batch in _batches(served.shape[0], batch_size, progress):
                     batch_normals, batch_curvatures = _jet_estimates(
@@ -469,37 +473,30 @@ def _prepare_patches(
     return normalised, tree, fixed, normalisation.exponent
 
 
-# The folded inference copy of each model estimate_normals has seen, with the state it was made
-# from (see _inference_network). Weak keys: a copy lives no longer than its model.
-_INFERENCE_NETWORKS: "weakref.WeakKeyDictionary[GraphFit, tuple[tuple, GraphFit]]" = (
-    weakref.WeakKeyDictionary()
-)
+def _inference_network(model: GraphFit | None) -> GraphFit:
+    """The inference copy of ``model`` (:meth:`GraphFit.for_inference`), in float32: made for
+    the call (about 30 ms for the shipped model, as much as some tens of normals), or ``model``
+    itself if it is one already; for None, the shipped model's, made once per process."""
+    if model is None:
+        return _pretrained_network()
+    if not model.inference_only:
+        return _float32(model.for_inference())
+    return _float32(model) if _is_float32(model) else _float32(copy.deepcopy(model))
 
 
-def _inference_network(model: GraphFit) -> GraphFit:
-    """An eval-mode copy of ``model`` with BatchNorm folded (the caller's model is untouched),
-    made once and reused while the model's state is unchanged: the copy costs about 70 ms, as
-    much as a few hundred normals. The state is told by every parameter's and buffer's storage,
-    version counter (bumped by any in-place change, e.g. an optimizer step or
-    ``load_state_dict``) and device, and the model's dtype and device follow from them."""
-    tensors = (*model.parameters(), *model.buffers())
-    if any(tensor.is_inference() for tensor in tensors):  # no version counter: never reused
-        return _float32(fold_batch_norm(model))
-    state = tuple((t.data_ptr(), t._version, t.dtype, t.device) for t in tensors)
-    cached = _INFERENCE_NETWORKS.get(model)
-    if cached is not None and cached[0] == state:
-        return cached[1]
-    network = _float32(fold_batch_norm(model))
-    _INFERENCE_NETWORKS[model] = (state, network)
-    return network
+@functools.cache
+def _pretrained_network() -> GraphFit:
+    return _float32(load_pretrained().for_inference())
+
+
+def _is_float32(network: GraphFit) -> bool:
+    return all(p.dtype == torch.float32 for p in (*network.parameters(), *network.buffers()))
 
 
 def _float32(network: GraphFit) -> GraphFit:
     """``network`` (a copy of the caller's model) with float32 parameters: the patches are
     float32, so a model converted with ``.double()`` or ``.half()`` runs in float32."""
-    if any(p.dtype != torch.float32 for p in (*network.parameters(), *network.buffers())):
-        network = network.float()
-    return network
+    return network if _is_float32(network) else network.float()
 
 
 def _cover(tree: KDTree, cloud_size: int, queries: Tensor, points_per_pass: int) -> Tensor:

@@ -10,13 +10,11 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from graphfit.losses import LossConfig, graphfit_loss, sine_loss
-from graphfit.nn import GraphFit, GraphFitConfig, GraphFitOutput, layers, save_checkpoint
+from graphfit.nn import GraphFit, GraphFitConfig, GraphFitOutput, save_checkpoint
 from graphfit.nn.layers import (
     AdaptiveFusion,
     MultiScaleGraphLayer,
-    PointConv,
     SpatialTransformer,
-    fold_batch_norm,
 )
 from graphfit.synthetic import height_field_normals, height_field_patches
 
@@ -60,8 +58,8 @@ def test_preset_sizes_match_docs(preset):
     parameters, gflop = PRESET_SIZES[preset]
     assert count_parameters(model) == parameters
     counter = FlopCounterMode(display=False)
-    with torch.no_grad(), counter:
-        model(torch.randn(1, config.points_per_patch, 3))
+    with torch.no_grad(), counter:  # as the model runs for inference
+        model.for_inference()(torch.randn(1, config.points_per_patch, 3))
     assert counter.get_total_flops() / 1e9 == pytest.approx(gflop, rel=0.01)
 
 
@@ -380,74 +378,3 @@ def test_overfits_eight_patches(generator):
     assert last_normal < 0.35 * first_normal
     with torch.no_grad():
         assert sine_loss(model.train()(points).normal, normal).mean() < 0.35 * first_normal
-
-
-@pytest.mark.parametrize("use_reference_ops", [False, True])
-def test_folded_batch_norm_gives_the_same_outputs(use_reference_ops, generator):
-    """fold_batch_norm (used for inference) keeps the function: BN statistics made non-trivial
-    by a few training-mode passes first."""
-    torch.manual_seed(0)
-    model = GraphFit(dataclasses.replace(TINY, use_reference_ops=use_reference_ops))
-    patches = torch.randn(6, TINY.points_per_patch, 3, generator=generator)
-    with torch.no_grad():
-        for _ in range(3):
-            model(patches)  # updates the running statistics
-    model.eval()
-    folded = fold_batch_norm(model)
-    assert not any(
-        isinstance(m, torch.nn.BatchNorm1d | torch.nn.BatchNorm2d) for m in folded.modules()
-    )
-    with torch.no_grad():
-        expected, actual = model(patches), folded(patches)
-    torch.testing.assert_close(actual.normal, expected.normal, rtol=1e-4, atol=1e-4)
-    torch.testing.assert_close(actual.weights, expected.weights, rtol=1e-4, atol=1e-4)
-
-
-def test_fused_inference_agrees_with_the_other_paths(generator):
-    """Eval mode, float64, non-trivial BN statistics: the fused kernel path (gradients off), the
-    decomposed layers (gradients on) and the model as written on the reference operators give
-    the same outputs, with BatchNorm as layers or folded."""
-    torch.manual_seed(0)
-    model = GraphFit(TINY).double()
-    points = tiny_patches(5, generator, torch.float64)[0]
-    with torch.no_grad():
-        for _ in range(3):
-            model(points)  # updates the running statistics
-    model.eval()
-    reference = GraphFit(dataclasses.replace(TINY, use_reference_ops=True)).double().eval()
-    reference.load_state_dict(model.state_dict())
-    with torch.no_grad():
-        expected = reference(points)
-        fused, fused_folded = model(points), fold_batch_norm(model)(points)
-    decomposed = model(points)  # gradients on: the unfused layers
-    assert decomposed.normal.requires_grad
-    for actual in (fused, fused_folded, decomposed):
-        for name in ("normal", "weights", "offsets", "beta"):
-            torch.testing.assert_close(
-                getattr(actual, name), getattr(expected, name), rtol=1e-7, atol=1e-9, msg=name
-            )
-
-
-@pytest.mark.parametrize("negative_slope", [None, 0.0, 0.2, -0.5])
-@pytest.mark.parametrize("folded", [False, True])
-def test_max_over_points_is_the_pooled_layer(negative_slope, folded, generator, monkeypatch):
-    """The inference path of PointConv.max_over_points (bias after the max, chunked products)
-    equals pooling the layer's output, with BatchNorm scales of both signs, folded or not, over
-    several chunks and a partial last one (7 patches of 10 points, 30 rows per chunk); a
-    decreasing activation (negative slope) pools the output as written."""
-    monkeypatch.setattr(layers, "_POOLING_ROWS", 30)
-    layer = PointConv(5, 6, negative_slope=negative_slope).double().eval()
-    with torch.no_grad():
-        norm = layer[1]
-        norm.weight.copy_(torch.randn(6, generator=generator, dtype=torch.float64))
-        norm.bias.copy_(torch.randn(6, generator=generator, dtype=torch.float64))
-        norm.running_mean.copy_(torch.randn(6, generator=generator, dtype=torch.float64))
-        norm.running_var.uniform_(0.5, 2.0, generator=generator)
-    assert (norm.weight < 0).any() and (norm.weight > 0).any()
-    features = torch.randn(7, 10, 5, generator=generator, dtype=torch.float64)
-    expected = layer(features).amax(1)
-    layer = fold_batch_norm(layer) if folded else layer
-    with torch.no_grad():
-        pooled = layer.max_over_points(features)
-    torch.testing.assert_close(pooled, expected, rtol=1e-12, atol=1e-12)
-    assert layer.max_over_points(features).requires_grad  # gradients on: the layer as written

@@ -388,7 +388,7 @@ def run_estimate(args: argparse.Namespace) -> int:
         return _run_tiled(args, pairs)
     if args.viewpoint_columns is not None and len(pairs) > 1:
         _check_viewpoint_columns(args, [source for source, _ in pairs])
-    model = load_model(args.checkpoint)
+    model = load_model(args.checkpoint).for_inference()  # made once for every input
     options = {
         "batch_size": args.batch_size,
         "num_threads": args.threads,

@@ -38,7 +38,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
         check_output_path(args.json, [shape_list], extensions=_REPORT_EXTENSIONS, kind="report")
     if args.plot is not None:
         check_picture_path(args.plot, "--plot")
-    model = load_model(args.checkpoint) if args.checkpoint else None
+    model = load_model(args.checkpoint).for_inference() if args.checkpoint else None
     report = evaluate(
         args.data,
         shape_list,

@@ -65,9 +65,11 @@ _SAMPLE_SEED = 0
 
 @functools.cache
 def worker_model(checkpoint: str | None) -> GraphFit:
-    """The model of ``checkpoint`` (None: the shipped one), loaded once per process: tasks
-    name the checkpoint, and each worker keeps the model it loaded."""
-    return load_pretrained() if checkpoint is None else GraphFit.from_checkpoint(checkpoint)
+    """The inference copy (:meth:`GraphFit.for_inference`) of the model of ``checkpoint``
+    (None: the shipped one), made once per process: tasks name the checkpoint, and each worker
+    keeps the model it loaded."""
+    model = load_pretrained() if checkpoint is None else GraphFit.from_checkpoint(checkpoint)
+    return model.for_inference()
 
 
 @dataclass(frozen=True)

@@ -8,14 +8,13 @@ parameters are those of 1x1 ``Conv1d``/``Conv2d`` layers (GraphFit's reference c
 checkpoints keep their shapes. Fully connected layers on (B, C) vectors are ``Linear``.
 """
 
-import copy
 from typing import Any, Literal
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from graphfit.ops import edge_mlp_max, edge_mlp_max_train, feature_knn
+from graphfit.ops import edge_mlp_max_train, feature_knn
 from graphfit.ops.reference import edge_features_ref
 
 __all__ = [
@@ -27,7 +26,6 @@ __all__ = [
     "RowBatchNorm",
     "SpatialTransformer",
     "after_first_conv",
-    "fold_batch_norm",
     "quaternion_to_rotation",
     "shared_mlp",
 ]
@@ -36,10 +34,6 @@ __all__ = [
 GRAPH_NEGATIVE_SLOPE = 0.2
 # The identity quaternion (w, x, y, z), added to the input transformer's raw output.
 _IDENTITY_QUATERNION = (1.0, 0.0, 0.0, 0.0)
-# Rows (points) per matrix product of PointConv.max_over_points at inference: the product's
-# output (2048 x 512 floats, 4 MB) is reused chunk after chunk while it is still in cache,
-# instead of a fresh (B * P, C_out) tensor (64 MB at B = 256) written once and read once.
-_POOLING_ROWS = 2048
 
 
 class _RowwisePointwise:
@@ -108,42 +102,10 @@ class PointConv(nn.Sequential):
     def max_over_points(self, features: Tensor) -> Tensor:
         """The layer's output max-pooled over the points: (B, P, C_in) -> (B, C_out).
 
-        In eval mode with gradients off (and no autocast) it never holds the (B, P, C_out)
-        output: the BatchNorm is folded into the product and the bias is added after the max
-        (``max_p (W x_p) + c``), and the activation, if non-decreasing, commutes with the max. The
-        product runs a few patches at a time into one reused buffer (``_POOLING_ROWS``).
-        Otherwise it is ``self(features).amax(1)``.
+        ``self(features).max(1).values`` (whose backward stays finite in compiled bfloat16);
+        the inference copy (:class:`graphfit.nn.fused.FoldedPointConv`) pools in chunks.
         """
-        decreasing = any(isinstance(m, nn.LeakyReLU) and m.negative_slope < 0 for m in self)
-        if (
-            self.training
-            or torch.is_grad_enabled()
-            or _autocast_enabled(features.device)
-            or decreasing  # the activation would not commute with the max
-        ):
-            return self(features).max(1).values
-        weight, bias = _affine(self)
-        batch, points, channels = features.shape
-        per_chunk = max(1, _POOLING_ROWS // points)
-        products = features.new_empty(min(batch, per_chunk) * points, weight.shape[0])
-        pooled = features.new_empty(batch, weight.shape[0])
-        for start in range(0, batch, per_chunk):
-            chunk = features[start : start + per_chunk]
-            rows = products[: chunk.shape[0] * points]
-            torch.mm(chunk.reshape(-1, channels), weight.t(), out=rows)
-            torch.amax(
-                rows.view(chunk.shape[0], points, -1), 1, out=pooled[start : start + len(chunk)]
-            )
-        pooled += bias
-        for activation in list(self)[2:]:
-            pooled = activation(pooled)
-        return pooled
-
-
-def _autocast_enabled(device: torch.device) -> bool:
-    """Whether autocast is on for ``device`` (never where it does not exist, e.g. meta)."""
-    kind = device.type
-    return torch.amp.is_autocast_available(kind) and torch.is_autocast_enabled(kind)
+        return self(features).max(1).values
 
 
 def shared_mlp(
@@ -203,8 +165,8 @@ class SpatialTransformer(nn.Module):
         fc_widths: widths of the fully connected layers (may be empty).
         output: "quaternion" for the input transform A1 (3 x 3, orthonormal by construction) or
             "matrix" for the feature transform A2 (C x C, unconstrained).
-        use_reference_ops: pool the shared MLP's output as written, instead of
-            :meth:`PointConv.max_over_points`.
+        use_reference_ops: pool the shared MLP's output as written (``amax``), instead of
+            its last layer's ``max_over_points`` (chunked in the inference copy).
 
     Shapes:
         forward(features (B, P, C)) -> A (B, d, d), d = 3 ("quaternion") or C ("matrix"). A acts
@@ -282,19 +244,21 @@ class MultiScaleGraphLayer(nn.Module):
     is repeated over the k2 neighbours and concatenated to them (2C), then a conv 2C-C (BN,
     LeakyReLU) and a max over the k2 neighbours give the output.
 
-    Three ways to compute it, with the same parameters and results (up to rounding):
+    Two forms here, with the same parameters and results (up to rounding), and a third for
+    inference in :class:`graphfit.nn.fused.FusedGraphLayer`:
 
-    - as written (``use_reference_ops``, and eval mode with gradients on): convolutions over the
-      (B, P, k1, 2C) EdgeConv input of ``graphfit.ops.reference.edge_features_ref``.
+    - as written (``use_reference_ops``, and eval mode): convolutions over the (B, P, k1, 2C)
+      EdgeConv input of ``graphfit.ops.reference.edge_features_ref``, BatchNorm on its running
+      statistics.
     - training (``train()``): each branch's first conv is linear in ``[f_j - f_i, f_i]``,
       ``W [f_j - f_i, f_i] = W1 f_j + (W2 - W1) f_i``, so both maps run once per point (the C++
       ``feature_knn`` finds the graph); likewise the fuse conv of ``[small, large repeated]``
       splits into a per-edge and a per-point part. What is left per edge (gather, BatchNorm on
       the batch's statistics, activations, second convs, fuse conv, max-pools) and its backward
       run in the C++ ``edge_mlp_max_train``, one per branch.
-    - fused inference (eval mode with gradients off: ``torch.no_grad``/``torch.inference_mode``):
-      the decomposed form with BatchNorm folded into the convs and every per-edge step in the C++
-      ``edge_mlp_max``: no per-edge tensor is written to memory.
+    - fused inference (``graphfit.nn.fused.for_inference``): the decomposed form with BatchNorm
+      folded into the convs and every per-edge step in the C++ ``edge_mlp_max``: no per-edge
+      tensor is written to memory.
 
     Args:
         channels: C, channels in and out.
@@ -323,12 +287,10 @@ class MultiScaleGraphLayer(nn.Module):
         self.fuse = PointConv(2 * channels, channels, **edge_mlp)
 
     def forward(self, features: Tensor) -> Tensor:
-        if self.use_reference_ops or (not self.training and torch.is_grad_enabled()):
+        if self.use_reference_ops or not self.training:
             return self._forward_on_edges(features)
         idx = feature_knn(features.transpose(1, 2), self.k1)  # (B, P, k1)
-        if self.training:
-            return self._forward_training(features, idx)
-        return self._forward_fused(features, idx)
+        return self._forward_training(features, idx)
 
     def _forward_on_edges(self, features: Tensor) -> Tensor:
         """The layer as written: convolutions over the (B, P, k1, 2C) EdgeConv input."""
@@ -347,31 +309,6 @@ class MultiScaleGraphLayer(nn.Module):
         per_point = F.linear(large, fuse_weight[:, half:], self.fuse[0].bias)  # (B, P, C)
         fuse = (self.fuse, fuse_weight[:, :half], per_point)
         return _train_branch(self.small, [fuse], features, idx[..., : self.k2].contiguous())
-
-    def _forward_fused(self, features: Tensor, idx: Tensor) -> Tensor:
-        """The decomposed form with BatchNorm folded, the per-edge work in ``edge_mlp_max``."""
-        batch, points, _ = features.shape
-        large_second, large_second_bias = _affine(self.large[1])
-        large = edge_mlp_max(  # (B, P, C)
-            *_edge_maps(_affine(self.large[0]), features),
-            idx,
-            [large_second],
-            [large_second_bias.expand(batch, points, -1)],
-            GRAPH_NEGATIVE_SLOPE,
-        )
-        small_second, small_second_bias = _affine(self.small[1])
-        fuse, fuse_bias = _affine(self.fuse)  # (C, 2C): [small part | large part]
-        half = large.shape[-1]
-        return edge_mlp_max(
-            *_edge_maps(_affine(self.small[0]), features),
-            idx[..., : self.k2],
-            [small_second, fuse[:, :half]],
-            [
-                small_second_bias.expand(batch, points, -1),
-                F.linear(large, fuse[:, half:], fuse_bias),
-            ],
-            GRAPH_NEGATIVE_SLOPE,
-        )
 
 
 def _edge_maps(affine: tuple[Tensor, Tensor | None], features: Tensor) -> tuple[Tensor, Tensor]:
@@ -435,57 +372,6 @@ def _update_running_statistics(
     norm.running_mean.lerp_(mean.to(norm.running_mean.dtype), momentum)
     norm.running_var.lerp_(unbiased.to(norm.running_var.dtype), momentum)
     norm.num_batches_tracked.add_(1)
-
-
-def _affine(layer: "PointConv") -> tuple[Tensor, Tensor]:
-    """The eval-mode affine map of a PointConv's convolution and BatchNorm (skipped if already
-    folded, i.e. an Identity), as a (C_out, C_in) weight and a (C_out,) bias."""
-    conv, norm = layer[0], layer[1]
-    if isinstance(norm, nn.modules.batchnorm._BatchNorm):
-        return _folded(conv.matrix, conv.bias, norm)
-    bias = conv.bias if conv.bias is not None else conv.matrix.new_zeros(conv.out_channels)
-    return conv.matrix, bias
-
-
-def fold_batch_norm(model: nn.Module) -> nn.Module:
-    """A copy of ``model`` for inference, with every BatchNorm that directly follows a Linear or a
-    1x1 convolution in an ``nn.Sequential`` folded into that layer's weight and bias.
-
-    In eval mode BatchNorm is the affine map ``y = (x - mean) * g / sqrt(var + eps) + b``, so
-    ``BN(W x + c) = (s W) x + (s (c - mean) + b)`` with ``s = g / sqrt(var + eps)``: one pass over
-    the activations less per layer, the same function up to rounding. The copy is in eval mode
-    and must not be trained (its statistics are gone).
-    """
-    folded = copy.deepcopy(model).eval()
-    for module in folded.modules():
-        if not isinstance(module, nn.Sequential):
-            continue
-        for index in range(len(module) - 1):
-            layer, norm = module[index], module[index + 1]
-            if isinstance(norm, nn.BatchNorm1d | nn.BatchNorm2d) and isinstance(
-                layer, nn.Linear | nn.Conv1d | nn.Conv2d
-            ):
-                _fold_into(layer, norm)
-                module[index + 1] = nn.Identity()
-    return folded
-
-
-@torch.no_grad()
-def _fold_into(layer: nn.Module, norm: nn.modules.batchnorm._BatchNorm) -> None:
-    flat = layer.weight.view(layer.weight.shape[0], -1)
-    weight, bias = _folded(flat, layer.bias, norm)
-    layer.weight.copy_(weight.view_as(layer.weight))
-    layer.bias = nn.Parameter(bias)
-
-
-def _folded(
-    weight: Tensor, bias: Tensor | None, norm: nn.modules.batchnorm._BatchNorm
-) -> tuple[Tensor, Tensor]:
-    """``W x + c`` followed by an eval-mode BatchNorm as one affine map: (C_out, C_in) weight and
-    (C_out,) bias ``(s W, s (c - mean) + b)`` with ``s = g / sqrt(var + eps)``."""
-    scale = norm.weight / torch.sqrt(norm.running_var + norm.eps)
-    shift = norm.bias - norm.running_mean * scale
-    return weight * scale[:, None], shift if bias is None else bias * scale + shift
 
 
 def after_first_conv(mlp: nn.Sequential, pre_activation: Tensor) -> Tensor:

@@ -2,6 +2,7 @@
 Representation for Point Cloud Normal Estimation", ECCV 2022) and its checkpoints."""
 
 import contextlib
+import copy
 import dataclasses
 import os
 from typing import Any, NamedTuple, Self
@@ -11,6 +12,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from graphfit.nn.config import GraphFitConfig
+from graphfit.nn.fused import for_inference
 from graphfit.nn.layers import (
     AdaptiveFusion,
     MultiScaleGraphLayer,
@@ -128,6 +130,44 @@ class GraphFit(nn.Module):
             PointwiseConv1d(c.head_widths[-1], 3, kernel_size=1) if c.use_offsets else None
         )
         self._jet_fit = jet_fit_ref if c.use_reference_ops else jet_fit
+        # True for the copy of for_inference(), which has no BatchNorm left to train.
+        self.inference_only = False
+
+    def train(self, mode: bool = True) -> Self:
+        """Sets training mode (``mode=True``) or eval mode, as ``nn.Module.train`` does.
+
+        Raises:
+            RuntimeError: ``train(True)`` on an inference copy (:meth:`for_inference`).
+        """
+        if mode and self.inference_only:
+            raise RuntimeError(
+                "GraphFit: expected a trainable model, got train(True) on the inference copy "
+                "of for_inference() (its BatchNorms are folded): train the model it was made from"
+            )
+        return super().train(mode)
+
+    def for_inference(self) -> Self:
+        """An eval-only copy of this network for fast inference (this one is untouched).
+
+        BatchNorm folded into the products, the graph layers on the fused C++ ``edge_mlp_max``
+        (no per-edge tensor in memory), the max-pooled layers chunked
+        (:func:`graphfit.nn.fused.for_inference`); a network built as written
+        (``use_reference_ops``) keeps its form with BatchNorm folded. Making the copy costs as
+        much as some tens of normals (30 ms for the shipped model): make it once and keep it
+        (``estimate_normals`` uses a copy as given, without copying it again).
+
+        Returns:
+            A GraphFit in eval mode whose ``inference_only`` is True (``train()`` raises), no
+            parameter requiring grad, on this network's device and dtype.
+
+        Shapes:
+            as :meth:`forward`.
+        """
+        if self.inference_only:
+            return copy.deepcopy(self)
+        network = for_inference(self)
+        network.inference_only = True
+        return network
 
     def forward(self, points: Tensor) -> GraphFitOutput:
         """Predicts the normal of each patch; see the class docstring for shapes and frames."""

@@ -7,6 +7,7 @@ import torch
 from graphfit.data.sampler import PatchBatch
 from graphfit.losses import LossConfig, graphfit_loss
 from graphfit.metrics import PGP_THRESHOLDS_DEG, angle_errors_deg
+from graphfit.nn.fused import for_inference
 from graphfit.nn.model import GraphFit
 from graphfit.nn.precision import autocast_for
 
@@ -52,10 +53,11 @@ def training_step(
 
 @torch.no_grad()
 def validate(model: GraphFit, batch: PatchBatch, batch_size: int) -> dict[str, float]:
-    """Angle errors of the model's normals on fixed patches, in eval mode, without gradients.
+    """Angle errors of the model's normals on fixed patches, without gradients, on its
+    inference copy (:func:`graphfit.nn.fused.for_inference`: eval mode, the fused kernels).
 
     Args:
-        model: the network; its training/eval mode is restored afterwards.
+        model: the network (untouched: its copy runs).
         batch: the validation patches, on the model's device.
         batch_size: patches per forward pass.
 
@@ -64,12 +66,8 @@ def validate(model: GraphFit, batch: PatchBatch, batch_size: int) -> dict[str, f
         RMSE of the unoriented angle (the PCPNet protocol), and the shares of patches with an
         error below 5 and 10 degrees (over all patches).
     """
-    was_training = model.training
-    model.eval()
-    try:
-        normals = torch.cat([model(chunk).normal for chunk in batch.points.split(batch_size)])
-    finally:
-        model.train(was_training)
+    network = for_inference(model)
+    normals = torch.cat([network(chunk).normal for chunk in batch.points.split(batch_size)])
     errors = angle_errors_deg(normals, batch.gt_normal).cpu()  # (V,) float64
     shapes = batch.shape_index.cpu()
     counts = torch.bincount(shapes)
