@@ -35,7 +35,6 @@ libusb-1.0-0``), checked first against graphfit's own PCA normals. Open3D uses a
 
 import functools
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -99,7 +98,7 @@ def peak_rss_during(fn) -> tuple[float, float]:
 def network_gflop_per_patch(model: GraphFit) -> float:
     counter = FlopCounterMode(display=False)
     with torch.no_grad(), counter:
-        model(torch.randn(1, model.config.points_per_patch, 3))
+        model(torch.randn(1, model.patch_sampling.points_per_patch, 3))
     return counter.get_total_flops() / 1e9
 
 
@@ -148,14 +147,11 @@ def print_batch_sizes(
     pass): the ratio at the size each path runs best, not only at the default."""
     network = model.for_inference()
     gflop = network_gflop_per_patch(network)
-    config = model.config
     print(
         f"\n{'batch':>6} {'patches/s':>10} {'GFLOP/s':>8} {'reference patches/s':>20} {'ratio':>6}"
     )
     for batch in sizes:
-        patches = make_patches(
-            tree, order[:batch], config.points_per_patch, config.neighbors_per_patch
-        ).points
+        patches = make_patches(tree, order[:batch], *model.patch_sampling).points
         repeats = max(1, BATCH_SIZE // batch)
         rates = [
             batch * repeats / sum(timed_forward(net, patches)[0] for _ in range(repeats))
@@ -266,7 +262,8 @@ def main():
     cloud = scan_like_cloud(cloud_size, generator)
     order = torch.randperm(cloud_size, generator=generator)
     model = load_pretrained()
-    reference = GraphFit(replace(model.config, use_reference_ops=True)).eval()
+    reference = GraphFit(model.config, reference_ops=True, patch_sampling=model.patch_sampling)
+    reference.eval()
     reference.load_state_dict(model.state_dict())
     # The inference copies, made once as a program that estimates many times keeps them.
     fast, slow = model.for_inference(), reference.for_inference()
@@ -281,16 +278,14 @@ def main():
     precision = resolve_precision("bench_inference", "auto")
     print(f"precision 'auto' runs {precision} on this CPU; the reference runs float32")
 
-    gflop = network_gflop_per_patch(model)
-    config = model.config
+    gflop = network_gflop_per_patch(fast)
     automatic = patch_sampling(cloud, model=model)
     tree = KDTree(cloud)
-    patches = make_patches(
-        tree, order[:BATCH_SIZE], config.points_per_patch, config.neighbors_per_patch
-    ).points
+    patches = make_patches(tree, order[:BATCH_SIZE], *model.patch_sampling).points
     print(
         f"\ncloud {cloud_size:,} points; {queries:,} normals per call; model "
-        f"{config.points_per_patch} points per patch from {config.neighbors_per_patch} "
+        f"{model.patch_sampling.points_per_patch} points per patch from "
+        f"{model.patch_sampling.patch_neighbors} "
         f"neighbours, {gflop:.3f} GFLOP per patch (network); the default patch_neighbors="
         f"'auto' would take {automatic.points_per_patch} points from "
         f"{automatic.patch_neighbors} neighbours here"

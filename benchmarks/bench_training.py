@@ -43,7 +43,7 @@ from torch.utils.flop_counter import FlopCounterMode
 from graphfit.data.patches import make_patches, to_patch_frame
 from graphfit.inference import load_pretrained
 from graphfit.losses import LossConfig, graphfit_loss
-from graphfit.nn import GraphFit, GraphFitConfig
+from graphfit.nn import GraphFit, GraphFitConfig, PatchSampling
 from graphfit.nn.precision import autocast_for, native_bfloat16
 from graphfit.ops import KDTree
 
@@ -61,8 +61,13 @@ LOSS_RTOL = 1e-4
 GRADIENT_TOLERANCE = 5e-2  # of the gradient's norm, float32 (compiled, small: 1.7% at worst)
 GRADIENT_FLOOR = 1e-2  # of the largest gradient's norm: the scale of rounding noise
 BFLOAT16_LOSS_RTOL = 0.25
-# small: the shipped model's architecture and patches (the small preset at 160 neighbours).
-PRESETS = {"small": lambda: load_pretrained().config, "paper": GraphFitConfig.paper}
+# Each preset's architecture and the patches it trains on: small, the shipped model's (the small
+# preset, 128 points from 160 neighbours), paper, configs/paper.toml's; tiny, configs/tiny.toml's.
+PRESETS = {
+    "small": lambda: (load_pretrained().config, load_pretrained().patch_sampling),
+    "paper": lambda: (GraphFitConfig.paper(), PatchSampling(500, 500)),
+}
+QUICK_PRESETS = {"tiny": lambda: (GraphFitConfig.tiny(), PatchSampling(32, 32))}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -87,7 +92,7 @@ def paths(compiled: bool) -> list[TrainingPath]:
     return rows
 
 
-def make_batch(config: GraphFitConfig, batch: int, cloud_points: int):
+def make_batch(sampling: PatchSampling, batch: int, cloud_points: int):
     """Training patches of a scan-like cloud with its radial normals as ground truth, and the
     seconds that drawing them took (what the patch sampler does per step)."""
     generator = torch.Generator().manual_seed(0)
@@ -95,7 +100,7 @@ def make_batch(config: GraphFitConfig, batch: int, cloud_points: int):
     tree = KDTree(cloud)
     queries = torch.randperm(cloud_points, generator=generator)[:batch]
     start = time.perf_counter()
-    patches = make_patches(tree, queries, config.points_per_patch, config.neighbors_per_patch)
+    patches = make_patches(tree, queries, *sampling)
     truth = torch.nn.functional.normalize(cloud, dim=-1)
     normal = to_patch_frame(truth[queries], patches.rotation)
     neighbors = to_patch_frame(truth[patches.idx], patches.rotation)
@@ -105,7 +110,7 @@ def make_batch(config: GraphFitConfig, batch: int, cloud_points: int):
 
 def build(config: GraphFitConfig, path: TrainingPath, state: dict) -> tuple[GraphFit, Callable]:
     """The model of ``path`` with the weights ``state``, and one training step on a batch."""
-    model = GraphFit(dataclasses.replace(config, use_reference_ops=path.reference_ops))
+    model = GraphFit(config, reference_ops=path.reference_ops)
     model.load_state_dict(state)
     model.train()
     forward = torch.compile(model) if path.compiled else model
@@ -161,14 +166,15 @@ def step_gflop(config: GraphFitConfig, batch) -> float:
     return counter.get_total_flops() / 1e9
 
 
-def run_preset(name: str, config: GraphFitConfig, quick: bool) -> None:
+def run_preset(name: str, config: GraphFitConfig, patches: PatchSampling, quick: bool) -> None:
     batch_size = QUICK_BATCH_SIZE if quick else BATCH_SIZE
     steps = QUICK_TIMED_STEPS if quick else TIMED_STEPS
-    batch, sampling = make_batch(config, batch_size, QUICK_CLOUD_POINTS if quick else CLOUD_POINTS)
+    batch, sampling = make_batch(patches, batch_size, QUICK_CLOUD_POINTS if quick else CLOUD_POINTS)
     gflop = step_gflop(config, batch)
     state = load_pretrained().state_dict() if name == "small" else GraphFit(config).state_dict()
     print(
-        f"\n{name} preset: {config.points_per_patch} points per patch, batch {batch_size}, "
+        f"\n{name} preset: {patches.points_per_patch} points per patch from "
+        f"{patches.patch_neighbors} neighbours, batch {batch_size}, "
         f"{gflop:.3g} GFLOP per step (matrix products, forward and backward)"
     )
     print(
@@ -219,9 +225,9 @@ def main() -> None:
         f"{native_bfloat16()} | CPU capability {torch.backends.cpu.get_cpu_capability()}"
     )
     torch.manual_seed(0)
-    presets = {"tiny": GraphFitConfig.tiny} if args.quick else {n: PRESETS[n] for n in args.presets}
+    presets = QUICK_PRESETS if args.quick else {n: PRESETS[n] for n in args.presets}
     for name, preset in presets.items():
-        run_preset(name, preset(), args.quick)
+        run_preset(name, *preset(), args.quick)
 
 
 if __name__ == "__main__":

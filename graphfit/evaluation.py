@@ -284,9 +284,7 @@ def evaluate(
             f"patch_neighbors={patch_neighbors!r} has no effect without a model: pass a model "
             "or leave it at 'auto'"
         )
-    needed = (
-        None if model is None else required_points(model.config, patch_neighbors, owner="evaluate")
-    )
+    needed = None if model is None else required_points(model, patch_neighbors, owner="evaluate")
     if max_eval_points is not None and (
         isinstance(max_eval_points, bool)
         or not isinstance(max_eval_points, int)

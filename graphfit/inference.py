@@ -15,11 +15,11 @@ from torch import Tensor
 
 from graphfit.data.patches import make_patches, to_patch_frame, to_world_frame
 from graphfit.inputs import as_indices, as_points, like_input, normalise_cloud
-from graphfit.nn import GraphFit, GraphFitConfig
+from graphfit.nn import GraphFit, PatchSampling
 from graphfit.nn.precision import PRECISIONS, resolve_precision
-from graphfit.ops import KDTree, jet_coefficient_count, jet_curvatures, jet_normals_at
+from graphfit.ops import KDTree, jet_curvatures, jet_normals_at
 from graphfit.orient import DEFAULT_ORIENTATION_NEIGHBORS, check_orientation, orient_normals
-from graphfit.support import PatchSampling, auto_patch_sampling
+from graphfit.support import auto_patch_sampling
 from graphfit.validation import as_bool, as_int, check_at_least
 
 __all__ = [
@@ -28,7 +28,6 @@ __all__ = [
     "PRETRAINED_CHECKPOINT",
     "PATCH_NEIGHBOR_CHOICES",
     "estimate_normals",
-    "fewest_patch_points",
     "load_pretrained",
     "patch_sampling",
     "required_points",
@@ -181,12 +180,14 @@ def estimate_normals(
             among the m nearest neighbours of one centre, and takes the normal (and
             curvatures) of that centre's fitted jet at its own position: up to m times fewer
             passes, for some accuracy (measured in benchmarks/bench_inference.py).
-            1 <= m <= the model's K (``neighbors_per_patch``); m is capped at the K of the
+            1 <= m <= the model's K (``model.patch_sampling``; the call's K for a model without
+            one and an explicit PatchSampling); m is capped at the K of the
             call's patches (see ``patch_neighbors``), so that every point a pass serves is
             among its centre's K nearest neighbours.
         patch_neighbors: how many nearest neighbours K each patch's points are drawn from
-            (``GraphFitConfig.patch_neighbors``; the network's parameters depend neither on it
-            nor on the number of points P). "auto" (default): the patches chosen for the cloud
+            (the network's parameters depend neither on it nor on the number of points P; the
+            model's own P and K are ``model.patch_sampling``, those it was trained with, which
+            its checkpoint holds). "auto" (default): the patches chosen for the cloud
             from its noise level by :func:`graphfit.support.auto_patch_sampling`: P/2 points
             from P/2 neighbours on clean clouds (P from P with ``return_curvatures``), P from P
             under mild noise, P from 3P under stronger noise (calibrated on training meshes,
@@ -196,9 +197,10 @@ def estimate_normals(
             P from K neighbours, or all K if K < P. A :class:`graphfit.support.PatchSampling`
             (what :func:`patch_sampling` returns): those P points from K neighbours, k1 <= P <=
             K (to give every part of a cloud the choice made once for the whole). The network
-            runs on any patch of at least :func:`fewest_patch_points` points (20 for the shipped
-            model: its k1 graph and the jet's 10 coefficients); :func:`patch_sampling` tells
-            the choice.
+            runs on any patch of at least ``model.config.fewest_patch_points`` points (20 for
+            the shipped model: its k1 graph and the jet's 10 coefficients);
+            :func:`patch_sampling` tells the choice. Every choice but a PatchSampling needs the
+            model's own sampling.
 
     Returns:
         (N, 3) or (M, 3) unit normals. The type follows ``points``: a float32 or float64 numpy
@@ -213,7 +215,8 @@ def estimate_normals(
     Raises:
         TypeError, ValueError: naming the argument and the value, for points that are not
             (N, 3) real coordinates, non-finite coordinates, fewer points than the patches need
-            (:func:`fewest_patch_points`, or K for an int or "model" ``patch_neighbors``), bad
+            (``model.config.fewest_patch_points``, or K for an int or "model"
+            ``patch_neighbors``), a model without ``patch_sampling`` where one is needed, bad
             indices (out of range, beyond int64, a mask of another length), ints given as
             floats, strings or bools (``batch_size``, ``num_threads``, ``points_per_pass``),
             non-bool flags (``return_curvatures``, ``progress``), a model that is not a
@@ -242,13 +245,14 @@ def estimate_normals(
     check_at_least(_OWNER, "batch_size", batch_size, 1)
     given = model
     model = _checked_model(model, _OWNER)
-    config = model.config
-    if not 1 <= points_per_pass <= config.neighbors_per_patch:
+    fixed = _fixed_sampling(patch_neighbors, model, _OWNER)
+    # The model's K bounds points_per_pass; a model without a sampling, the call's K.
+    most = (model.patch_sampling or fixed).patch_neighbors
+    if not 1 <= points_per_pass <= most:
         raise ValueError(
             "graphfit.estimate_normals: expected points_per_pass in "
-            f"[1, {config.neighbors_per_patch}] (the model's patch), got {points_per_pass}"
+            f"[1, {most}] (the model's patch), got {points_per_pass}"
         )
-    fixed = _fixed_sampling(patch_neighbors, config, _OWNER)
     # Repeated indices are estimated once, in the order of their first occurrence (the order
     # that points_per_pass > 1 depends on), then copied to every row that asks for them.
     unique, rows = _first_occurrences(queries, indices is None)
@@ -257,15 +261,15 @@ def estimate_normals(
     with _threads(num_threads):
         if unique.numel():
             normalised, tree, sampling, exponent = _prepare_patches(
-                cloud, config, patch_neighbors, fixed, return_curvatures, _OWNER
+                cloud, model, patch_neighbors, fixed, return_curvatures, _OWNER
             )
             per_pass = min(points_per_pass, sampling.patch_neighbors)
             served = _cover(tree, cloud.shape[0], unique, per_pass)
-            network = _inference_network(given).resampled(*sampling)
+            network = _inference_network(given)
             with torch.inference_mode():
                 for batch in _batches(served.shape[0], batch_size, progress):
                     batch_normals, batch_curvatures = _jet_estimates(
-                        network, tree, normalised, unique, served[batch], precision,
+                        network, sampling, tree, normalised, unique, served[batch], precision,
                         return_curvatures,
                     )  # fmt: skip
                     valid = served[batch] >= 0
@@ -337,17 +341,25 @@ def _oriented(
     return oriented
 
 
-def fewest_patch_points(config: GraphFitConfig) -> int:
-    """The fewest points a patch of a model of ``config`` may have: its k1 feature graph and
-    the coefficients of its jet need that many (20 for the shipped model)."""
-    return max(config.k1, jet_coefficient_count(config.jet_order))
+def _model_sampling(model: GraphFit, owner: str) -> PatchSampling:
+    """The patch sampling ``model`` was trained with (``model.patch_sampling``, from its
+    checkpoint), or a ValueError naming the missing value."""
+    if model.patch_sampling is None:
+        raise ValueError(
+            f"{owner}: expected a model with the patch sampling it was trained with "
+            "(model.patch_sampling = PatchSampling(P, K), read from a checkpoint by "
+            "GraphFit.from_checkpoint), got model.patch_sampling=None; set it, or pass "
+            "patch_neighbors=PatchSampling(P, K)"
+        )
+    return model.patch_sampling
 
 
 def _fixed_sampling(
-    patch_neighbors: int | str, config: GraphFitConfig, owner: str
+    patch_neighbors: int | str, model: GraphFit, owner: str
 ) -> PatchSampling | None:
-    """The patches that ``patch_neighbors`` fixes for a model of ``config``, or None for
-    "auto" (chosen per cloud); ``owner`` starts the error messages."""
+    """The patches that ``patch_neighbors`` fixes for ``model``, or None for "auto" (chosen
+    per cloud); ``owner`` starts the error messages."""
+    config = model.config
     if isinstance(patch_neighbors, PatchSampling):
         points_per_patch, neighbors = (operator.index(value) for value in patch_neighbors)
         if not config.k1 <= points_per_patch <= neighbors:
@@ -363,8 +375,9 @@ def _fixed_sampling(
                 f"got {patch_neighbors!r}"
             )
         if patch_neighbors == "auto":
+            _model_sampling(model, owner)  # "auto" sizes the patches from the model's P
             return None
-        return PatchSampling(config.points_per_patch, config.neighbors_per_patch)
+        return _model_sampling(model, owner)
     neighbors = None
     if not isinstance(patch_neighbors, bool | np.bool_):
         with contextlib.suppress(TypeError):  # ints and numpy integers, not floats
@@ -374,38 +387,38 @@ def _fixed_sampling(
             f"{owner}: expected patch_neighbors in {PATCH_NEIGHBOR_CHOICES} or an int, "
             f"got {patch_neighbors!r}"
         )
-    fewest = fewest_patch_points(config)
+    fewest = config.fewest_patch_points
     if neighbors < fewest:
         raise ValueError(
             f"{owner}: expected patch_neighbors >= {fewest} (the fewest points the model runs "
             f"on: its k1 and its jet's coefficients), got {patch_neighbors!r}"
         )
-    return PatchSampling(min(config.points_per_patch, neighbors), neighbors)
+    return PatchSampling(min(_model_sampling(model, owner).points_per_patch, neighbors), neighbors)
 
 
 def required_points(
-    config: GraphFitConfig, patch_neighbors: int | str = "auto", *, owner: str = _OWNER
+    model: GraphFit, patch_neighbors: int | str = "auto", *, owner: str = _OWNER
 ) -> int:
-    """The fewest points a cloud needs for :func:`estimate_normals` with a model of ``config``.
+    """The fewest points a cloud needs for :func:`estimate_normals` with ``model``.
 
     Args:
-        config: the model's configuration.
+        model: the model.
         patch_neighbors: as in :func:`estimate_normals`.
         owner: the name that starts the error messages.
 
     Returns:
-        :func:`fewest_patch_points` for "auto" (which never asks for more points than the cloud
-        has), the K of the patches otherwise.
+        ``model.config.fewest_patch_points`` for "auto" (which never asks for more points than
+        the cloud has), the K of the patches otherwise.
 
     Raises:
         TypeError, ValueError: for a bad ``patch_neighbors``, as :func:`estimate_normals` does.
     """
-    return _needed_points(_fixed_sampling(patch_neighbors, config, owner), config)
+    return _needed_points(_fixed_sampling(patch_neighbors, model, owner), model)
 
 
-def _needed_points(fixed: PatchSampling | None, config: GraphFitConfig) -> int:
+def _needed_points(fixed: PatchSampling | None, model: GraphFit) -> int:
     """The fewest points for the patches ``fixed`` (None: "auto")."""
-    return fewest_patch_points(config) if fixed is None else fixed.patch_neighbors
+    return model.config.fewest_patch_points if fixed is None else fixed.patch_neighbors
 
 
 def patch_sampling(
@@ -431,14 +444,14 @@ def patch_sampling(
     owner = "graphfit.patch_sampling"
     cloud = as_points(points, owner)
     return_curvatures = as_bool(return_curvatures, "return_curvatures", owner)
-    config = _checked_model(model, owner).config
-    fixed = _fixed_sampling(patch_neighbors, config, owner)
-    return _prepare_patches(cloud, config, patch_neighbors, fixed, return_curvatures, owner)[2]
+    model = _checked_model(model, owner)
+    fixed = _fixed_sampling(patch_neighbors, model, owner)
+    return _prepare_patches(cloud, model, patch_neighbors, fixed, return_curvatures, owner)[2]
 
 
 def _prepare_patches(
     cloud: Tensor,
-    config: GraphFitConfig,
+    model: GraphFit,
     patch_neighbors: int | str,
     fixed: PatchSampling | None,
     return_curvatures: bool,
@@ -450,7 +463,7 @@ def _prepare_patches(
     level if None, within the cloud's points) and the power of two by which normalised lengths
     are smaller than world ones. Raises unless the cloud holds a whole patch
     (:func:`required_points`)."""
-    needed = _needed_points(fixed, config)
+    needed = _needed_points(fixed, model)
     count = cloud.shape[0]
     if count < needed:
         if not isinstance(patch_neighbors, str):
@@ -464,10 +477,11 @@ def _prepare_patches(
     normalised = torch.from_numpy(normalised)
     tree = KDTree(normalised.float())
     if fixed is None:
-        chosen = auto_patch_sampling(tree, config, small_patches=not return_curvatures)
+        config, trained = model.config, _model_sampling(model, owner).points_per_patch
+        chosen = auto_patch_sampling(tree, config, trained, small_patches=not return_curvatures)
         fixed = PatchSampling(*(min(size, count) for size in chosen))
-        if count < config.points_per_patch:  # a small cloud: patches of half of it
-            half = max(fewest_patch_points(config), count // _SMALL_CLOUD_DIVISOR)
+        if count < trained:  # a small cloud: patches of half of it
+            half = max(config.fewest_patch_points, count // _SMALL_CLOUD_DIVISOR)
             size = min(half, fixed.points_per_patch)
             fixed = PatchSampling(size, size)
     return normalised, tree, fixed, normalisation.exponent
@@ -531,6 +545,7 @@ def _cover(tree: KDTree, cloud_size: int, queries: Tensor, points_per_pass: int)
 
 def _jet_estimates(
     network: GraphFit,
+    sampling: PatchSampling,
     tree: KDTree,
     normalised: Tensor,
     queries: Tensor,
@@ -541,13 +556,12 @@ def _jet_estimates(
     """Normals (C, m, 3) (float64, world frame) and, if asked, curvatures (C, m, 2) (in
     1 / the units of ``normalised``) of the
     points ``served`` (C, m) (positions into ``queries``, the centre first, -1 for none) from
-    one network pass over the C centres' patches (drawn as ``network.config`` says): each point
+    one network pass over the C centres' patches (drawn as ``sampling`` says): each point
     gets its centre's jet at its own position (the centre at the origin). ``precision`` applies
     to the network alone."""
-    config = network.config
     members = queries[served.clamp(min=0)]  # (C, m) cloud indices; empty slots: the centre's
     members = torch.where(served >= 0, members, members[:, :1])
-    patches = make_patches(tree, members[:, 0], config.points_per_patch, config.neighbors_per_patch)
+    patches = make_patches(tree, members[:, 0], *sampling)
     with torch.autocast("cpu", torch.bfloat16, enabled=precision == "bfloat16"):
         output = network(patches.points.to(next(network.parameters()).device))
     rotation, scale = patches.rotation.double(), patches.scale.double()[:, None, None]

@@ -1,8 +1,9 @@
 """Choosing a GraphFit model's patch support for a cloud from its estimated noise level.
 
-A model draws its P patch points from the K nearest neighbours of each query (the config fields
-``points_per_patch`` and ``patch_neighbors``), and neither is fixed by the network: its
-parameters do not depend on them (:meth:`graphfit.nn.GraphFit.resampled`). A small patch
+A model draws its P patch points from the K nearest neighbours of each query
+(:class:`PatchSampling`; a checkpoint tells the sampling it was trained with), and neither is
+fixed by the network: its parameters do not depend on them (it runs on any P of at least
+``GraphFitConfig.fewest_patch_points``). A small patch
 resolves detail on clean and unevenly sampled clouds, a wide one averages out noise; the same
 holds for the classical estimators, whose best k falls from 256 to 16 between the noisiest and the
 cleanest settings of the benchmark. :func:`auto_patch_sampling` makes that choice per cloud from
@@ -17,13 +18,12 @@ patches that straddle a sharp edge, and the small probe (:data:`NOISE_PROBE_NEIG
 thin parts and sparse regions from reading as noise.
 """
 
-from typing import NamedTuple
-
 import numpy as np
 import torch
 
 from graphfit.nn import GraphFitConfig
-from graphfit.ops import KDTree, jet_coefficient_count, jet_fit
+from graphfit.nn.config import PatchSampling
+from graphfit.ops import KDTree, jet_fit
 from graphfit.synthetic import evaluate_height_field
 from graphfit.validation import check_at_least
 
@@ -71,14 +71,6 @@ CLEAN_LEVEL = 0.045
 NOISY_LEVEL = 0.22
 
 
-class PatchSampling(NamedTuple):
-    """How a model's patches are drawn: ``points_per_patch`` points spread over the
-    ``patch_neighbors`` nearest neighbours of each query (the GraphFitConfig fields)."""
-
-    points_per_patch: int
-    patch_neighbors: int
-
-
 def noise_level(tree: KDTree, neighbors: int, samples: int = NOISE_SAMPLES) -> float:
     """The noise level of the cloud in ``tree``, relative to the radius of ``neighbors``-point
     patches: the median over up to ``samples`` points (a fixed random choice) of the RMS height
@@ -115,9 +107,10 @@ def noise_level(tree: KDTree, neighbors: int, samples: int = NOISE_SAMPLES) -> f
 
 
 def auto_patch_sampling(
-    tree: KDTree, config: GraphFitConfig, *, small_patches: bool = True
+    tree: KDTree, config: GraphFitConfig, points_per_patch: int, *, small_patches: bool = True
 ) -> PatchSampling:
-    """The patch sampling for a model of ``config`` on the cloud in ``tree``, from its noise level
+    """The patch sampling for a model of ``config`` trained on ``points_per_patch`` (P) points
+    per patch, on the cloud in ``tree``, from its noise level
     at :data:`NOISE_PROBE_NEIGHBORS` neighbours (:func:`noise_level`): below
     :data:`CLEAN_LEVEL`, P/2 points from P/2 neighbours (no fewer than k1, the model's largest
     feature-space graph, nor than the jet's coefficients); below :data:`NOISY_LEVEL`, P from P;
@@ -125,7 +118,8 @@ def auto_patch_sampling(
 
     Args:
         tree: kd-tree over the cloud, N >= P points (the caller checks).
-        config: the model's configuration (P = ``points_per_patch``).
+        config: the model's configuration (k1 and the jet order).
+        points_per_patch: P, of the patch sampling the model was trained with.
         small_patches: False keeps clean clouds at P from P. For curvatures: the jets of the
             small patches come out much flatter than the surface (on a clean sphere of radius
             3, the shipped model's |k r| - 1 measured 0.32 on average and 1.07 at worst on 64
@@ -134,12 +128,11 @@ def auto_patch_sampling(
     Returns:
         :class:`PatchSampling`.
     """
-    patch_points = config.points_per_patch
+    patch_points = points_per_patch
     count = len(tree)
     level = noise_level(tree, min(NOISE_PROBE_NEIGHBORS, count))
     if small_patches and level < CLEAN_LEVEL:
-        fewest = max(config.k1, jet_coefficient_count(config.jet_order))
-        small = max(patch_points // _CLEAN_PATCH_DIVISOR, fewest)
+        small = max(patch_points // _CLEAN_PATCH_DIVISOR, config.fewest_patch_points)
         return PatchSampling(small, small)
     if level < NOISY_LEVEL:
         return PatchSampling(patch_points, patch_points)

@@ -5,10 +5,12 @@ import pytest
 import torch
 
 import graphfit.ops  # noqa: F401  (loads the operator library)
-from graphfit.nn import GraphFit, GraphFitConfig, save_checkpoint
+from graphfit.nn import GraphFit, GraphFitConfig, PatchSampling, save_checkpoint
 from graphfit.synthetic import sphere_cloud
 
 SEED = 0
+# The patches of configs/tiny.toml: 32 points from their 32 neighbours.
+TINY_SAMPLING = PatchSampling(32, 32)
 
 
 @pytest.fixture(autouse=True)
@@ -37,9 +39,10 @@ def thread_counts():
 
 @pytest.fixture(scope="module")
 def tiny_model() -> GraphFit:
-    """A random tiny() network in eval mode, the same in every module."""
+    """A random tiny() network in eval mode, the same in every module, with the sampling of
+    configs/tiny.toml (32 points from 32 neighbours) as its own."""
     torch.manual_seed(0)
-    return GraphFit(GraphFitConfig.tiny()).eval()
+    return GraphFit(GraphFitConfig.tiny(), patch_sampling=TINY_SAMPLING).eval()
 
 
 @pytest.fixture
@@ -51,8 +54,8 @@ def cloud(generator) -> np.ndarray:
 
 @pytest.fixture
 def tiny_checkpoint(tmp_path):
-    """A checkpoint file of a random tiny() network."""
+    """A checkpoint file of a random tiny() network (32 points from 32 neighbours)."""
     torch.manual_seed(0)
     path = tmp_path / "tiny.pt"
-    save_checkpoint(path, GraphFit(GraphFitConfig.tiny()))
+    save_checkpoint(path, GraphFit(GraphFitConfig.tiny(), patch_sampling=TINY_SAMPLING))
     return path

@@ -19,6 +19,7 @@ from graphfit.ops import (
 from graphfit.synthetic import height_field_patches
 
 TINY = GraphFitConfig.tiny()
+TINY_POINTS = 32  # points per patch of configs/tiny.toml
 OP_MODULES = (_edge_mlp, _feature_knn, _jet)
 REFERENCES = ("feature_knn_ref", "jet_fit_ref", "edge_mlp_max_ref")
 
@@ -84,7 +85,7 @@ def test_model_runs_on_another_device():
     trains (gradients reach the parameters) and infers, fused path and batch of one included,
     every output where its inputs are."""
     model = GraphFit(TINY).to("meta")
-    points = torch.empty(3, TINY.points_per_patch, 3, device="meta")
+    points = torch.empty(3, TINY_POINTS, 3, device="meta")
     output = model(points)
     output.normal.sum().backward()
     assert all(p.grad is not None and p.grad.device.type == "meta" for p in model.parameters())
@@ -101,7 +102,7 @@ def test_cuda_matches_cpu(generator):
     torch.manual_seed(0)
     model = GraphFit(TINY).eval()
     coefficients = 0.5 * torch.randn(4, 6, generator=generator, dtype=torch.float64)
-    points = height_field_patches(coefficients, TINY.points_per_patch, generator, 0.02).float()
+    points = height_field_patches(coefficients, TINY_POINTS, generator, 0.02).float()
     with torch.no_grad():
         expected = model(points)
         actual = model.cuda()(points.cuda())

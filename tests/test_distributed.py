@@ -15,11 +15,12 @@ import torch
 
 import graphfit
 from graphfit.metrics import angle_errors_deg
-from graphfit.nn import GraphFit, GraphFitConfig, save_checkpoint
+from graphfit.nn import GraphFit, GraphFitConfig, PatchSampling, save_checkpoint
 from graphfit.synthetic import sphere_cloud
 
 distributed = pytest.importorskip("dask.distributed")
 import cloudpickle  # noqa: E402  (a dependency of dask.distributed)
+
 import graphfit.distributed as gd  # noqa: E402  (after the skip: it needs dask)
 from graphfit.distributed.sources import open_source  # noqa: E402
 
@@ -46,10 +47,11 @@ def client():
 
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory) -> Path:
-    """A tiny random-initialised model, saved for the workers to load."""
+    """A tiny random-initialised model (32 points from 32 neighbours), saved for the workers."""
     torch.manual_seed(0)
     path = tmp_path_factory.mktemp("model") / "tiny.pt"
-    save_checkpoint(path, GraphFit(GraphFitConfig.tiny()).eval())
+    model = GraphFit(GraphFitConfig.tiny(), patch_sampling=PatchSampling(32, 32))
+    save_checkpoint(path, model.eval())
     return path
 
 

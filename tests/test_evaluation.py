@@ -21,9 +21,11 @@ from graphfit.evaluation import (
     setting_of_shape,
 )
 from graphfit.inference import estimate_normals
-from graphfit.nn import GraphFit, GraphFitConfig
+from graphfit.nn import GraphFit, GraphFitConfig, PatchSampling
 
 SEED = 0
+# The patches of configs/tiny.toml, the tiny models' own here: 32 points from 32 neighbours.
+TINY_SAMPLING = PatchSampling(32, 32)
 CLOUD_POINTS = 5000
 EVAL_POINTS = 300
 # sigma of noise_med: 0.6% of the bounding-box diagonal of the unit sphere (2 sqrt(3)).
@@ -117,7 +119,7 @@ def test_untrained_tiny_model_runs_end_to_end(tmp_path, rng, capsys):
     indices = rng.choice(CLOUD_POINTS, size=64, replace=False)
     write_shape(tmp_path, "egg_clean", points, normals, eval_indices=indices)
     write_shape(tmp_path, "egg_noise_med", points, normals, eval_indices=indices)
-    model = GraphFit(GraphFitConfig.tiny()).train()
+    model = GraphFit(GraphFitConfig.tiny(), patch_sampling=TINY_SAMPLING).train()
     report = evaluate(
         tmp_path, ["egg_clean", "egg_noise_med"], model=model, ks=(16, 32), batch_size=24
     )
@@ -140,7 +142,7 @@ def test_model_only_evaluation(tmp_path, rng):
     report = evaluate(
         tmp_path,
         ["ball_clean"],
-        model=GraphFit(GraphFitConfig.tiny()),
+        model=GraphFit(GraphFitConfig.tiny(), patch_sampling=TINY_SAMPLING),
         classical=False,
         progress=False,
     )
@@ -156,7 +158,7 @@ def test_unweighted_jet_on_the_model_patches(tmp_path, rng):
     report written before the row existed still loads."""
     points, normals = sphere_and_ellipsoid(rng)["sphere"]
     write_shape(tmp_path, "ball_clean", points, normals, eval_indices=np.arange(64))
-    model = GraphFit(GraphFitConfig.tiny())
+    model = GraphFit(GraphFitConfig.tiny(), patch_sampling=TINY_SAMPLING)
     report = evaluate(tmp_path, ["ball_clean"], model=model, classical=False, progress=False)
     assert report.has_patch_jet
     assert report.average(PATCH_JET_KEY).rmse < 0.05
@@ -176,7 +178,7 @@ def test_patch_neighbors_reaches_the_model(tmp_path, rng):
     points, normals = sphere_and_ellipsoid(rng)["ellipsoid"]
     indices = np.arange(0, CLOUD_POINTS, 50)
     write_shape(tmp_path, "egg_clean", points, normals, eval_indices=indices)
-    model = GraphFit(GraphFitConfig.tiny()).eval()
+    model = GraphFit(GraphFitConfig.tiny(), patch_sampling=TINY_SAMPLING).eval()
     scores = {}
     for support in (32, 96):
         report = evaluate(
@@ -356,7 +358,10 @@ def test_setting_of_shape_rejects_other_names(name):
         ),
         ({"setting_of": lambda name: AVERAGE}, ValueError, "expected a str other than 'average'"),
         (
-            {"model": GraphFit(GraphFitConfig.tiny()), "patch_neighbors": "wide"},
+            {
+                "model": GraphFit(GraphFitConfig.tiny(), patch_sampling=TINY_SAMPLING),
+                "patch_neighbors": "wide",
+            },
             ValueError,
             r"evaluate: expected patch_neighbors in \('auto', 'model'\) or an int, got 'wide'",
         ),
@@ -403,7 +408,7 @@ def test_model_patches_larger_than_the_shape_are_rejected(tmp_path, rng):
         evaluate(
             tmp_path,
             ["dot_clean"],
-            model=GraphFit(GraphFitConfig.tiny()),
+            model=GraphFit(GraphFitConfig.tiny(), patch_sampling=TINY_SAMPLING),
             classical=False,
             progress=False,
         )

@@ -3,7 +3,6 @@ function of the network in eval mode (as written, or on the C++ operators), its 
 is the pooled layer, and the copy refuses training."""
 
 import copy
-import dataclasses
 
 import pytest
 import torch
@@ -16,12 +15,13 @@ from graphfit.nn.layers import MultiScaleGraphLayer, PointConv
 from graphfit.synthetic import height_field_patches
 
 TINY = GraphFitConfig.tiny()
+TINY_POINTS = 32  # points per patch of configs/tiny.toml
 BATCH_NORMS = (torch.nn.BatchNorm1d, torch.nn.BatchNorm2d)
 
 
 def as_written(model: GraphFit) -> GraphFit:
     """The same weights on the reference operators, the layers as written, in eval mode."""
-    reference = GraphFit(dataclasses.replace(model.config, use_reference_ops=True))
+    reference = GraphFit(model.config, reference_ops=True)
     reference.load_state_dict(model.state_dict())
     return reference.to(next(model.parameters()).dtype).eval()
 
@@ -36,7 +36,7 @@ def trained_statistics(model: GraphFit, points: torch.Tensor) -> GraphFit:
 
 def patches(batch, generator, dtype=torch.float64):
     coefficients = 0.5 * torch.randn(batch, 6, generator=generator, dtype=torch.float64)
-    return height_field_patches(coefficients, TINY.points_per_patch, generator, 0.02).to(dtype)
+    return height_field_patches(coefficients, TINY_POINTS, generator, 0.02).to(dtype)
 
 
 def test_inference_copy_is_the_model_in_eval_mode(generator):

@@ -1,6 +1,6 @@
 """graphfit.estimate_normals: types, invariances, errors, and the shipped model's accuracy."""
 
-import dataclasses
+import copy
 import math
 
 import numpy as np
@@ -47,17 +47,24 @@ def test_invariant_to_position_and_units(tiny_model, cloud):
     assert angle_errors_deg(moved, base).max() < 0.05
 
 
+def with_sampling(model: GraphFit, points: int, neighbors: int) -> GraphFit:
+    """A copy of ``model`` trained, as far as inference knows, on ``points`` from ``neighbors``."""
+    twin = copy.deepcopy(model)
+    twin.patch_sampling = PatchSampling(points, neighbors)
+    return twin
+
+
 def test_model_changes_between_calls_are_seen(cloud):
-    """The folded inference copy is reused across calls, and remade after any change to the
-    model: an in-place weight update (as an optimizer step makes), then a new state dict."""
+    """Each call runs a copy of the model as it is: an in-place weight update (as an optimizer
+    step makes), then a new state dict, are seen by the next call."""
     torch.manual_seed(0)
-    model = GraphFit(GraphFitConfig.tiny()).eval()
+    model = GraphFit(GraphFitConfig.tiny(), patch_sampling=PatchSampling(32, 32)).eval()
     first = estimate_normals(cloud, model=model, progress=False)
     assert np.array_equal(estimate_normals(cloud, model=model, progress=False), first)
     with torch.no_grad():
         model.head[0][0].weight.mul_(-3.0)
     changed = estimate_normals(cloud, model=model, progress=False)
-    fresh = GraphFit(model.config).eval()
+    fresh = GraphFit(model.config, patch_sampling=model.patch_sampling).eval()
     fresh.load_state_dict(model.state_dict())
     assert angle_errors_deg(changed, first).max() > 1.0
     assert np.array_equal(changed, estimate_normals(cloud, model=fresh, progress=False))
@@ -233,11 +240,9 @@ def test_errors(tiny_model, points, kwargs, error, message):
 
 
 def test_patch_neighbors_is_the_support_of_the_patches(tiny_model, cloud):
-    """An int K runs the model as if its config drew its patches from K neighbours, and "model"
-    as its config says; the weights are the same."""
-    config = dataclasses.replace(tiny_model.config, patch_neighbors=48)
-    widened = GraphFit(config).eval()
-    widened.load_state_dict(tiny_model.state_dict())
+    """An int K runs the model as if it had been trained on patches from K neighbours, and
+    "model" on those it was trained with; the weights are the same."""
+    widened = with_sampling(tiny_model, 32, 48)
     expected = estimate_normals(cloud, model=widened, progress=False, patch_neighbors="model")
     normals = estimate_normals(cloud, model=tiny_model, progress=False, patch_neighbors=48)
     assert angle_errors_deg(normals, expected).max() < 1e-3
@@ -248,11 +253,8 @@ def test_patch_neighbors_is_the_support_of_the_patches(tiny_model, cloud):
 def test_auto_sampling_on_a_clean_cloud_is_the_small_patch(tiny_model, cloud):
     """A clean sphere: "auto" runs the weights on P/2 = 16 points from 16 neighbours, whatever
     K the model was trained with, and so needs only P points."""
-    config = dataclasses.replace(tiny_model.config, patch_neighbors=48)
-    widened = GraphFit(config).eval()
-    widened.load_state_dict(tiny_model.state_dict())
-    small = GraphFit(dataclasses.replace(config, points_per_patch=16, patch_neighbors=16)).eval()
-    small.load_state_dict(tiny_model.state_dict())
+    widened = with_sampling(tiny_model, 32, 48)
+    small = with_sampling(tiny_model, 16, 16)
     expected = estimate_normals(cloud, model=small, progress=False, patch_neighbors="model")
     automatic = estimate_normals(cloud, model=widened, progress=False)
     assert angle_errors_deg(automatic, expected).max() < 1e-3
@@ -264,7 +266,7 @@ def test_auto_sampling_on_a_clean_cloud_is_the_small_patch(tiny_model, cloud):
 
 def test_patch_sampling_tells_the_patches_of_a_call(tiny_model, cloud):
     """What estimate_normals would use, with its errors."""
-    widened = GraphFit(dataclasses.replace(tiny_model.config, patch_neighbors=48)).eval()
+    widened = with_sampling(tiny_model, 32, 48)
     assert patch_sampling(cloud, model=widened) == (16, 16)
     assert patch_sampling(cloud, model=widened, patch_neighbors="model") == (32, 48)
     assert patch_sampling(cloud, model=widened, patch_neighbors=np.int64(100)) == (32, 100)
@@ -281,7 +283,7 @@ def test_patch_sampling_tells_the_patches_of_a_call(tiny_model, cloud):
 def test_an_explicit_patch_sampling_is_the_automatic_choice_made_elsewhere(tiny_model, cloud):
     """The pair patch_sampling returns, passed back: the same normals as "auto" on the cloud it
     was chosen from, and the same patches on any other cloud (a tile of a bigger one)."""
-    widened = GraphFit(dataclasses.replace(tiny_model.config, patch_neighbors=48)).eval()
+    widened = with_sampling(tiny_model, 32, 48)
     chosen = patch_sampling(cloud, model=widened)
     automatic = estimate_normals(cloud, model=widened, progress=False)
     explicit = estimate_normals(cloud, model=widened, progress=False, patch_neighbors=chosen)
@@ -302,7 +304,7 @@ def test_an_explicit_patch_sampling_is_the_automatic_choice_made_elsewhere(tiny_
 def test_points_per_pass_is_bounded_by_the_models_k_and_capped_by_the_calls(tiny_model, cloud):
     """A model of P = 32 from K = 48: up to 48 points per pass are accepted; on a clean cloud
     "auto" makes 16-neighbour patches, so 40 per pass serve as 16 do."""
-    widened = GraphFit(dataclasses.replace(tiny_model.config, patch_neighbors=48)).eval()
+    widened = with_sampling(tiny_model, 32, 48)
     with pytest.raises(ValueError, match=r"expected points_per_pass in \[1, 48\] .*, got 49"):
         estimate_normals(cloud, model=widened, progress=False, points_per_pass=49)
     capped = estimate_normals(cloud, model=widened, progress=False, points_per_pass=40)
@@ -441,3 +443,30 @@ def test_pretrained_points_per_pass_on_a_noisy_sphere(generator):
     noisy = points + 0.003 * torch.randn(points.shape, generator=generator, dtype=points.dtype)
     normals = estimate_normals(noisy, progress=False, points_per_pass=8)
     assert rmse_deg(normals, truth) < SHARED_PASS_RMSE_DEG
+
+
+def test_a_model_without_its_sampling_needs_an_explicit_one(cloud):
+    """A model built here, not loaded: "auto", "model" and an int need its own P, and say so;
+    an explicit PatchSampling runs it, bounded by that K."""
+    torch.manual_seed(0)
+    bare = GraphFit(GraphFitConfig.tiny()).eval()
+    for choice in ("auto", "model", 40):
+        with pytest.raises(
+            ValueError,
+            match=r"graphfit.estimate_normals: expected a model with the patch sampling it was "
+            r"trained with \(model.patch_sampling = PatchSampling\(P, K\), .*\), got "
+            r"model.patch_sampling=None",
+        ):
+            estimate_normals(cloud, model=bare, progress=False, patch_neighbors=choice)
+    explicit = estimate_normals(
+        cloud, model=bare, progress=False, patch_neighbors=PatchSampling(32, 32)
+    )
+    bare.patch_sampling = PatchSampling(32, 32)
+    assert np.array_equal(explicit, estimate_normals(cloud, model=bare, progress=False,
+                                                     patch_neighbors="model"))  # fmt: skip
+    bare.patch_sampling = None
+    with pytest.raises(ValueError, match=r"expected points_per_pass in \[1, 32\] .*, got 33"):
+        estimate_normals(
+            cloud, model=bare, progress=False, patch_neighbors=PatchSampling(32, 32),
+            points_per_pass=33,
+        )  # fmt: skip

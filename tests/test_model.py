@@ -4,6 +4,7 @@ checkpoints, and a tiny overfit."""
 import dataclasses
 import json
 import math
+import re
 
 import pytest
 import torch
@@ -21,8 +22,14 @@ from graphfit.synthetic import height_field_normals, height_field_patches
 # The released model's parameter count, read from the reference code.
 PAPER_PARAMETERS = 4_259_336
 # Parameters and forward GFLOP per patch documented in the preset docstrings.
-PRESET_SIZES = {"paper": (4_259_336, 2.93), "small": (939_528, 0.136), "tiny": (22_120, 0.00157)}
+# Presets: parameters, GFLOP per patch forward, and the patch size (P) the docstring counts at.
+PRESET_SIZES = {
+    "paper": (4_259_336, 2.93, 500),
+    "small": (939_528, 0.136, 128),
+    "tiny": (22_120, 0.00157, 32),
+}
 TINY = GraphFitConfig.tiny()
+TINY_POINTS = 32  # points per patch of configs/tiny.toml
 
 
 def count_parameters(model: torch.nn.Module) -> int:
@@ -32,7 +39,7 @@ def count_parameters(model: torch.nn.Module) -> int:
 def tiny_patches(batch, generator, dtype=torch.float32, noise=0.02):
     """Noisy quadric patches (query first, at the origin) with their exact normals."""
     coefficients = 0.5 * torch.randn(batch, 6, generator=generator, dtype=torch.float64)
-    points = height_field_patches(coefficients, TINY.points_per_patch, generator, noise)
+    points = height_field_patches(coefficients, TINY_POINTS, generator, noise)
     normals = height_field_normals(coefficients, points[..., 0], points[..., 1])
     return points.to(dtype), normals[:, 0].to(dtype), normals.to(dtype)
 
@@ -55,11 +62,11 @@ def test_paper_parameter_count():
 def test_preset_sizes_match_docs(preset):
     config = getattr(GraphFitConfig, preset)()
     model = GraphFit(config).eval()
-    parameters, gflop = PRESET_SIZES[preset]
+    parameters, gflop, points = PRESET_SIZES[preset]
     assert count_parameters(model) == parameters
     counter = FlopCounterMode(display=False)
     with torch.no_grad(), counter:  # as the model runs for inference
-        model.for_inference()(torch.randn(1, config.points_per_patch, 3))
+        model.for_inference()(torch.randn(1, points, 3))
     assert counter.get_total_flops() / 1e9 == pytest.approx(gflop, rel=0.01)
 
 
@@ -82,15 +89,9 @@ def test_config_normalises_lists_to_tuples():
     "changes,error,match",
     [
         ({"k1": 10, "k2": 11}, ValueError, r"expected k2 <= k1 = 10, got k2=11"),
-        ({"k1": 600}, ValueError, r"expected k1 <= points_per_patch = 500, got k1=600"),
         ({"k2": 0}, ValueError, r"expected k2 >= 1, got k2=0"),
         ({"jet_order": 0}, ValueError, r"expected jet_order >= 1, got jet_order=0"),
         ({"jet_order": 5}, ValueError, r"expected jet_order in \[1, 4\], got jet_order=5"),
-        (
-            {"points_per_patch": 8, "k1": 8, "k2": 4},
-            ValueError,
-            r"expected points_per_patch >= 10 \(the coefficients of an order-3 jet\)",
-        ),
         (
             {"point_widths": (64, 0)},
             ValueError,
@@ -148,7 +149,7 @@ def test_forward_backward_on_cpu(batch, train, generator):
 
 def test_output_shapes_and_invariants(generator):
     model = GraphFit(TINY).eval()
-    batch, points = 3, TINY.points_per_patch
+    batch, points = 3, TINY_POINTS
     with torch.no_grad():
         output = model(tiny_patches(batch, generator)[0])
     assert output.normal.shape == (batch, 3)
@@ -187,9 +188,9 @@ def test_switches_off():
         TINY, use_input_transform=False, use_feature_transform=False, use_offsets=False
     )
     model = GraphFit(config).eval()
-    output = model(torch.randn(2, config.points_per_patch, 3))
+    output = model(torch.randn(2, TINY_POINTS, 3))
     assert output.input_transform is None and output.feature_transform is None
-    assert torch.equal(output.offsets, torch.zeros(2, config.points_per_patch, 3))
+    assert torch.equal(output.offsets, torch.zeros(2, TINY_POINTS, 3))
     assert count_parameters(model) < count_parameters(GraphFit(TINY))
 
 
@@ -219,7 +220,7 @@ def test_permuting_the_neighbours(generator):
     order = torch.cat(
         [
             torch.zeros(1, dtype=torch.long),
-            1 + torch.randperm(TINY.points_per_patch - 1, generator=generator),
+            1 + torch.randperm(TINY_POINTS - 1, generator=generator),
         ]
     )
     with torch.no_grad():
@@ -232,52 +233,54 @@ def test_follows_the_input_device():
     """No tensor is created on a hard-coded device: the model runs on 'meta' (the operators'
     fake kernels), which fails on any stray CPU tensor."""
     model = GraphFit(TINY).to("meta").eval()
-    output = model(torch.empty(2, TINY.points_per_patch, 3, device="meta"))
+    output = model(torch.empty(2, TINY_POINTS, 3, device="meta"))
     assert all(t.device.type == "meta" for t in output if t is not None)
 
 
-def test_rejects_wrong_patch_size():
+def test_rejects_points_that_are_not_patches():
     model = GraphFit(TINY)
-    with pytest.raises(
-        ValueError, match=r"expected points of shape \(B, 32, 3\) .* got \(2, 31, 3\)"
-    ):
-        model(torch.randn(2, 31, 3))
+    for shape in ((2, 32, 2), (32, 3)):
+        with pytest.raises(
+            ValueError,
+            match=r"GraphFit: expected points of shape \(B, P, 3\), got " + re.escape(str(shape)),
+        ):
+            model(torch.randn(*shape))
 
 
-def test_resampled_runs_the_same_weights_on_other_patches(generator):
-    """A twin for 20-point patches: its outputs are those of a model built for them with the
-    same state, it shares the parameters (a change shows in both) and the model is unchanged."""
-    model = GraphFit(TINY).eval()
-    twin = model.resampled(20, 40)
-    assert twin.config == dataclasses.replace(TINY, points_per_patch=20, patch_neighbors=40)
-    assert model.config == TINY
-    built = GraphFit(twin.config).eval()
-    built.load_state_dict(model.state_dict())
+def test_runs_on_any_patch_size_it_can(generator):
+    """The same weights on 20- and 48-point patches (float64): each patch gives the normal it
+    gives alone, and a patch of k1 = 12 points runs; fewer than k1, or than the jet's 10
+    coefficients (an order-3 jet at k1 = 4), are refused naming the value."""
+    model = GraphFit(TINY).double().eval()
     coefficients = 0.5 * torch.randn(3, 6, generator=generator, dtype=torch.float64)
-    patches = height_field_patches(coefficients, 20, generator, 0.02).float()
     with torch.no_grad():
-        assert_outputs_equal(twin(patches), built(patches))
-        next(model.parameters()).add_(1.0)
-        assert not torch.equal(twin(patches).normal, built(patches).normal)
-    with pytest.raises(ValueError, match=r"expected k1 <= points_per_patch = 10, got k1=12"):
-        model.resampled(10, 10)
+        for points in (12, 20, 48):
+            patches = height_field_patches(coefficients, points, generator, 0.02)
+            output = model(patches)
+            assert output.weights.shape == (3, points)
+            torch.testing.assert_close(model(patches[1:2]).normal, output.normal[1:2])
+            assert sine_loss(output.normal, height_field_normals(
+                coefficients, patches[..., 0], patches[..., 1])[:, 0]).mean() < 1  # fmt: skip
+    with pytest.raises(
+        ValueError,
+        match=r"GraphFit: expected patches of at least 12 points \(k1 = 12 and the 10 "
+        r"coefficients of an order-3 jet\), got points_per_patch=11",
+    ):
+        model(torch.randn(2, 11, 3, dtype=torch.float64))
+    few = GraphFit(dataclasses.replace(TINY, k1=4, k2=2)).eval()
+    with pytest.raises(ValueError, match=r"at least 10 points .* got points_per_patch=9"):
+        few(torch.randn(2, 9, 3))
 
 
-def test_resampled_has_its_own_registries_and_keeps_absent_parts(generator):
-    """A hook on the twin is the twin's alone; a model without its optional parts (None) keeps
-    them absent in the twin."""
-    bare = dataclasses.replace(
-        TINY, use_input_transform=False, use_feature_transform=False, use_offsets=False
-    )
-    model = GraphFit(bare).eval()
-    twin = model.resampled(20, 20)
-    calls = []
-    twin.register_forward_hook(lambda *_: calls.append("twin"))
-    with torch.no_grad():
-        model(torch.randn(2, bare.points_per_patch, 3, generator=generator))
-        output = twin(torch.randn(2, 20, 3, generator=generator))
-    assert calls == ["twin"]
-    assert twin.input_transform is None and output.input_transform is None
+def test_constructor_arguments_are_checked():
+    with pytest.raises(TypeError, match=r"GraphFit: expected reference_ops to be a bool, got 1"):
+        GraphFit(TINY, reference_ops=1)
+    with pytest.raises(
+        TypeError,
+        match=r"GraphFit: expected patch_sampling as a PatchSampling\(P, K\) or None, "
+        r"got \(32, 32\)",
+    ):
+        GraphFit(TINY, patch_sampling=(32, 32))
 
 
 def test_rejects_a_config_dict():
@@ -287,14 +290,14 @@ def test_rejects_a_config_dict():
 
 def test_training_batch_of_one_is_refused():
     with pytest.raises(ValueError, match="at least 2 patches in training mode"):
-        GraphFit(TINY).train()(torch.randn(1, TINY.points_per_patch, 3))
+        GraphFit(TINY).train()(torch.randn(1, TINY_POINTS, 3))
 
 
 def test_cpp_and_reference_ops_agree(generator):
     """Same weights, the C++ operators or their pure-PyTorch twins: same outputs and gradients
     (float64)."""
     model = GraphFit(TINY).double().train()
-    reference = GraphFit(dataclasses.replace(TINY, use_reference_ops=True)).double().train()
+    reference = GraphFit(TINY, reference_ops=True).double().train()
     reference.load_state_dict(model.state_dict())
     points, normal, neighbor_normals = tiny_patches(3, generator, torch.float64)
     outputs = []
@@ -312,7 +315,7 @@ def test_cpp_and_reference_ops_agree_in_float32(generator):
     """In float32 the reference solves the jet in float32 and the C++ op in float64: the normals
     still agree within 0.01 degrees (measured: under 0.001)."""
     model = GraphFit(TINY).eval()
-    reference = GraphFit(dataclasses.replace(TINY, use_reference_ops=True)).eval()
+    reference = GraphFit(TINY, reference_ops=True).eval()
     reference.load_state_dict(model.state_dict())
     points = tiny_patches(16, generator)[0]
     with torch.no_grad():
@@ -332,7 +335,7 @@ def test_checkpoint_round_trip(tmp_path, generator):
     path = tmp_path / "model.pt"
     save_checkpoint(path, model, {"epoch": 3, "git": "abc123", "losses": [0.5, 0.4]})
     raw = torch.load(path, weights_only=True)
-    assert raw["format_version"] == 1
+    assert raw["format_version"] == 2
     assert raw["config"] == TINY.to_dict()
     assert raw["metadata"] == {"epoch": 3, "git": "abc123", "losses": [0.5, 0.4]}
     points = tiny_patches(2, generator)[0]
@@ -351,8 +354,6 @@ def test_checkpoint_errors(tmp_path):
     with pytest.raises(TypeError, match=r"in extra\['torch'\], got TorchVersion"):
         save_checkpoint(tmp_path / "bad.pt", model, {"torch": torch.__version__})
     checkpoint = save_checkpoint(tmp_path / "model.pt", model)
-    with pytest.raises(ValueError, match="expected format_version 1, got 99"):
-        GraphFit.from_checkpoint({**checkpoint, "format_version": 99})
     with pytest.raises(ValueError, match=r"expected the keys \['config', 'format_version'"):
         GraphFit.from_checkpoint({"state_dict": checkpoint["state_dict"]})
 

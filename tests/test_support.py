@@ -18,8 +18,9 @@ from graphfit.support import (
 )
 from graphfit.synthetic import sphere_cloud
 
-# The shipped model's patch sampling: P = 128 points from K = 160 neighbours.
-SHIPPED = dataclasses.replace(GraphFitConfig.small(), patch_neighbors=160)
+# The shipped model's architecture; its patches have P = 128 points (from K = 160 neighbours).
+SHIPPED = GraphFitConfig.small()
+SHIPPED_POINTS = 128
 PROBE = NOISE_PROBE_NEIGHBORS
 PLANE_POINTS = 20_000
 
@@ -113,14 +114,14 @@ def test_noise_level_errors(rng, neighbors, samples, message):
 def test_auto_sampling_follows_the_noise_bands(rng, relative_sigma, expected):
     """Never the model's own K (160 here): P/2 from P/2, P from P or P from 3P."""
     cloud = noisy_plane(rng, relative_sigma)
-    assert auto_patch_sampling(tree_of(cloud), SHIPPED) == expected
+    assert auto_patch_sampling(tree_of(cloud), SHIPPED, SHIPPED_POINTS) == expected
 
 
 def test_auto_sampling_never_exceeds_the_cloud(rng):
     """300 points in a ball: the noisiest band, its 3P = 384 neighbours capped at N."""
     ball = ball_cloud(rng, 300)
     assert noise_level(tree_of(ball), PROBE) >= NOISY_LEVEL
-    assert auto_patch_sampling(tree_of(ball), SHIPPED) == PatchSampling(128, 300)
+    assert auto_patch_sampling(tree_of(ball), SHIPPED, SHIPPED_POINTS) == PatchSampling(128, 300)
 
 
 def test_small_patches_keep_the_graph_and_the_jet():
@@ -130,15 +131,17 @@ def test_small_patches_keep_the_graph_and_the_jet():
     clean = tree_of(plane_cloud(np.random.default_rng(2), 2000, 0.0))
     base = GraphFitConfig.tiny()
     cases = [
-        (dataclasses.replace(base, points_per_patch=32, k1=20, k2=6), 20),
-        (dataclasses.replace(base, points_per_patch=32, k1=4, k2=2, jet_order=4), 16),
-        (dataclasses.replace(base, points_per_patch=24, k1=4, k2=2, jet_order=4), 15),
+        (dataclasses.replace(base, k1=20, k2=6), 32, 20),
+        (dataclasses.replace(base, k1=4, k2=2, jet_order=4), 32, 16),
+        (dataclasses.replace(base, k1=4, k2=2, jet_order=4), 24, 15),
     ]
-    for config, small in cases:
-        assert auto_patch_sampling(clean, config) == PatchSampling(small, small)
+    for config, points, small in cases:
+        assert auto_patch_sampling(clean, config, points) == PatchSampling(small, small)
 
 
 def test_curvatures_keep_clean_clouds_at_p_from_p(rng):
     clean = tree_of(plane_cloud(rng, 5000, 0.0))
-    assert auto_patch_sampling(clean, SHIPPED) == PatchSampling(64, 64)
-    assert auto_patch_sampling(clean, SHIPPED, small_patches=False) == PatchSampling(128, 128)
+    assert auto_patch_sampling(clean, SHIPPED, SHIPPED_POINTS) == PatchSampling(64, 64)
+    assert auto_patch_sampling(
+        clean, SHIPPED, SHIPPED_POINTS, small_patches=False
+    ) == PatchSampling(128, 128)

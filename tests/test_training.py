@@ -18,7 +18,7 @@ from graphfit.data.meshes import SETTINGS
 from graphfit.data.pcpnet import read_shape, read_shape_list, write_shape
 from graphfit.losses import LossConfig
 from graphfit.metrics import angle_errors_deg
-from graphfit.nn import GraphFit, GraphFitConfig
+from graphfit.nn import GraphFit, GraphFitConfig, PatchSampling
 from graphfit.training import (
     BEST_CHECKPOINT,
     LAST_CHECKPOINT,
@@ -138,6 +138,8 @@ def _losses(out_dir: Path) -> list[tuple[str, ...]]:
 # ---------------------------------------------------------------------------------------------
 
 BASE = {"data_root": "data", "out_dir": "out"}
+# The patches of configs/tiny.toml: 32 points from their 32 neighbours.
+TINY_SAMPLING = PatchSampling(32, 32)
 
 
 @pytest.mark.parametrize(
@@ -148,7 +150,19 @@ BASE = {"data_root": "data", "out_dir": "out"}
         ({"train_list": " "}, ValueError, "expected a non-empty train_list"),
         ({"model": "huge"}, ValueError, r"expected model.preset in \['paper', 'small', 'tiny'\]"),
         ({"model": 3}, TypeError, "expected model to be a GraphFitConfig, a preset name or a"),
-        ({"model": {"preset": "tiny", "k1": 99}}, ValueError, "invalid model: .*k1 <= "),
+        ({"model": {"preset": "tiny", "k2": 99}}, ValueError, "invalid model: .*k2 <= k1"),
+        (
+            {"points_per_patch": 8},
+            ValueError,
+            r"expected patches of at least 40 points \(k1 = 40 and the 10 coefficients of an "
+            r"order-3 jet\), got points_per_patch=8",
+        ),
+        (
+            {"points_per_patch": 64, "patch_neighbors": 32},
+            ValueError,
+            "expected patch_neighbors >= 64, got patch_neighbors=32",
+        ),
+        ({"points_per_patch": 64.0}, TypeError, "expected points_per_patch to be an int, got 64.0"),
         ({"model": {"bogus": 1}}, ValueError, r"invalid model: .*unknown keys \['bogus'\]"),
         ({"loss": {"lambda_consistency": -1.0}}, ValueError, "invalid loss: .*lambda_consistency"),
         ({"loss": 0.1}, TypeError, "expected loss to be a LossConfig or a dict, got 0.1"),
@@ -209,6 +223,33 @@ def test_config_missing_and_unknown_keys():
         TrainConfig.from_dict({"data_root": "d"})
     with pytest.raises(ValueError, match=r"unknown keys \['bogus'\]; valid keys are \["):
         TrainConfig.from_dict({**BASE, "bogus": 1})
+
+
+def test_config_reads_the_sampling_of_an_old_model_dict():
+    """A model dict as written before (P, K and use_reference_ops in it) gives the run its
+    sampling; K = P is kept as None; a K without its P, or a disagreeing top level, is refused."""
+    small = GraphFitConfig.small().to_dict()
+    old = {**small, "points_per_patch": 128, "patch_neighbors": 160, "use_reference_ops": False}
+    config = TrainConfig.from_dict({**BASE, "model": old})
+    assert config.model == GraphFitConfig.small() and config.sampling == (128, 160)
+    assert config == TrainConfig(**BASE, model="small", points_per_patch=128, patch_neighbors=160)
+    same = {**old, "patch_neighbors": None}
+    assert TrainConfig.from_dict({**BASE, "model": same}).patch_neighbors is None
+    assert TrainConfig(**BASE, points_per_patch=64, patch_neighbors=64).patch_neighbors is None
+    agreeing = {**BASE, "model": old, "points_per_patch": 128, "patch_neighbors": 160}
+    assert TrainConfig.from_dict(agreeing) == config
+    with pytest.raises(
+        ValueError,
+        match=r"TrainConfig: expected the model's old patch sampling \(128, 160\) to agree with "
+        r"points_per_patch and patch_neighbors, got \(128, 256\)",
+    ):
+        TrainConfig.from_dict({**agreeing, "patch_neighbors": 256})
+    with pytest.raises(
+        ValueError,
+        match=r"TrainConfig: model: expected the patch sampling apart from the model's "
+        r"architecture, got patch_neighbors=160 in the model config",
+    ):
+        TrainConfig.from_dict({**BASE, "model": {"preset": "small", "patch_neighbors": 160}})
 
 
 def test_config_defaults_are_the_paper_schedule():
@@ -337,12 +378,11 @@ def test_toml_errors(tmp_path):
 
 
 def test_sampler_ground_truth_is_in_the_patch_frame(dataset, generator):
-    config = GraphFitConfig.tiny()
-    sampler = PatchSampler(dataset, ["sphere_clean"], config, generator)
+    sampler = PatchSampler(dataset, ["sphere_clean"], TINY_SAMPLING, generator)
     batch = sampler.sample(64)
     shape = read_shape(dataset, "sphere_clean")
-    assert batch.points.shape == (64, config.points_per_patch, 3)
-    assert batch.gt_neighbor_normals.shape == (64, config.points_per_patch, 3)
+    assert batch.points.shape == (64, 32, 3)
+    assert batch.gt_neighbor_normals.shape == (64, 32, 3)
     world = torch.from_numpy(shape.normals)[batch.point_index]  # (B, 3)
     expected = (batch.rotation.transpose(1, 2) @ world[:, :, None])[:, :, 0]  # R^T n
     torch.testing.assert_close(batch.gt_normal, expected, rtol=0, atol=1e-6)
@@ -353,7 +393,7 @@ def test_sampler_ground_truth_is_in_the_patch_frame(dataset, generator):
     # the PCA z axis of the patch is close to the normal
     assert batch.gt_normal[:, 2].abs().min() > 0.9
     # neighbour normals: the same rotation applied to the normals of the patch points
-    idx = sampler._trees[0].extract_patches(batch.point_index, config.neighbors_per_patch).idx
+    idx = sampler._trees[0].extract_patches(batch.point_index, 32).idx
     neighbours = torch.from_numpy(shape.normals)[idx]  # (B, P, 3)
     torch.testing.assert_close(
         batch.gt_neighbor_normals, neighbours @ batch.rotation, rtol=0, atol=1e-6
@@ -364,9 +404,8 @@ def test_sampler_ground_truth_is_in_the_patch_frame(dataset, generator):
 
 def test_sampler_is_driven_by_its_generator(dataset):
     names = read_shape_list(dataset / "train.txt")
-    config = GraphFitConfig.tiny()
-    first = PatchSampler(dataset, names, config, torch.Generator().manual_seed(3))
-    second = PatchSampler(dataset, names, config, torch.Generator().manual_seed(3))
+    first = PatchSampler(dataset, names, TINY_SAMPLING, torch.Generator().manual_seed(3))
+    second = PatchSampler(dataset, names, TINY_SAMPLING, torch.Generator().manual_seed(3))
     torch.manual_seed(123)  # the global RNG plays no part
     a = first.sample(16)
     torch.manual_seed(456)
@@ -378,7 +417,7 @@ def test_sampler_is_driven_by_its_generator(dataset):
 
 def test_sampler_draws_equally_from_shapes(dataset, generator):
     names = read_shape_list(dataset / "train.txt")
-    sampler = PatchSampler(dataset, names, GraphFitConfig.tiny(), generator)
+    sampler = PatchSampler(dataset, names, TINY_SAMPLING, generator)
     counts = torch.bincount(sampler.sample(6000).shape_index, minlength=len(names))
     assert len(sampler) == len(names) == len(TRAINING_SETTINGS)
     assert counts.min() > 900 and counts.max() < 1100  # 1000 expected, sd ~27
@@ -386,7 +425,7 @@ def test_sampler_draws_equally_from_shapes(dataset, generator):
 
 def test_fixed_patches_spread_over_shapes_on_eval_points(dataset, generator):
     names = read_shape_list(dataset / "validation.txt")
-    sampler = PatchSampler(dataset, names, GraphFitConfig.tiny(), generator)
+    sampler = PatchSampler(dataset, names, TINY_SAMPLING, generator)
     batch = sampler.fixed_patches(50)
     counts = torch.bincount(batch.shape_index, minlength=len(names)).tolist()
     assert counts == [9, 9, 8, 8, 8, 8]
@@ -397,7 +436,11 @@ def test_fixed_patches_spread_over_shapes_on_eval_points(dataset, generator):
 
 
 def test_sampler_errors(dataset, tmp_path, generator):
-    config = GraphFitConfig.tiny()
+    config = TINY_SAMPLING
+    with pytest.raises(
+        TypeError, match=r"PatchSampler: expected sampling as a PatchSampling\(P, K\), got Graph"
+    ):
+        PatchSampler(dataset, ["sphere_clean"], GraphFitConfig.tiny(), generator)
     with pytest.raises(TypeError, match="PatchSampler: expected a CPU torch.Generator, got 0"):
         PatchSampler(dataset, ["sphere_clean"], config, 0)
     with pytest.raises(ValueError, match="PatchSampler: expected at least one shape name"):
@@ -407,7 +450,7 @@ def test_sampler_errors(dataset, tmp_path, generator):
     with pytest.raises(ValueError, match="shape 'bare' in .* has no normals"):
         PatchSampler(tmp_path, ["bare"], config, generator)
     write_shape(tmp_path, "few", points[:20], points[:20])
-    with pytest.raises(ValueError, match="at least neighbors_per_patch = 32 points, got 20"):
+    with pytest.raises(ValueError, match="at least patch_neighbors = 32 points, got 20"):
         PatchSampler(tmp_path, ["few"], config, generator)
 
 
@@ -418,7 +461,7 @@ def test_sampler_errors(dataset, tmp_path, generator):
 
 def test_loss_decreases_on_a_fixed_batch(dataset, generator, one_thread):
     names = read_shape_list(dataset / "train.txt")
-    batch = PatchSampler(dataset, names, GraphFitConfig.tiny(), generator).sample(16)
+    batch = PatchSampler(dataset, names, TINY_SAMPLING, generator).sample(16)
     model = GraphFit(GraphFitConfig.tiny())
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
     losses = [training_step(model, optimizer, batch, LossConfig())["loss"] for _ in range(50)]
@@ -426,7 +469,7 @@ def test_loss_decreases_on_a_fixed_batch(dataset, generator, one_thread):
 
 
 def test_training_step_rejects_a_non_finite_loss(dataset, generator):
-    batch = PatchSampler(dataset, ["sphere_clean"], GraphFitConfig.tiny(), generator).sample(4)
+    batch = PatchSampler(dataset, ["sphere_clean"], TINY_SAMPLING, generator).sample(4)
     model = GraphFit(GraphFitConfig.tiny())
     before = {k: v.clone() for k, v in model.state_dict().items()}
     bad = batch._replace(gt_normal=torch.full_like(batch.gt_normal, math.nan))
@@ -450,7 +493,7 @@ class _ConstantNormal(torch.nn.Module):
 
 def test_validate_is_the_mean_of_per_shape_rmse(dataset, generator):
     names = read_shape_list(dataset / "validation.txt")
-    batch = PatchSampler(dataset, names, GraphFitConfig.tiny(), generator).fixed_patches(40)
+    batch = PatchSampler(dataset, names, TINY_SAMPLING, generator).fixed_patches(40)
     model = _ConstantNormal().train()
     result = validate(model, batch, batch_size=7)
     assert model.training  # mode restored
@@ -537,6 +580,30 @@ def test_resume_repeats_the_uninterrupted_run(dataset, tmp_path):
     assert sa["scheduler"]["last_epoch"] == sb["scheduler"]["last_epoch"] == 12
 
 
+def test_resume_of_a_state_written_before_the_sampling_left_the_model(dataset, tmp_path):
+    """A last_state.pt as graphfit wrote it before (the patch sampling and use_reference_ops in
+    the model's dict, as runs/campaign's): it resumes under today's config of the run (the
+    sampling at the top level) and repeats the uninterrupted run."""
+    full = train(_config(dataset, tmp_path / "full"), progress=False)
+    train(_config(dataset, tmp_path / "part", max_steps=3), progress=False)
+    path = tmp_path / "part" / STATE_FILE
+    state = torch.load(path, weights_only=True)
+    old = dict(state["train_config"])
+    points, neighbors = old.pop("points_per_patch"), old.pop("patch_neighbors")
+    old["model"] = {
+        "points_per_patch": points, "patch_neighbors": neighbors, **old["model"],
+        "use_reference_ops": False,
+    }  # fmt: skip
+    torch.save({**state, "train_config": old}, path)
+    assert TrainConfig.from_dict(old) == _config(dataset, tmp_path / "part", max_steps=3)
+    resumed = train(_config(dataset, tmp_path / "part"), resume=path, progress=False)
+    assert _losses(tmp_path / "part") == _losses(tmp_path / "full")
+    a, b = torch.load(full, weights_only=True), torch.load(resumed, weights_only=True)
+    for name, value in a["state_dict"].items():
+        assert torch.equal(value, b["state_dict"][name]), name
+    assert b["metadata"]["patch_sampling"] == {"points": 32, "neighbors": 32}
+
+
 def test_train_never_overwrites_a_run(dataset, tmp_path):
     config = _config(dataset, tmp_path / "run", max_steps=1)
     train(config, progress=False)
@@ -597,14 +664,16 @@ def test_init_checkpoint_starts_from_its_weights(dataset, tmp_path):
         tmp_path / "resampled",
         init_checkpoint=str(first),
         learning_rate=1e-12,
-        **{"model.patch_neighbors": 48},
+        patch_neighbors=48,
     )
     resampled_model = GraphFit.from_checkpoint(train(resampled, progress=False))
-    assert resampled_model.config.neighbors_per_patch == 48
+    assert resampled_model.patch_sampling == PatchSampling(32, 48)
     for name, value in resampled_model.named_parameters():
         torch.testing.assert_close(value, start[name], rtol=0, atol=1e-9, msg=name)
     other = _config(dataset, tmp_path / "other", init_checkpoint=str(first), model="small")
-    with pytest.raises(ValueError, match=r"init_checkpoint .* holds a model of another config"):
+    with pytest.raises(
+        ValueError, match=r"init_checkpoint .* holds a model of another architecture"
+    ):
         train(other, progress=False)
     missing = _config(dataset, tmp_path / "missing", init_checkpoint=str(tmp_path / "none.pt"))
     with pytest.raises(FileNotFoundError, match=r"train: init_checkpoint not found: .*none\.pt"):

@@ -2,7 +2,6 @@
 learning-rate schedules."""
 
 import copy
-import dataclasses
 
 import pytest
 import torch
@@ -19,19 +18,20 @@ from graphfit.synthetic import sphere_cloud
 from graphfit.training import PatchBatch, TrainConfig, training_step
 
 TINY = GraphFitConfig.tiny()
+TINY_POINTS = 32  # points per patch of configs/tiny.toml
 BASE = {"data_root": "data", "out_dir": "out"}
 
 
 def _patches(batch: int, dtype: torch.dtype = torch.float32) -> PatchBatch:
     """Noisy height-field-like patches with random ground truth, in the patch frame."""
     generator = torch.Generator().manual_seed(0)
-    points = torch.rand(batch, TINY.points_per_patch, 3, generator=generator, dtype=dtype) * 2 - 1
+    points = torch.rand(batch, TINY_POINTS, 3, generator=generator, dtype=dtype) * 2 - 1
     points[..., 2] = 0.3 * points[..., 0] ** 2 - 0.2 * points[..., 1] + 0.02 * points[..., 2]
     points[:, 0] = 0
     points = points / points.norm(dim=-1).amax(1)[:, None, None]
     normal = torch.nn.functional.normalize(torch.randn(batch, 3, generator=generator), dim=-1)
     neighbors = torch.nn.functional.normalize(
-        torch.randn(batch, TINY.points_per_patch, 3, generator=generator), dim=-1
+        torch.randn(batch, TINY_POINTS, 3, generator=generator), dim=-1
     )
     rotation = torch.eye(3).expand(batch, 3, 3)
     index = torch.zeros(batch, dtype=torch.int64)
@@ -56,7 +56,7 @@ def test_compiled_step_equals_the_model_as_written_in_float64():
     gradients of the model as written on the reference operators."""
     torch.manual_seed(0)
     model = GraphFit(TINY).double()
-    reference = GraphFit(dataclasses.replace(TINY, use_reference_ops=True)).double()
+    reference = GraphFit(TINY, reference_ops=True).double()
     reference.load_state_dict(model.state_dict())
     batch = _patches(4, torch.float64)
     loss, gradients = _gradients(torch.compile(model), batch)
@@ -103,11 +103,9 @@ def test_bfloat16_gradients_follow_float32_on_the_shipped_weights():
     the front end on the raw points in bfloat16 too, whose own gradients then had cosines down to
     0.34 on the benchmark's scan)."""
     model = copy.deepcopy(load_pretrained())  # trained here: not the shared cached copy
-    config = model.config
     cloud = sphere_cloud(20_000, torch.Generator().manual_seed(0))[0].float()
     tree = KDTree(cloud)
-    patches = make_patches(tree, torch.arange(0, 20_000, 625), config.points_per_patch,
-                           config.neighbors_per_patch)  # fmt: skip
+    patches = make_patches(tree, torch.arange(0, 20_000, 625), *model.patch_sampling)
     normal = torch.nn.functional.normalize(cloud, dim=-1)
     batch = PatchBatch(
         patches.points, to_patch_frame(normal[torch.arange(0, 20_000, 625)], patches.rotation),

@@ -41,7 +41,7 @@ def make_patches(
     tree: KDTree, center_idx: Tensor, points_per_patch: int, neighbors: int
 ) -> ModelPatches:
     """Patches of ``points_per_patch`` points drawn from the ``neighbors`` nearest neighbours of
-    each centre (see GraphFitConfig.patch_neighbors), in the PCA frame of those K neighbours.
+    each centre (see graphfit.nn.PatchSampling), in the PCA frame of those K neighbours.
 
     Args:
         tree: kd-tree over the cloud (float32 for the model).

@@ -15,8 +15,8 @@ from graphfit.data.patches import make_patches, to_patch_frame
 from graphfit.data.pcpnet import read_shape
 from graphfit.ops import KDTree
 
-if TYPE_CHECKING:  # the data layer reads only the patch sizes of a model's config
-    from graphfit.nn.config import GraphFitConfig
+if TYPE_CHECKING:  # the data layer names the sampling only as a type
+    from graphfit.nn.config import PatchSampling
 
 __all__ = ["PatchBatch", "PatchSampler"]
 
@@ -56,13 +56,15 @@ class PatchSampler:
     Args:
         root: the dataset folder.
         names: shape names in ``root`` (at least one); each shape needs normals and at least
-            ``model_config.neighbors_per_patch`` points.
-        model_config: gives ``points_per_patch`` (P) and ``neighbors_per_patch`` (K).
+            ``sampling.patch_neighbors`` points.
+        sampling: the patches, ``points_per_patch`` (P) points from ``patch_neighbors`` (K)
+            neighbours (a :class:`graphfit.nn.PatchSampling`, e.g. ``TrainConfig.sampling``).
         generator: a CPU ``torch.Generator``, the only source of randomness; its state is the
             sampler's state.
 
     Raises:
-        TypeError: ``generator`` is not a CPU torch.Generator.
+        TypeError: ``sampling`` is not a PatchSampling, ``generator`` not a CPU
+            torch.Generator.
         ValueError: no names, a shape without normals, or with fewer than K points; the reader's
             errors for missing or malformed files.
     """
@@ -71,7 +73,7 @@ class PatchSampler:
         self,
         root: str | os.PathLike[str],
         names: Sequence[str],
-        model_config: "GraphFitConfig",
+        sampling: "PatchSampling",
         generator: torch.Generator,
     ) -> None:
         if not isinstance(generator, torch.Generator) or generator.device.type != "cpu":
@@ -80,8 +82,12 @@ class PatchSampler:
             raise ValueError("PatchSampler: expected at least one shape name, got none")
         self.names = list(names)
         self.generator = generator
-        self.points_per_patch = model_config.points_per_patch
-        self.neighbors = model_config.neighbors_per_patch
+        if getattr(sampling, "_fields", None) != ("points_per_patch", "patch_neighbors"):
+            raise TypeError(
+                "PatchSampler: expected sampling as a PatchSampling(P, K), "
+                f"got {type(sampling).__name__}"
+            )
+        self.points_per_patch, self.neighbors = sampling
         self._trees: list[KDTree] = []
         normals: list[Tensor] = []
         self._eval_indices: list[Tensor | None] = []
@@ -94,7 +100,7 @@ class PatchSampler:
                 )
             if len(shape.points) < self.neighbors:
                 raise ValueError(
-                    f"PatchSampler: expected shapes of at least neighbors_per_patch = "
+                    f"PatchSampler: expected shapes of at least patch_neighbors = "
                     f"{self.neighbors} points, got {len(shape.points)} in shape {name!r}"
                 )
             self._trees.append(KDTree(torch.from_numpy(shape.points)))

@@ -1,20 +1,70 @@
-"""The GraphFit model configuration: a frozen, validated, serialisable dataclass with presets.
+"""The GraphFit model configuration: a frozen, validated, serialisable dataclass with presets,
+and :class:`PatchSampling`, how patches are drawn.
 
 Every size of the network is a field of :class:`GraphFitConfig`, so a checkpoint's
-``config.to_dict()`` is enough to rebuild the model that produced its ``state_dict``. The loss
-weights are :class:`graphfit.losses.LossConfig`, beside the loss: they are training
-hyperparameters that do not change the function the model computes, so they are not part of the
-configuration that identifies a checkpoint's architecture.
+``config.to_dict()`` is enough to rebuild the model that produced its ``state_dict``; the config
+holds the architecture only. The loss weights are :class:`graphfit.losses.LossConfig`, beside
+the loss, and the patch sampling a model is trained with (P points from K neighbours) is the
+training run's (``TrainConfig``) and the checkpoint's metadata: neither changes the parameters,
+so neither identifies a checkpoint's architecture. The network runs on patches of any P of at
+least :attr:`GraphFitConfig.fewest_patch_points`.
 """
 
 import dataclasses
+import operator
 from dataclasses import dataclass
-from typing import Any, Self
+from typing import Any, NamedTuple, Self
 
 from graphfit.ops import MAX_JET_ORDER, MIN_JET_ORDER, jet_coefficient_count
 from graphfit.validation import check_bool, check_float, check_int
 
-__all__ = ["GraphFitConfig", "SerializableConfig"]
+__all__ = ["LEGACY_MODEL_FIELDS", "GraphFitConfig", "PatchSampling", "SerializableConfig"]
+
+#: Fields that model config dicts written before the config held the architecture only carry
+#: (every checkpoint and training state until then): the patch sampling (P and K, None for
+#: K = P) and the switch to the reference operators (now ``GraphFit(config,
+#: reference_ops=True)``). :func:`GraphFitConfig.split_legacy` reads them.
+LEGACY_MODEL_FIELDS = ("points_per_patch", "patch_neighbors", "use_reference_ops")
+
+
+class PatchSampling(NamedTuple):
+    """How patches are drawn: ``points_per_patch`` points P spread over the ``patch_neighbors``
+    nearest neighbours K >= P of each query (distance ranks ``(j * K) // P``, j = 0..P-1, the
+    query first; see :func:`graphfit.data.make_patches`)."""
+
+    points_per_patch: int
+    patch_neighbors: int
+
+    def to_dict(self) -> dict[str, int]:
+        """``{"points": P, "neighbors": K}``, as a checkpoint's ``metadata["patch_sampling"]``."""
+        return {"points": int(self.points_per_patch), "neighbors": int(self.patch_neighbors)}
+
+    @classmethod
+    def from_dict(cls, data: Any, owner: str = "PatchSampling") -> Self:
+        """The sampling of a dict :meth:`to_dict` wrote.
+
+        Raises:
+            TypeError, ValueError: naming ``owner`` and the value, for anything but a dict of
+                the two ints with 1 <= P <= K.
+        """
+        if not isinstance(data, dict) or sorted(data) != ["neighbors", "points"]:
+            raise ValueError(
+                f"{owner}: expected a patch sampling {{'points': P, 'neighbors': K}}, got {data!r}"
+            )
+        return cls.checked(data["points"], data["neighbors"], owner)
+
+    @classmethod
+    def checked(cls, points: Any, neighbors: Any, owner: str) -> Self:
+        """``PatchSampling(points, neighbors)``, checked: ints with 1 <= P <= K (None for K = P).
+
+        Raises:
+            TypeError, ValueError: naming ``owner``, the argument and the value.
+        """
+        check_int(owner, "points_per_patch", points, 1)
+        if neighbors is None:
+            neighbors = points
+        check_int(owner, "patch_neighbors", neighbors, points)
+        return cls(operator.index(points), operator.index(neighbors))
 
 
 class SerializableConfig:
@@ -83,12 +133,12 @@ class GraphFitConfig(SerializableConfig):
                              -> weight (1) and offset (3) per point
         jet fit              order jet_order on the A1-rotated points plus offsets
 
+    The patches are not part of it: the network runs on any P >= :attr:`fewest_patch_points`
+    points per patch (every layer is shared over the points, the graphs are kNN graphs and the
+    poolings are maxima and means over the points), and the sampling a model was trained with
+    is the training run's (:class:`PatchSampling`, in the checkpoint's metadata).
+
     Attributes:
-        points_per_patch: P, points in every patch the model accepts (the query first).
-        patch_neighbors: K >= P, the nearest neighbours a patch is drawn from: the P points are
-            those of distance ranks (j * K) // P, j = 0..P-1 (the query first), a deterministic
-            subsample spread evenly over the K neighbours. None (the paper) means K = P. A larger
-            K widens the patch's support at the same network cost, which helps under noise.
         jet_order: order n of the fitted jet, in [1, 4]. Default 3.
         k1: neighbours (the point itself included) of the large-scale EdgeConv branch.
         k2: neighbours of the small-scale branch, k2 <= k1: the first k2 of the k1 graph.
@@ -104,21 +154,13 @@ class GraphFitConfig(SerializableConfig):
         use_feature_transform: predict A2 (C1 x C1) and apply it to the block-1 features.
         use_offsets: predict per-point offsets (AdaFit); off, the offsets are zero.
         weight_floor: smallest point weight: weights = weight_floor + sigmoid(logit).
-        use_reference_ops: run the model as written, on the pure-PyTorch twins in
-            graphfit.ops.reference instead of the C++ operators: EdgeConv on the (B, P, k, 2C)
-            edge tensor and the head on the concatenated features, without the per-point
-            decompositions and the fused inference kernel (same parameters, same results up to
-            rounding). The baseline of the speed benchmarks and a check of the fast path.
 
     Raises:
         TypeError, ValueError: at construction, naming the field and the value, for a wrong
-            type, a non-positive width, a jet order outside [1, 4], k2 > k1,
-            k1 > points_per_patch, fewer points than jet coefficients, a block width smaller than
-            gate_reduction, or a weight_floor that is not finite and > 0.
+            type, a non-positive width, a jet order outside [1, 4], k2 > k1, a block width
+            smaller than gate_reduction, or a weight_floor that is not finite and > 0.
     """
 
-    points_per_patch: int = 500
-    patch_neighbors: int | None = None
     jet_order: int = 3
     k1: int = 40
     k2: int = 20
@@ -134,7 +176,6 @@ class GraphFitConfig(SerializableConfig):
     use_feature_transform: bool = True
     use_offsets: bool = True
     weight_floor: float = 0.01
-    use_reference_ops: bool = False
 
     def __post_init__(self) -> None:
         owner = type(self).__name__
@@ -145,12 +186,7 @@ class GraphFitConfig(SerializableConfig):
             object.__setattr__(self, name, widths)  # frozen: normalise lists to tuples
         for name in ("block2_width", "last_point_width", "global_width", "gate_reduction"):
             check_int(owner, name, getattr(self, name), 1)
-        for name in (
-            "use_input_transform",
-            "use_feature_transform",
-            "use_offsets",
-            "use_reference_ops",
-        ):
+        for name in ("use_input_transform", "use_feature_transform", "use_offsets"):
             check_bool(owner, name, getattr(self, name))
         check_float(owner, "weight_floor", self.weight_floor, positive=True)
 
@@ -160,24 +196,10 @@ class GraphFitConfig(SerializableConfig):
                 f"{owner}: expected jet_order in [{MIN_JET_ORDER}, {MAX_JET_ORDER}], "
                 f"got jet_order={self.jet_order}"
             )
-        check_int(owner, "points_per_patch", self.points_per_patch, 1)
-        coefficients = jet_coefficient_count(self.jet_order)
-        if self.points_per_patch < coefficients:
-            raise ValueError(
-                f"{owner}: expected points_per_patch >= {coefficients} (the coefficients of an "
-                f"order-{self.jet_order} jet), got points_per_patch={self.points_per_patch}"
-            )
         check_int(owner, "k2", self.k2, 1)
         check_int(owner, "k1", self.k1, 1)
         if self.k2 > self.k1:
             raise ValueError(f"{owner}: expected k2 <= k1 = {self.k1}, got k2={self.k2}")
-        if self.patch_neighbors is not None:
-            check_int(owner, "patch_neighbors", self.patch_neighbors, self.points_per_patch)
-        if self.k1 > self.points_per_patch:
-            raise ValueError(
-                f"{owner}: expected k1 <= points_per_patch = {self.points_per_patch}, "
-                f"got k1={self.k1}"
-            )
         for name, width in (
             ("point_widths[-1]", self.point_widths[-1]),
             ("block2_width", self.block2_width),
@@ -189,43 +211,89 @@ class GraphFitConfig(SerializableConfig):
                 )
 
     @property
-    def neighbors_per_patch(self) -> int:
-        """K, the nearest neighbours each patch is drawn from (see ``patch_neighbors``)."""
-        return self.points_per_patch if self.patch_neighbors is None else self.patch_neighbors
+    def fewest_patch_points(self) -> int:
+        """The fewest points P a patch may have: the k1 feature graph and the jet's
+        coefficients need that many (20 for the small preset, 40 for the paper's)."""
+        return max(self.k1, jet_coefficient_count(self.jet_order))
+
+    def check_patch_points(self, points: int, owner: str) -> None:
+        """Raises ValueError (starting with ``owner``) unless ``points`` >= fewest_patch_points,
+        naming the value and what needs it."""
+        if points < self.fewest_patch_points:
+            raise ValueError(
+                f"{owner}: expected patches of at least {self.fewest_patch_points} points (k1 = "
+                f"{self.k1} and the {jet_coefficient_count(self.jet_order)} coefficients of an "
+                f"order-{self.jet_order} jet), got points_per_patch={points}"
+            )
+
+    @classmethod
+    def split_legacy(
+        cls, data: dict[str, Any], owner: str
+    ) -> tuple[dict[str, Any], "PatchSampling | None"]:
+        """A model config dict with the fields of :data:`LEGACY_MODEL_FIELDS` taken out.
+
+        Args:
+            data: a config dict, as written now or before (with ``points_per_patch``, and
+                possibly ``patch_neighbors`` and ``use_reference_ops``).
+            owner: the name that starts the error messages.
+
+        Returns:
+            The dict of the architecture's fields, and the :class:`PatchSampling` of the old
+            fields (``points_per_patch``, ``patch_neighbors``; None if there were none). An old
+            ``use_reference_ops`` is dropped: the operators are chosen when the model is built.
+
+        Raises:
+            TypeError, ValueError: for an invalid old sampling, naming it; ValueError for a
+                ``patch_neighbors`` without ``points_per_patch`` (its P would be a guess).
+        """
+        data = dict(data)
+        legacy = {name: data.pop(name) for name in LEGACY_MODEL_FIELDS if name in data}
+        legacy.pop("use_reference_ops", None)
+        if not legacy:
+            return data, None
+        if "points_per_patch" not in legacy:
+            raise ValueError(
+                f"{owner}: expected the patch sampling apart from the model's architecture, got "
+                f"patch_neighbors={legacy['patch_neighbors']!r} in the model config "
+                "(points_per_patch and patch_neighbors are fields of the training run)"
+            )
+        sampling = PatchSampling.checked(
+            legacy["points_per_patch"], legacy.get("patch_neighbors"), owner
+        )
+        return data, sampling
 
     @classmethod
     def paper(cls) -> Self:
-        """The released GraphFit configuration: 500 points, k1 = 40, k2 = 20, order-3 jet.
+        """The released GraphFit configuration: k1 = 40, k2 = 20, order-3 jet (trained on
+        500-point patches, ``configs/paper.toml``).
 
         4,259,336 parameters (the reference code's count; A2 alone is 44% of it) and 2.93 GFLOP
-        per patch forward (5.79 with the EdgeConv written out; see the FLOP note in
+        per 500-point patch forward (5.79 with the EdgeConv written out; see the FLOP note in
         :meth:`small`).
         """
         return cls()
 
     @classmethod
     def small(cls) -> Self:
-        """Half the released widths and neighbourhoods at 128 points, for training on CPU cores.
+        """Half the released widths and neighbourhoods, for training on CPU cores at 128 points.
 
         k1 = 20, k2 = 10 (the graph blocks scale with k). 939,528 parameters and 0.136 GFLOP per
-        patch forward (0.224 with the EdgeConv written out). The
-        128 points are drawn from the 256 nearest neighbours (``patch_neighbors``), so that the
-        patch spans the support of the paper's 256-point model at half its cost. The shipped
-        model was trained from this preset, then fine-tuned to 160 neighbours, which measured
-        better on clean and unevenly sampled data (graphfit/pretrained/README.md).
+        128-point patch forward (0.224 with the EdgeConv written out). ``configs/small.toml``
+        draws its 128 points from the 256 nearest neighbours, so that the patch spans the
+        support of the paper's 256-point model at half its cost. The shipped model was trained
+        from this preset, then fine-tuned to 160 neighbours, which measured better on clean and
+        unevenly sampled data (graphfit/pretrained/README.md).
 
-        FLOPs (all presets) are those of torch.utils.flop_counter.FlopCounterMode on one patch in
-        eval mode, 2 per multiply-add of the matrix products, for the model as it runs on the
-        C++ operators: the first conv of each EdgeConv and of the head split into per-point
-        (per-patch for the head's global feature) maps (see MultiScaleGraphLayer and
-        GraphFit._head), the per-edge products of ``edge_mlp_max`` counted like ``torch.mm``.
-        They leave out the kNN and jet operators (the feature kNN adds 2 P^2 (C1 + C2),
-        0.09 GFLOP for :meth:`paper`; the jet fit much less) and elementwise work (BatchNorm,
-        activations, gathers).
+        FLOPs (all presets) are those of torch.utils.flop_counter.FlopCounterMode on one patch,
+        2 per multiply-add of the matrix products, for the model as it runs for inference
+        (``GraphFit.for_inference()``, on the C++ operators): the first conv of each EdgeConv
+        and of the head split into per-point (per-patch for the head's global feature) maps
+        (see MultiScaleGraphLayer and GraphFit._head), the per-edge products of
+        ``edge_mlp_max`` counted like ``torch.mm``. They leave out the kNN and jet operators
+        (the feature kNN adds 2 P^2 (C1 + C2), 0.09 GFLOP for :meth:`paper`; the jet fit much
+        less) and elementwise work (BatchNorm, activations, gathers).
         """
         return cls(
-            points_per_patch=128,
-            patch_neighbors=256,
             k1=20,
             k2=10,
             point_widths=(32, 32),
@@ -239,9 +307,9 @@ class GraphFitConfig(SerializableConfig):
 
     @classmethod
     def tiny(cls) -> Self:
-        """32 points and narrow layers, for tests: 22,120 parameters, 1.7 MFLOP per patch."""
+        """Narrow layers, for tests (on 32-point patches): 22,120 parameters, 1.7 MFLOP per
+        32-point patch."""
         return cls(
-            points_per_patch=32,
             k1=12,
             k2=6,
             point_widths=(16, 16),

@@ -3,7 +3,6 @@ Representation for Point Cloud Normal Estimation", ECCV 2022) and its checkpoint
 
 import contextlib
 import copy
-import dataclasses
 import os
 from typing import Any, NamedTuple, Self
 
@@ -11,7 +10,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from graphfit.nn.config import GraphFitConfig
+from graphfit.nn.config import GraphFitConfig, PatchSampling
 from graphfit.nn.fused import for_inference
 from graphfit.nn.layers import (
     AdaptiveFusion,
@@ -24,11 +23,23 @@ from graphfit.nn.layers import (
 )
 from graphfit.ops import jet_fit
 from graphfit.ops.reference import jet_fit_ref
+from graphfit.validation import check_bool
 
-__all__ = ["CHECKPOINT_FORMAT_VERSION", "GraphFit", "GraphFitOutput", "save_checkpoint"]
+__all__ = [
+    "CHECKPOINT_FORMAT_VERSION",
+    "SAMPLING_KEY",
+    "GraphFit",
+    "GraphFitOutput",
+    "save_checkpoint",
+]
 
 # Version of the checkpoint dict layout written by save_checkpoint; bumped on any change to it.
-CHECKPOINT_FORMAT_VERSION = 1
+# 2: the config holds the architecture only, the patch sampling is metadata["patch_sampling"];
+# 1: the config also held points_per_patch, patch_neighbors and use_reference_ops (still read).
+CHECKPOINT_FORMAT_VERSION = 2
+_READABLE_FORMAT_VERSIONS = (1, 2)
+# The metadata key of the patch sampling a model was trained with.
+SAMPLING_KEY = "patch_sampling"
 _CHECKPOINT_KEYS = {"format_version", "config", "state_dict", "metadata"}
 # Values that torch.load(..., weights_only=True) can restore, besides dicts and lists.
 _PLAIN_TYPES = (Tensor, str, int, float, bool, type(None))
@@ -68,15 +79,30 @@ class GraphFit(nn.Module):
 
     Args:
         config: every size and switch of the network (:class:`GraphFitConfig`).
+        reference_ops: run the model as written, on the pure-PyTorch twins in
+            graphfit.ops.reference instead of the C++ operators: EdgeConv on the (B, P, k, 2C)
+            edge tensor and the head on the concatenated features, without the per-point
+            decompositions and the fused inference kernel (same parameters and state dict, same
+            results up to rounding). The baseline of the speed benchmarks and a check of the
+            fast path. Default False.
+        patch_sampling: the :class:`PatchSampling` the model was (or is to be) trained with,
+            its default patches at inference; None (the default) for none. Read from a
+            checkpoint's metadata by :meth:`from_checkpoint`, written there by
+            :func:`save_checkpoint`; it does not change the forward pass.
+
+    Attributes:
+        reference_ops, patch_sampling: as given (``patch_sampling`` may be set later).
 
     Raises:
-        TypeError: if ``config`` is not a :class:`GraphFitConfig`.
+        TypeError: if ``config`` is not a :class:`GraphFitConfig`, ``reference_ops`` not a
+            bool or ``patch_sampling`` not a PatchSampling or None.
 
     Shapes:
-        forward(points (B, P, 3)) -> :class:`GraphFitOutput`, with P = config.points_per_patch.
-        The points are a patch as ``graphfit.ops.extract_patches`` makes it: the query point
-        first and at the origin, scaled into the unit ball, the least-variance direction along z.
-        The model follows the device and dtype of its parameters; inputs must match them.
+        forward(points (B, P, 3)) -> :class:`GraphFitOutput`, for any P >=
+        ``config.fewest_patch_points`` (k1 and the jet's coefficient count). The points are a
+        patch as ``graphfit.ops.extract_patches`` makes it: the query point first and at the
+        origin, scaled into the unit ball, the least-variance direction along z. The model
+        follows the device and dtype of its parameters; inputs must match them.
 
     Notes:
         The input and feature transformers use BatchNorm over their fully connected features, so
@@ -89,18 +115,32 @@ class GraphFit(nn.Module):
         torch.Size([2, 3])
     """
 
-    def __init__(self, config: GraphFitConfig) -> None:
+    def __init__(
+        self,
+        config: GraphFitConfig,
+        *,
+        reference_ops: bool = False,
+        patch_sampling: PatchSampling | None = None,
+    ) -> None:
         super().__init__()
         if not isinstance(config, GraphFitConfig):
             raise TypeError(
                 "GraphFit: expected a GraphFitConfig (GraphFitConfig.from_dict builds one from a "
                 f"dict), got {type(config).__name__}"
             )
+        check_bool("GraphFit", "reference_ops", reference_ops)
+        if patch_sampling is not None and not isinstance(patch_sampling, PatchSampling):
+            raise TypeError(
+                "GraphFit: expected patch_sampling as a PatchSampling(P, K) or None, "
+                f"got {patch_sampling!r}"
+            )
         self.config = config
+        self.reference_ops = reference_ops
+        self.patch_sampling = patch_sampling
         c = config
         block1_width = c.point_widths[-1]
         skip_width = block1_width + c.block2_width + c.last_point_width
-        reference = {"use_reference_ops": c.use_reference_ops}
+        reference = {"use_reference_ops": reference_ops}
         graph = {"k1": c.k1, "k2": c.k2, **reference}
 
         self.input_transform = (
@@ -129,7 +169,7 @@ class GraphFit(nn.Module):
         self.offset = (
             PointwiseConv1d(c.head_widths[-1], 3, kernel_size=1) if c.use_offsets else None
         )
-        self._jet_fit = jet_fit_ref if c.use_reference_ops else jet_fit
+        self._jet_fit = jet_fit_ref if reference_ops else jet_fit
         # True for the copy of for_inference(), which has no BatchNorm left to train.
         self.inference_only = False
 
@@ -152,7 +192,7 @@ class GraphFit(nn.Module):
         BatchNorm folded into the products, the graph layers on the fused C++ ``edge_mlp_max``
         (no per-edge tensor in memory), the max-pooled layers chunked
         (:func:`graphfit.nn.fused.for_inference`); a network built as written
-        (``use_reference_ops``) keeps its form with BatchNorm folded. Making the copy costs as
+        (``reference_ops``) keeps its form with BatchNorm folded. Making the copy costs as
         much as some tens of normals (30 ms for the shipped model): make it once and keep it
         (``estimate_normals`` uses a copy as given, without copying it again).
 
@@ -195,7 +235,7 @@ class GraphFit(nn.Module):
         block2 = self.fusion2(block2, self.graph2(block2))
         block3 = self.expand(block2)  # (B, P, last_point_width)
         skip = torch.cat([block1, block2, block3], dim=-1)  # (B, P, C1 + C2 + last)
-        if c.use_reference_ops:
+        if self.reference_ops:
             global_feature = self.global_feature(skip).amax(1)  # (B, global)
         else:
             global_feature = self.global_feature.max_over_points(skip)
@@ -233,11 +273,11 @@ class GraphFit(nn.Module):
 
         Its first conv is linear in the two parts, and the global part is the same for all points
         of a patch, so it runs once per patch: ``W [g, s_i] + c = (W_g g) + (W_s s_i + c)``
-        (with ``use_reference_ops``, the head runs on the concatenation, as written).
+        (with ``reference_ops``, the head runs on the concatenation, as written).
 
         Shapes: global_feature (B, G), skip (B, P, S) -> (B, P, head_widths[-1]).
         """
-        if self.config.use_reference_ops:
+        if self.reference_ops:
             repeated = global_feature[:, None].expand(-1, skip.shape[1], -1)
             return self.head(torch.cat([repeated, skip], dim=-1))
         conv = self.head[0][0]
@@ -248,48 +288,12 @@ class GraphFit(nn.Module):
         first += per_patch[:, None]  # in place: the product's output is not saved for backward
         return after_first_conv(self.head, first)
 
-    def resampled(self, points_per_patch: int, patch_neighbors: int | None) -> Self:
-        """This network for patches of ``points_per_patch`` points drawn from
-        ``patch_neighbors`` neighbours (the config fields of those names).
-
-        The parameters do not depend on the patch sampling (every layer is shared over the
-        points, the graphs are kNN graphs and the poolings are maxima and means over the
-        points), so the same weights run on any P >= k1. The result is a new GraphFit with its
-        own config, hooks and train/eval flag whose submodules are ``self``'s: it shares every
-        parameter and buffer, and a change to a submodule (training mode, device, dtype, an
-        optimizer step) reaches both.
-
-        Args:
-            points_per_patch: P of the new config.
-            patch_neighbors: K of the new config (None for K = P).
-
-        Returns:
-            The resampled network, in ``self``'s train/eval mode.
-
-        Raises:
-            TypeError, ValueError: the config's errors for invalid values.
-        """
-        config = dataclasses.replace(
-            self.config, points_per_patch=points_per_patch, patch_neighbors=patch_neighbors
-        )
-        twin = type(self).__new__(type(self))
-        nn.Module.__init__(twin)  # its own parameter, module and hook registries
-        registries = set(vars(twin))
-        for name, value in vars(self).items():  # the plain attributes (absent parts are None)
-            if name not in registries:
-                object.__setattr__(twin, name, value)
-        twin._modules.update(self._modules)
-        twin.config = config
-        twin.training = self.training
-        return twin
-
     def _check_points(self, points: Tensor) -> None:
-        expected = self.config.points_per_patch
-        if points.dim() != 3 or points.shape[1:] != (expected, 3):
+        if points.dim() != 3 or points.shape[-1] != 3:
             raise ValueError(
-                f"GraphFit: expected points of shape (B, {expected}, 3) "
-                f"(config.points_per_patch={expected}), got {tuple(points.shape)}"
+                f"GraphFit: expected points of shape (B, P, 3), got {tuple(points.shape)}"
             )
+        self.config.check_patch_points(points.shape[1], "GraphFit")
 
     @classmethod
     def from_checkpoint(
@@ -306,12 +310,15 @@ class GraphFit(nn.Module):
             map_location: where tensors are loaded when ``checkpoint`` is a path. Default "cpu".
 
         Returns:
-            The model, its config rebuilt from ``checkpoint["config"]``, the state dict loaded
-            strictly, in ``eval()`` mode.
+            The model, its config rebuilt from ``checkpoint["config"]``, its ``patch_sampling``
+            from ``checkpoint["metadata"]["patch_sampling"]`` (None if absent), the state dict
+            loaded strictly, in ``eval()`` mode. A checkpoint of format version 1 (its config
+            held the sampling, ``points_per_patch`` and ``patch_neighbors``, and
+            ``use_reference_ops``) gives the sampling of those fields and drops the switch.
 
         Raises:
             ValueError: for a dict that is not a graphfit checkpoint or has another format
-                version; the config's own errors for an invalid config.
+                version; the config's own errors for an invalid config or sampling.
         """
         if not isinstance(checkpoint, dict):
             checkpoint = torch.load(checkpoint, map_location=map_location, weights_only=True)
@@ -320,13 +327,17 @@ class GraphFit(nn.Module):
                 f"GraphFit.from_checkpoint: expected the keys {sorted(_CHECKPOINT_KEYS)}, "
                 f"got {sorted(checkpoint)}"
             )
+        owner = "GraphFit.from_checkpoint"
         version = checkpoint["format_version"]
-        if version != CHECKPOINT_FORMAT_VERSION:
+        if version not in _READABLE_FORMAT_VERSIONS:
             raise ValueError(
-                f"GraphFit.from_checkpoint: expected format_version "
-                f"{CHECKPOINT_FORMAT_VERSION}, got {version!r}"
+                f"{owner}: expected format_version in {_READABLE_FORMAT_VERSIONS}, got {version!r}"
             )
-        model = cls(GraphFitConfig.from_dict(checkpoint["config"]))
+        architecture, sampling = GraphFitConfig.split_legacy(checkpoint["config"], owner)
+        metadata = checkpoint["metadata"]
+        if isinstance(metadata, dict) and SAMPLING_KEY in metadata:
+            sampling = PatchSampling.from_dict(metadata[SAMPLING_KEY], owner)
+        model = cls(GraphFitConfig.from_dict(architecture), patch_sampling=sampling)
         model.load_state_dict(checkpoint["state_dict"])
         return model.eval()
 
@@ -350,15 +361,25 @@ def save_checkpoint(
             Only dicts with str keys, lists, tuples, str, int, float, bool, None and tensors.
 
     Returns:
-        The saved dict: ``{"format_version": 1, "config": model.config.to_dict(),
-        "state_dict": model.state_dict(), "metadata": extra}``.
+        The saved dict: ``{"format_version": 2, "config": model.config.to_dict(),
+        "state_dict": model.state_dict(), "metadata": extra}``, with
+        ``metadata["patch_sampling"] = {"points": P, "neighbors": K}`` added from
+        ``model.patch_sampling`` when it is not None.
 
     Raises:
         TypeError: if ``extra`` holds anything else, naming where (so that the failure happens
             now, not when the checkpoint is loaded).
+        ValueError: if ``extra`` has a "patch_sampling" (the model's is written).
     """
     metadata = dict(extra or {})
     _check_plain(metadata, "extra")
+    if SAMPLING_KEY in metadata:
+        raise ValueError(
+            f"save_checkpoint: expected no {SAMPLING_KEY!r} in extra (model.patch_sampling is "
+            f"written there), got {metadata[SAMPLING_KEY]!r}"
+        )
+    if model.patch_sampling is not None:
+        metadata[SAMPLING_KEY] = model.patch_sampling.to_dict()
     checkpoint = {
         "format_version": CHECKPOINT_FORMAT_VERSION,
         "config": model.config.to_dict(),

@@ -21,12 +21,11 @@ import torch
 
 from graphfit.data.prepare import TRAIN_LIST, VALIDATION_LIST
 from graphfit.losses import LossConfig
-from graphfit.nn.config import GraphFitConfig, SerializableConfig
+from graphfit.nn.config import GraphFitConfig, PatchSampling, SerializableConfig
 from graphfit.nn.precision import resolve_precision
 from graphfit.validation import check_bool, check_float, check_int
 
 __all__ = [
-    "FINE_TUNABLE_MODEL_FIELDS",
     "LR_SCHEDULES",
     "MODEL_PRESETS",
     "RUN_CONTROL_FIELDS",
@@ -44,10 +43,6 @@ MODEL_PRESETS = {
     "tiny": GraphFitConfig.tiny,
 }
 _PRESET_KEY = "preset"
-
-#: Model fields that a fine-tuning run (``init_checkpoint``) may change: they pick the points of
-#: a patch, or the operators the model runs on, but not the network's parameters.
-FINE_TUNABLE_MODEL_FIELDS = ("points_per_patch", "patch_neighbors", "use_reference_ops")
 
 #: TrainConfig fields that only steer how a run is executed, not what it computes: a run may be
 #: resumed with other values for these (every other field must match the saved config).
@@ -69,6 +64,8 @@ RUN_CONTROL_FIELDS = (
 LR_SCHEDULES = ("step", "cosine")
 
 _OWNER = "TrainConfig"
+# The paper's patches: 500 points from their 500 neighbours.
+_PAPER_POINTS_PER_PATCH = 500
 
 
 class Interval(NamedTuple):
@@ -196,6 +193,16 @@ class TrainConfig(SerializableConfig):
         model: the network, a :class:`GraphFitConfig`; also accepted: a preset name of
             :data:`MODEL_PRESETS` or a dict ``{"preset": name, field: value, ...}`` (without
             ``preset``, unspecified fields take the paper's values).
+        points_per_patch: P, points in every training and validation patch (the query first),
+            at least the model's ``fewest_patch_points`` (k1 and the jet's coefficients).
+            Paper: 500.
+        patch_neighbors: K >= P, the nearest neighbours a patch is drawn from: the P points are
+            those of distance ranks (j * K) // P, j = 0..P-1 (the query first), spread evenly
+            over the K neighbours. None (the paper) means K = P. A larger K widens the patch's
+            support at the same network cost, which helps under noise. K = P is kept as None.
+            The run's checkpoints
+            carry P and K (``metadata["patch_sampling"]``): the model's default patches at
+            inference.
         loss: the loss weights (:class:`LossConfig`, or a dict of its fields).
         train_list: file name, inside ``data_root``, of the list of training shapes (an
             absolute path is used as it is).
@@ -247,10 +254,9 @@ class TrainConfig(SerializableConfig):
         init_checkpoint: a checkpoint of :func:`graphfit.nn.save_checkpoint` (e.g. the shipped
             ``graphfit/pretrained/graphfit_small.pt``) whose weights, BatchNorm statistics
             included, replace the random initialisation: the run fine-tunes that model with
-            this config's schedule. Its model config must equal ``model`` except in the patch
-            sampling fields (``points_per_patch``, ``patch_neighbors``) and
-            ``use_reference_ops``, which do not change the parameters. None: start from
-            the seeded random initialisation.
+            this config's schedule. Its model config must equal ``model`` (the architecture;
+            its patch sampling may differ from this run's). None: start from the seeded random
+            initialisation.
 
     Raises:
         TypeError, ValueError: at construction, naming the field and the value.
@@ -259,6 +265,8 @@ class TrainConfig(SerializableConfig):
     data_root: str
     out_dir: str
     model: GraphFitConfig = field(default_factory=GraphFitConfig.paper)
+    points_per_patch: int = _PAPER_POINTS_PER_PATCH
+    patch_neighbors: int | None = None
     loss: LossConfig = field(default_factory=LossConfig)
     train_list: str = TRAIN_LIST
     validation_list: str = VALIDATION_LIST
@@ -292,6 +300,10 @@ class TrainConfig(SerializableConfig):
         if self.init_checkpoint is not None:
             set_field(self, "init_checkpoint", _check_text("init_checkpoint", self.init_checkpoint))
         set_field(self, "model", _model_config(self.model))
+        PatchSampling.checked(self.points_per_patch, self.patch_neighbors, _OWNER)
+        if self.patch_neighbors == self.points_per_patch:  # K = P, written None
+            set_field(self, "patch_neighbors", None)
+        self.model.check_patch_points(self.points_per_patch, _OWNER)
         set_field(self, "loss", _loss_config(self.loss))
         check_int(_OWNER, "batch_size", self.batch_size, 2)
         for name in ("patches_per_shape", "epochs", "validation_patches"):
@@ -356,6 +368,12 @@ class TrainConfig(SerializableConfig):
             ) from None
 
     @property
+    def sampling(self) -> PatchSampling:
+        """The run's patches: ``points_per_patch`` points from ``patch_neighbors`` (K = P for
+        None)."""
+        return PatchSampling.checked(self.points_per_patch, self.patch_neighbors, _OWNER)
+
+    @property
     def checkpoint_interval(self) -> Interval:
         """``checkpoint_every`` parsed."""
         return _parse_interval("checkpoint_every", self.checkpoint_every)
@@ -376,16 +394,49 @@ class TrainConfig(SerializableConfig):
     def from_dict(cls, data: dict[str, Any]) -> Self:
         """Builds a config from a dict such as :meth:`to_dict` returns or a TOML file holds.
 
+        A model dict written before the model config held the architecture only (every saved
+        run until then: ``model.points_per_patch``, ``model.patch_neighbors``,
+        ``model.use_reference_ops``) gives its patch sampling to ``points_per_patch`` and
+        ``patch_neighbors``; its ``use_reference_ops`` is dropped (the operators are not part
+        of a run).
+
         Raises:
             ValueError: for a missing ``data_root`` or ``out_dir``, or an unknown key (the
-                message lists the valid ones); the constructor's errors for invalid values.
+                message lists the valid ones), a model dict with a sampling that disagrees with
+                the top-level one or a ``patch_neighbors`` without ``points_per_patch``; the
+                constructor's errors for invalid values.
         """
         required = [f.name for f in dataclasses.fields(cls) if f.default is dataclasses.MISSING]
         required = [name for name in required if name not in ("model", "loss")]
         missing = [name for name in required if name not in data]
         if missing:
             raise ValueError(f"{cls.__name__}.from_dict: missing required keys {missing}")
-        return super().from_dict(data)
+        return super().from_dict(_sampling_out_of_the_model(data))
+
+
+def _sampling_out_of_the_model(data: Mapping[str, Any]) -> dict[str, Any]:
+    """``data`` with an old model dict's patch sampling moved to the top-level fields."""
+    data = dict(data)
+    model = data.get("model")
+    if not isinstance(model, Mapping):
+        return data
+    architecture, sampling = GraphFitConfig.split_legacy(dict(model), f"{_OWNER}: model")
+    data["model"] = architecture
+    if sampling is None:
+        return data
+    if "points_per_patch" in data or "patch_neighbors" in data:
+        given = PatchSampling.checked(
+            data.get("points_per_patch", _PAPER_POINTS_PER_PATCH),
+            data.get("patch_neighbors"),
+            _OWNER,
+        )
+        if given != sampling:
+            raise ValueError(
+                f"{_OWNER}: expected the model's old patch sampling {tuple(sampling)} to agree "
+                f"with points_per_patch and patch_neighbors, got {tuple(given)}"
+            )
+    data["points_per_patch"], data["patch_neighbors"] = sampling
+    return data
 
 
 def parse_overrides(items: Iterable[str]) -> dict[str, Any]:

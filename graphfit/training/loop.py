@@ -26,12 +26,7 @@ from graphfit.data.pcpnet import read_shape_list
 from graphfit.data.sampler import PatchSampler
 from graphfit.nn.model import GraphFit, save_checkpoint
 from graphfit.nn.precision import resolve_precision
-from graphfit.training.config import (
-    FINE_TUNABLE_MODEL_FIELDS,
-    RUN_CONTROL_FIELDS,
-    Interval,
-    TrainConfig,
-)
+from graphfit.training.config import RUN_CONTROL_FIELDS, Interval, TrainConfig
 from graphfit.training.step import training_step, validate
 from graphfit.validation import check_int
 
@@ -232,12 +227,10 @@ def _initial_weights(config: TrainConfig) -> dict[str, Tensor]:
     if not path.is_file():
         raise FileNotFoundError(f"train: init_checkpoint not found: {path}")
     initial = GraphFit.from_checkpoint(path)
-    same_fields = {name: getattr(config.model, name) for name in FINE_TUNABLE_MODEL_FIELDS}
-    if dataclasses.replace(initial.config, **same_fields) != config.model:
+    if initial.config != config.model:
         raise ValueError(
-            f"train: init_checkpoint {path} holds a model of another config "
-            f"({initial.config}), expected {config.model} (up to the fields "
-            f"{list(FINE_TUNABLE_MODEL_FIELDS)})"
+            f"train: init_checkpoint {path} holds a model of another architecture "
+            f"({initial.config}), expected {config.model}"
         )
     return initial.state_dict()
 
@@ -342,17 +335,17 @@ class _Run:
 
         with torch.random.fork_rng(devices=[]):  # leave the caller's global RNG alone
             torch.manual_seed(_derived_seed(config.seed, _MODEL_SEED_TAG))
-            self.model = GraphFit(config.model)
+            self.model = GraphFit(config.model, patch_sampling=config.sampling)
         if config.init_checkpoint is not None:
             self.model.load_state_dict(_initial_weights(config))
         self.model.to(device).train()
         self.generator = torch.Generator().manual_seed(
             _derived_seed(config.seed, _SAMPLER_SEED_TAG)
         )
-        self.sampler = PatchSampler(root, train_names, config.model, self.generator)
+        self.sampler = PatchSampler(root, train_names, config.sampling, self.generator)
         validation_generator = torch.Generator().manual_seed(config.validation_seed)
         self.validation = (
-            PatchSampler(root, validation_names, config.model, validation_generator)
+            PatchSampler(root, validation_names, config.sampling, validation_generator)
             .fixed_patches(config.validation_patches)
             .to(device)
         )

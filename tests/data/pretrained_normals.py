@@ -1,0 +1,44 @@
+"""Writes pretrained_normals.npz: the shipped model's normals (graphfit.estimate_normals, float32
+precision, progress off) on two small synthetic clouds, with the automatic patches and the
+model's own. The file in the repository was written by this script with graphfit at commit
+344a5c9 (before the model config lost its patch sampling), on the project's CPU machine:
+
+    python tests/data/pretrained_normals.py tests/data/pretrained_normals.npz
+
+tests/test_pretrained.py compares today's normals with it. Only names that every version of
+graphfit since then has are used here.
+"""
+
+import sys
+
+import numpy as np
+import torch
+
+import graphfit
+from graphfit.synthetic import sphere_cloud
+
+POINTS = 200
+NOISE = 0.05  # of the radius: a noisy sphere
+
+
+def clouds() -> dict[str, np.ndarray]:
+    """A clean and a noisy sphere of radius 1, 200 points each, float64, seeded."""
+    generator = torch.Generator().manual_seed(0)
+    sphere, _ = sphere_cloud(POINTS, generator)
+    noise = torch.randn(POINTS, 3, generator=generator, dtype=torch.float64)
+    return {"sphere": sphere.numpy(), "noisy": (sphere + NOISE * noise).numpy()}
+
+
+def normals() -> dict[str, np.ndarray]:
+    """'<cloud>_<patch_neighbors>' -> (200, 3) float64 normals."""
+    return {
+        f"{name}_{sampling}": graphfit.estimate_normals(
+            points, progress=False, precision="float32", patch_neighbors=sampling
+        )
+        for name, points in clouds().items()
+        for sampling in ("auto", "model")
+    }
+
+
+if __name__ == "__main__":
+    np.savez_compressed(sys.argv[1], **normals())

@@ -1,0 +1,116 @@
+"""The shipped checkpoint and those written before the model config held the architecture only:
+they load (their patch sampling from the old config fields) and give the normals they gave."""
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from graphfit.inference import load_pretrained, pretrained_path
+from graphfit.nn import GraphFit, GraphFitConfig, PatchSampling, save_checkpoint
+
+DATA = Path(__file__).resolve().parent / "data"
+# The shipped model's patches: 128 points from 160 neighbours (graphfit/pretrained/README.md).
+SHIPPED_SAMPLING = PatchSampling(128, 160)
+# The bound of the refactoring issue on the normals before and after, degrees.
+SAME_NORMALS_DEG = 1e-6
+
+
+def _reference_script():
+    """tests/data/pretrained_normals.py, which wrote the stored normals at commit 344a5c9."""
+    spec = importlib.util.spec_from_file_location(
+        "pretrained_normals", DATA / "pretrained_normals.py"
+    )
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _angles_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Oriented angles between rows, accurate near 0 (atan2 of the cross and dot products)."""
+    return np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b), axis=1), (a * b).sum(1)))
+
+
+def test_the_shipped_checkpoint_is_a_format_1_file_with_its_sampling_in_the_config():
+    raw = torch.load(pretrained_path(), weights_only=True)
+    assert raw["format_version"] == 1
+    assert (raw["config"]["points_per_patch"], raw["config"]["patch_neighbors"]) == (128, 160)
+    model = load_pretrained()
+    assert model.patch_sampling == SHIPPED_SAMPLING
+    assert model.config == GraphFitConfig.small() and not model.reference_ops
+
+
+def test_the_shipped_model_gives_the_normals_it_gave_before():
+    """estimate_normals with the shipped model on two 200-point spheres (clean, noisy), with
+    "auto" and "model" patches: within 1e-6 degrees of the normals that the code of commit
+    344a5c9 gave (tests/data/pretrained_normals.npz, written by pretrained_normals.py there)."""
+    stored = np.load(DATA / "pretrained_normals.npz")
+    now = _reference_script().normals()
+    assert sorted(now) == sorted(stored.files) == [
+        "noisy_auto", "noisy_model", "sphere_auto", "sphere_model"
+    ]  # fmt: skip
+    for name, normals in now.items():
+        assert _angles_deg(normals, stored[name]).max() <= SAME_NORMALS_DEG, name
+
+
+@pytest.mark.parametrize("neighbors", [None, 48])
+def test_a_format_1_checkpoint_loads_with_its_sampling(tmp_path, neighbors):
+    """A checkpoint as written before (format 1: P, K and use_reference_ops in the config):
+    the same weights, its sampling from P and K (K = P for None), the switch dropped."""
+    torch.manual_seed(0)
+    model = GraphFit(GraphFitConfig.tiny())
+    saved = save_checkpoint(tmp_path / "new.pt", model)
+    old_config = {
+        "points_per_patch": 32, "patch_neighbors": neighbors, **saved["config"],
+        "use_reference_ops": True,
+    }  # fmt: skip
+    old = {**saved, "format_version": 1, "config": old_config}
+    loaded = GraphFit.from_checkpoint(old)
+    assert loaded.patch_sampling == PatchSampling(32, neighbors or 32)
+    assert loaded.config == GraphFitConfig.tiny() and not loaded.reference_ops
+    for name, value in model.state_dict().items():
+        assert torch.equal(loaded.state_dict()[name], value), name
+
+
+def test_a_new_checkpoint_holds_the_sampling_in_its_metadata(tmp_path):
+    model = GraphFit(GraphFitConfig.tiny(), patch_sampling=PatchSampling(32, 48))
+    saved = save_checkpoint(tmp_path / "model.pt", model, {"epoch": 1})
+    assert saved["format_version"] == 2
+    assert saved["metadata"] == {"epoch": 1, "patch_sampling": {"points": 32, "neighbors": 48}}
+    assert "points_per_patch" not in saved["config"]
+    assert GraphFit.from_checkpoint(tmp_path / "model.pt").patch_sampling == (32, 48)
+    bare = save_checkpoint(tmp_path / "bare.pt", GraphFit(GraphFitConfig.tiny()))
+    assert bare["metadata"] == {} and GraphFit.from_checkpoint(bare).patch_sampling is None
+
+
+def test_checkpoint_sampling_errors(tmp_path):
+    model = GraphFit(GraphFitConfig.tiny(), patch_sampling=PatchSampling(32, 32))
+    with pytest.raises(
+        ValueError, match=r"save_checkpoint: expected no 'patch_sampling' in extra .* got 7"
+    ):
+        save_checkpoint(tmp_path / "bad.pt", model, {"patch_sampling": 7})
+    saved = save_checkpoint(tmp_path / "model.pt", model)
+    bad = {**saved, "metadata": {"patch_sampling": {"points": 32}}}
+    with pytest.raises(
+        ValueError,
+        match=r"GraphFit.from_checkpoint: expected a patch sampling \{'points': P, 'neighbors': "
+        r"K\}, got \{'points': 32\}",
+    ):
+        GraphFit.from_checkpoint(bad)
+    bad = {**saved, "metadata": {"patch_sampling": {"points": 32, "neighbors": 16}}}
+    with pytest.raises(
+        ValueError,
+        match=r"GraphFit.from_checkpoint: expected patch_neighbors >= 32, got patch_neighbors=16",
+    ):
+        GraphFit.from_checkpoint(bad)
+    old = {**saved, "format_version": 1, "config": {**saved["config"], "patch_neighbors": 48}}
+    with pytest.raises(
+        ValueError,
+        match=r"GraphFit.from_checkpoint: expected the patch sampling apart from the "
+        r"model's architecture, got patch_neighbors=48 in the model config",
+    ):
+        GraphFit.from_checkpoint(old)
+    with pytest.raises(ValueError, match=r"expected format_version in \(1, 2\), got 99"):
+        GraphFit.from_checkpoint({**saved, "format_version": 99})
