@@ -16,9 +16,10 @@ namespace {
 
 constexpr const char* kOp = "edge_mlp_max_train";
 constexpr const char* kBackwardOp = "_edge_mlp_max_train_backward";
-// Points per block: their edges are the rows of one product, few enough that the block's
-// activations, products and gradients (five (16 k, C) buffers) stay in L2, as in edge_mlp.cpp.
-constexpr int64_t kPointsPerBlock = 16;
+// Points per block: their edges are the rows of one product (1,280 at k = 20), enough for
+// at::mm to run near its peak, few enough that the block's activations, products and gradients
+// (five (64 k, C) buffers, 1.6 MB at C = 64) stay in L2.
+constexpr int64_t kPointsPerBlock = 64;
 
 template <typename T>
 using RowMatrix = Eigen::Matrix<T, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
@@ -28,6 +29,15 @@ template <typename T>
 using Block = Eigen::Map<RowMatrix<T>, 0, Eigen::OuterStride<>>;
 template <typename T>
 using ConstBlock = Eigen::Map<const RowMatrix<T>, 0, Eigen::OuterStride<>>;
+
+// A block as a (rows, cols) tensor on the same memory, for at::mm: the products run in the BLAS
+// that torch dispatches at run time (AVX-512 or AMX where the CPU has them), whatever this file
+// was compiled for; inside at::parallel_for they run on the calling thread.
+template <typename T, typename Matrix>
+at::Tensor as_tensor(const Matrix& block) {
+  return at::from_blob(const_cast<T*>(block.data()), {block.rows(), block.cols()},
+                       {block.outerStride(), 1}, at::TensorOptions(c10::CppTypeToScalarType<T>()));
+}
 
 // A layer's BatchNorm in training mode as the per-channel affine map u = scale z + shift, from
 // the batch statistics of its input z.
@@ -60,7 +70,7 @@ struct EdgeMlp {
   const T* neighbor;
   const T* center;
   const int64_t* idx;
-  std::vector<const T*> weights;
+  std::vector<at::Tensor> weights;  // (C_{l+1}, C_l), contiguous
   std::vector<const T*> shifts;  // nullptr where None
   std::vector<T*> pre_activations;
   T negative_slope;
@@ -105,6 +115,15 @@ struct EdgeMlp {
   }
 };
 
+// The sum of the rows of a block (or of an expression of it): row after row, so that the adds run
+// along the contiguous channels (Eigen's colwise() walks a row-major block column by column).
+template <typename T, typename Rows>
+RowVector<T> sum_rows(const Rows& rows) {
+  RowVector<T> total = RowVector<T>::Zero(rows.cols());
+  for (Eigen::Index r = 0; r < rows.rows(); ++r) total += rows.row(r);
+  return total;
+}
+
 // (rows, width) view of the top-left corner of a buffer.
 template <typename T>
 Block<T> corner(RowMatrix<T>& buffer, int64_t rows, int64_t width) {
@@ -118,11 +137,8 @@ EdgeMlp<T> describe(const at::Tensor& per_neighbor, const at::Tensor& per_center
                     double negative_slope) {
   EdgeMlp<T> mlp{idx.size(0), idx.size(1), idx.size(2), {per_neighbor.size(2)},
                  per_neighbor.data_ptr<T>(), per_center.data_ptr<T>(), idx.data_ptr<int64_t>(),
-                 {}, shifts, {}, static_cast<T>(negative_slope)};
-  for (const at::Tensor& weight : weights) {
-    mlp.widths.push_back(weight.size(0));
-    mlp.weights.push_back(weight.data_ptr<T>());
-  }
+                 weights, shifts, {}, static_cast<T>(negative_slope)};
+  for (const at::Tensor& weight : weights) mlp.widths.push_back(weight.size(0));
   for (const at::Tensor& tensor : saved) mlp.pre_activations.push_back(tensor.data_ptr<T>());
   return mlp;
 }
@@ -149,7 +165,10 @@ void forward(const EdgeMlp<T>& mlp, const std::vector<at::Tensor>& gammas,
   std::vector<Normalisation<T>> norms;
   // The last layer's extreme pre-activation per point and channel (max, or min where gamma < 0).
   RowMatrix<T> extremes(batch * points, out_width);
-  const T* last_gamma = gammas.back().data_ptr<T>();
+  // +1 where the last BatchNorm's scale is >= 0 (its output's maximum is z's), -1 elsewhere.
+  const RowVector<T> last_sign =
+      Eigen::Map<const RowVector<T>>(gammas.back().data_ptr<T>(), out_width)
+          .unaryExpr([](T gamma) { return gamma >= T(0) ? T(1) : T(-1); });
   int64_t* argmax_data = argmax.data_ptr<int64_t>();
 
   // Layer by layer: z_l of every edge (saved for l >= 1) and its batch statistics, which the
@@ -173,9 +192,8 @@ void forward(const EdgeMlp<T>& mlp, const std::vector<at::Tensor>& gammas,
             mlp.activate(mlp.pre_activation(l - 1, b, first, count, gathered), norms[l - 1], x);
             Block<T> product(mlp.pre_activations[l - 1] + mlp.edge_row(b, first) * width, rows,
                              width, Eigen::OuterStride<>(width));
-            const Eigen::Map<const RowMatrix<T>> weight(mlp.weights[l - 1], width,
-                                                        mlp.widths[l - 1]);
-            product.noalias() = x * weight.transpose();
+            at::Tensor product_view = as_tensor<T>(product);
+            at::mm_out(product_view, as_tensor<T>(x), mlp.weights[l - 1].t());
             if (const T* shift = mlp.shifts[l - 1]) {
               for (int64_t p = 0; p < count; ++p) {
                 product.middleRows(p * k, k).rowwise() += Eigen::Map<const RowVector<T>>(
@@ -185,18 +203,22 @@ void forward(const EdgeMlp<T>& mlp, const std::vector<at::Tensor>& gammas,
           }
           // z_0 is gathered; z_l (l >= 1) is the product just saved.
           const ConstBlock<T> z = mlp.pre_activation(l, b, first, count, gathered);
-          sum += z.template cast<double>().colwise().sum();
-          square += z.template cast<double>().cwiseAbs2().colwise().sum();
+          sum += sum_rows<T>(z).template cast<double>();
+          square += sum_rows<T>(z.cwiseAbs2()).template cast<double>();
           if (l < layers) continue;
+          // The maximum of sign * z over each point's edges, channels side by side.
           for (int64_t p = 0; p < count; ++p) {
             const int64_t point = b * points + first + p;
-            const auto edges_of_point = z.middleRows(p * k, k);
-            for (int64_t c = 0; c < width; ++c) {
-              Eigen::Index n = 0;
-              extremes(point, c) = last_gamma[c] >= T(0) ? edges_of_point.col(c).maxCoeff(&n)
-                                                         : edges_of_point.col(c).minCoeff(&n);
-              argmax_data[point * width + c] = n;
+            RowVector<T> best = z.row(p * k).cwiseProduct(last_sign);
+            Eigen::Array<int64_t, 1, Eigen::Dynamic> arg = Eigen::Array<int64_t, 1, Eigen::Dynamic>::Zero(width);
+            for (int64_t n = 1; n < k; ++n) {
+              const RowVector<T> candidate = z.row(p * k + n).cwiseProduct(last_sign);
+              const auto larger = candidate.array() > best.array();
+              arg = larger.select(n, arg);
+              best = larger.select(candidate.array(), best.array()).matrix();
             }
+            extremes.row(point) = best.cwiseProduct(last_sign);
+            Eigen::Map<Eigen::Array<int64_t, 1, Eigen::Dynamic>>(argmax_data + point * width, width) = arg;
           }
         }
       }
@@ -332,34 +354,33 @@ void backward(const EdgeMlp<T>& mlp, const at::Tensor& grad_out, const at::Tenso
                 Eigen::Map<RowVector<T>>(gn + (b * points + neighbors[n]) * width, width) +=
                     dz_block.row(p * k + n);
               }
-              center_grad = dz_block.middleRows(p * k, k).colwise().sum();
+              center_grad = sum_rows<T>(dz_block.middleRows(p * k, k));
             }
             continue;
           }
           const ConstBlock<T> z_below = mlp.pre_activation(l - 1, b, first, count, gathered);
           Block<T> x_block = corner(x, rows, below);
           mlp.activate(z_below, norms[l - 1], x_block);
-          weight_partial.noalias() += dz_block.transpose() * x_block;
+          as_tensor<T>(weight_partial).addmm_(as_tensor<T>(dz_block).t(), as_tensor<T>(x_block));
           T* gs = grad_shifts[l - 1].data_ptr<T>();
           for (int64_t p = 0; p < count; ++p) {
             Eigen::Map<RowVector<T>>(gs + (b * points + first + p) * width, width) =
-                dz_block.middleRows(p * k, k).colwise().sum();
+                sum_rows<T>(dz_block.middleRows(p * k, k));
           }
           Block<T> dx_block = corner(dx, rows, below);
-          const Eigen::Map<const RowMatrix<T>> weight(mlp.weights[l - 1], width, below);
-          dx_block.noalias() = dz_block * weight;
+          at::Tensor dx_view = as_tensor<T>(dx_block);
+          at::mm_out(dx_view, as_tensor<T>(dz_block), mlp.weights[l - 1]);
           const Normalisation<T>& norm_below = norms[l - 1];
           // act'(u) is 1 where x = act(u) > 0 and the slope elsewhere (as torch's leaky ReLU).
           dx_block = (x_block.array() > T(0)).select(dx_block.array(), slope * dx_block.array())
                          .matrix();
-          beta_sum += dx_block.template cast<double>().colwise().sum();
-          gamma_sum += (dx_block.array() *
-                        ((z_below.array().rowwise() - norm_below.mean.array()).rowwise() *
-                         norm_below.inv_std.array()))
-                           .matrix()
-                           .template cast<double>()
-                           .colwise()
-                           .sum();
+          beta_sum += sum_rows<T>(dx_block).template cast<double>();
+          gamma_sum += sum_rows<T>((dx_block.array() *
+                                    ((z_below.array().rowwise() - norm_below.mean.array())
+                                         .rowwise() *
+                                     norm_below.inv_std.array()))
+                                       .matrix())
+                           .template cast<double>();
           Block<T>(dense.data() + row0 * widest, rows, below, Eigen::OuterStride<>(widest)) =
               dx_block;
         }
