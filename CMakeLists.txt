@@ -2,9 +2,11 @@ cmake_minimum_required(VERSION 3.25)
 project(graphfit LANGUAGES CXX)
 
 option(GRAPHFIT_DEBUG "Build the operators with -O0 -g" OFF)
-# Off by default, so that a wheel built here runs on any x86-64 CPU; ON tunes the operators for
-# the building CPU only (README, Development: Build, has the measured difference).
-option(GRAPHFIT_NATIVE "Optimise for the CPU that builds the package (-march=native)" OFF)
+# The instruction set of the operators (gcc's -march): x86-64-v3 (AVX2 and FMA, every x86-64
+# server CPU since 2013-2015) by default, so that a wheel runs on any of them; "native" tunes for
+# the building CPU only; "x86-64" runs on any x86-64 CPU, with edge_mlp_max's float32 products
+# 2.4x slower (README, Build). graphfit._C refuses to load on a CPU without what it was built for.
+set(GRAPHFIT_ARCH "x86-64-v3" CACHE STRING "gcc -march value of the operators, or native")
 
 set(CMAKE_CXX_STANDARD 20)
 set(CMAKE_CXX_STANDARD_REQUIRED ON)
@@ -29,7 +31,6 @@ Python_add_library(_C MODULE WITH_SOABI
   csrc/kdtree.cpp
   csrc/feature_knn.cpp
   csrc/edge_mlp.cpp
-  csrc/edge_mlp_train.cpp
   csrc/jet_fit.cpp
   csrc/jet_fit_backward.cpp)
 target_include_directories(_C PRIVATE csrc)
@@ -43,9 +44,11 @@ if(GRAPHFIT_DEBUG)
   target_compile_options(_C PRIVATE -O0 -g)
 else()
   target_compile_options(_C PRIVATE -O3)
-  if(GRAPHFIT_NATIVE)
+  if(GRAPHFIT_ARCH STREQUAL "native")
     # gcc tunes some AMD EPYC hosts for 128-bit vectors (znver1); their FMA units take 256 bits.
     target_compile_options(_C PRIVATE -march=native -mprefer-vector-width=256)
+  else()
+    target_compile_options(_C PRIVATE -march=${GRAPHFIT_ARCH})
   endif()
 endif()
 

@@ -2,7 +2,7 @@
 its graph layers on the fused C++ ``edge_mlp_max`` and its max-pooled layers chunked.
 
 :func:`for_inference` (``GraphFit.for_inference()``) makes the copy; the network it is made from
-is untouched and keeps its two forms (training on ``edge_mlp_max_train``, and as written on the
+is untouched and keeps its two forms (training, decomposed, and as written on the
 reference operators, see :class:`graphfit.nn.layers.MultiScaleGraphLayer`). In eval mode
 BatchNorm is the affine map ``y = (x - mean) * g / sqrt(var + eps) + b``, so ``BN(W x + c) =
 (s W) x + (s (c - mean) + b)`` with ``s = g / sqrt(var + eps)`` (:func:`folded_affine`, the one
