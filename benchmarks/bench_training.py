@@ -27,6 +27,16 @@ and AMX, 2026-12-15; rates from one run of this script, see the README):
 - bfloat16 autocast where the CPU has AMX/AVX-512 BF16 (``precision="auto"``): the matrix
   products on the bfloat16 units, the per-edge tensors at half the bytes.
 
+Measured at 1 thread, every other process stopped (2026-12-15, x86-64-v3 build): as written 28.2
+patches/s; eager float32 46.9 (1.66x); compiled float32 70.4 (2.50x, 18% of the float32 matmul
+rate); eager bfloat16 71.3; compiled bfloat16 133.4 (4.73x, 1.89x compiled float32).
+
+Tried and not kept: a C++ forward and hand-written backward of each EdgeConv branch with
+BatchNorm on the batch's statistics, a few points at a time in cache, one saved tensor per layer
+(git branch ``fused-edge-train``). Exact (float64 gradcheck) but slower than the compiled loops:
+the whole step at 65-69 patches/s (2 threads) against 195 for compiled bfloat16 the same day;
+its elementwise passes, not its products (already in at::mm), took the time.
+
     python benchmarks/bench_training.py            # small and paper presets, 1 and all threads
     python benchmarks/bench_training.py --quick    # tiny preset, all threads, eager paths only
                                                    # (a compilation outlasts the run): the tests
