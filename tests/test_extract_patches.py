@@ -1,5 +1,6 @@
 """graphfit::extract_patches and graphfit.ops.KDTree: scipy's cKDTree, the reference, the frame
-convention, degenerate clouds, invariances and errors."""
+convention, degenerate clouds, invariances and errors (thread count and strided inputs are in
+tests/test_knn.py, for both queries)."""
 
 import math
 
@@ -96,30 +97,6 @@ def test_kdtree_reuse_matches_free_function(generator):
             tree.extract_patches(centers, 12), extract_patches(points, centers, 12), strict=False
         ):
             assert torch.equal(ours, expected)
-
-
-def test_thread_count_invariance(generator, thread_counts):
-    points = torch.randn(20000, 3, generator=generator)
-    centers = torch.randint(0, 20000, (3001,), generator=generator)
-    results = []
-    for threads in thread_counts:
-        torch.set_num_threads(threads)
-        results.append(extract_patches(points, centers, 40))
-    for single, multi in zip(*results, strict=True):
-        assert torch.equal(single, multi)
-
-
-def test_non_contiguous_inputs(generator):
-    wide = torch.randn(1000, 4, generator=generator)
-    points = wide[:, 1:]
-    centers = torch.arange(0, 400)[::2]
-    assert not points.is_contiguous() and not centers.is_contiguous()
-    for ours, expected in zip(
-        extract_patches(points, centers, 10),
-        extract_patches(points.contiguous(), centers.contiguous(), 10),
-        strict=False,
-    ):
-        assert torch.equal(ours, expected)
 
 
 def test_all_points_identical():

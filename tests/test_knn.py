@@ -94,25 +94,32 @@ def test_edge_cases():
     assert empty.idx.shape == (0, 4) and empty.sqdist.shape == (0, 4)
 
 
-def test_thread_count_invariance(generator, thread_counts):
+# The two queries of a cloud share their parallel C++ code: each is checked on its own.
+QUERIES = pytest.mark.parametrize("query", [knn, extract_patches], ids=["knn", "extract_patches"])
+
+
+@QUERIES
+def test_thread_count_invariance(query, generator, thread_counts):
     points = torch.randn(20000, 3, generator=generator)
     centers = torch.randint(0, 20000, (3001,), generator=generator)
     results = []
     for threads in thread_counts:
         torch.set_num_threads(threads)
-        results.append(knn(points, centers, 40))
+        results.append(query(points, centers, 40))
     for single, multi in zip(*results, strict=True):
         assert torch.equal(single, multi)
 
 
-def test_non_contiguous_inputs(generator):
+@QUERIES
+def test_non_contiguous_inputs(query, generator):
     wide = torch.randn(1000, 4, generator=generator)
     points = wide[:, 1:]
     centers = torch.arange(0, 400)[::2]
     assert not points.is_contiguous() and not centers.is_contiguous()
-    ours = knn(points, centers, 10)
-    expected = knn(points.contiguous(), centers.contiguous(), 10)
-    assert torch.equal(ours.idx, expected.idx) and torch.equal(ours.sqdist, expected.sqdist)
+    ours = query(points, centers, 10)
+    expected = query(points.contiguous(), centers.contiguous(), 10)
+    for mine, theirs in zip(ours, expected, strict=True):
+        assert torch.equal(mine, theirs)
 
 
 @pytest.mark.parametrize(
