@@ -3,6 +3,7 @@ dataset preparation. Data: two synthetic meshes (a sphere, a box) made here with
 
 import csv
 import dataclasses
+import itertools
 import json
 import math
 import signal
@@ -19,6 +20,8 @@ from graphfit.data.pcpnet import read_shape, read_shape_list, write_shape
 from graphfit.losses import LossConfig
 from graphfit.metrics import angle_errors_deg
 from graphfit.nn import GraphFit, GraphFitConfig, PatchSampling
+from graphfit.ops import KDTree
+from graphfit.support import auto_patch_sampling
 from graphfit.training import (
     BEST_CHECKPOINT,
     LAST_CHECKPOINT,
@@ -166,6 +169,7 @@ TINY_SAMPLING = PatchSampling(32, 32)
         ({"model": {"bogus": 1}}, ValueError, r"invalid model: .*unknown keys \['bogus'\]"),
         ({"loss": {"lambda_consistency": -1.0}}, ValueError, "invalid loss: .*lambda_consistency"),
         ({"loss": 0.1}, TypeError, "expected loss to be a LossConfig or a dict, got 0.1"),
+        ({"patch_support": "wide"}, ValueError, r"expected patch_support in \('fixed', 'auto'\)"),
         ({"batch_size": 1}, ValueError, "expected batch_size >= 2, got batch_size=1"),
         ({"batch_size": 8.0}, TypeError, "expected batch_size to be an int, got 8.0"),
         ({"patches_per_shape": 0}, ValueError, "expected patches_per_shape >= 1, got .*=0"),
@@ -312,6 +316,10 @@ def test_shipped_configs_load():
     assert campaign.epochs == sum(campaign.lr_cycle_epochs * 2**cycle for cycle in range(5))
     length = run_length(campaign, 39 * len(TRAINING_SETTINGS))
     assert 9.7e6 < length.total_steps * campaign.batch_size < 9.8e6
+    # Its second phase differs only in the patches (and where it writes)
+    second = load_train_config(CONFIGS / "campaign_auto.toml")
+    assert (campaign.patch_support, second.patch_support) == ("fixed", "auto")
+    assert dataclasses.replace(second, patch_support="fixed", out_dir=campaign.out_dir) == campaign
     paper = load_train_config(CONFIGS / "paper.toml")
     assert paper.model == GraphFitConfig.paper() and paper.device == "cuda"
     assert run_length(paper, 32) == (125, 75_000, (25_000, 62_500))
@@ -426,7 +434,7 @@ def test_sampler_draws_equally_from_shapes(dataset, generator):
 def test_fixed_patches_spread_over_shapes_on_eval_points(dataset, generator):
     names = read_shape_list(dataset / "validation.txt")
     sampler = PatchSampler(dataset, names, TINY_SAMPLING, generator)
-    batch = sampler.fixed_patches(50)
+    (batch,) = sampler.fixed_patches(50)  # one patch size, one batch
     counts = torch.bincount(batch.shape_index, minlength=len(names)).tolist()
     assert counts == [9, 9, 8, 8, 8, 8]
     for index, name in enumerate(names):
@@ -438,9 +446,17 @@ def test_fixed_patches_spread_over_shapes_on_eval_points(dataset, generator):
 def test_sampler_errors(dataset, tmp_path, generator):
     config = TINY_SAMPLING
     with pytest.raises(
-        TypeError, match=r"PatchSampler: expected sampling as a PatchSampling\(P, K\), got Graph"
+        TypeError,
+        match=r"PatchSampler: expected sampling as a PatchSampling\(P, K\) or a function of a "
+        "KDTree returning one, got GraphFitConfig",
     ):
         PatchSampler(dataset, ["sphere_clean"], GraphFitConfig.tiny(), generator)
+    with pytest.raises(
+        TypeError,
+        match=r"expected the sampling function to return a PatchSampling\(P, K\), got int for "
+        "shape 'sphere_clean'",
+    ):
+        PatchSampler(dataset, ["sphere_clean"], lambda tree: 32, generator)
     with pytest.raises(TypeError, match="PatchSampler: expected a CPU torch.Generator, got 0"):
         PatchSampler(dataset, ["sphere_clean"], config, 0)
     with pytest.raises(ValueError, match="PatchSampler: expected at least one shape name"):
@@ -452,6 +468,48 @@ def test_sampler_errors(dataset, tmp_path, generator):
     write_shape(tmp_path, "few", points[:20], points[:20])
     with pytest.raises(ValueError, match="at least patch_neighbors = 32 points, got 20"):
         PatchSampler(tmp_path, ["few"], config, generator)
+    with pytest.raises(ValueError, match="at least patch_neighbors = 5000 points, got 3000"):
+        PatchSampler(dataset, ["sphere_clean"], lambda tree: PatchSampling(32, 5000), generator)
+    mixed = PatchSampler(dataset, ["sphere_clean", "sphere_noise_high"], _alternating(), generator)
+    with pytest.raises(
+        ValueError, match=r"expected shapes of one patch size in a batch, got sizes \[16, 32\]"
+    ):
+        mixed.patches(torch.tensor([0, 1]), torch.tensor([0, 0]))
+
+
+def _alternating():
+    """A sampling function giving the shapes, in the order read, 16 points from 16 neighbours
+    and 32 from 64 by turns."""
+    choices = itertools.cycle([PatchSampling(16, 16), PatchSampling(32, 64)])
+    return lambda tree: next(choices)
+
+
+def test_sampler_batches_hold_one_patch_size_and_shapes_stay_uniform(dataset, generator):
+    names = read_shape_list(dataset / "train.txt")
+    sampler = PatchSampler(dataset, names, _alternating(), generator)
+    assert sampler.samplings == [PatchSampling(16, 16), PatchSampling(32, 64)] * 3
+    counts = torch.zeros(len(names), dtype=torch.int64)
+    sizes_seen = set()
+    for _ in range(300):
+        batch = sampler.sample(20)
+        sizes = {sampler.samplings[s].points_per_patch for s in batch.shape_index.tolist()}
+        assert sizes == {batch.points.shape[1]}
+        sizes_seen |= sizes
+        counts += torch.bincount(batch.shape_index, minlength=len(names))
+    assert sizes_seen == {16, 32}
+    # 1000 expected per shape; a batch's shapes share a size, so the sd is ~63, not ~30.
+    assert counts.min() > 750 and counts.max() < 1250, counts
+
+
+def test_fixed_patches_give_one_batch_per_patch_size(dataset, generator):
+    names = read_shape_list(dataset / "validation.txt")
+    sampler = PatchSampler(dataset, names, _alternating(), generator)
+    batches = sampler.fixed_patches(50)
+    assert [batch.points.shape[1] for batch in batches] == [16, 32]
+    shapes = torch.cat([batch.shape_index for batch in batches])
+    assert torch.bincount(shapes, minlength=len(names)).tolist() == [9, 9, 8, 8, 8, 8]
+    for batch, size in zip(batches, (16, 32), strict=True):
+        assert {sampler.samplings[s].points_per_patch for s in batch.shape_index.tolist()} == {size}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -493,9 +551,9 @@ class _ConstantNormal(torch.nn.Module):
 
 def test_validate_is_the_mean_of_per_shape_rmse(dataset, generator):
     names = read_shape_list(dataset / "validation.txt")
-    batch = PatchSampler(dataset, names, TINY_SAMPLING, generator).fixed_patches(40)
+    (batch,) = PatchSampler(dataset, names, TINY_SAMPLING, generator).fixed_patches(40)
     model = _ConstantNormal().train()
-    result = validate(model, batch, batch_size=7)
+    result = validate(model, [batch], batch_size=7)
     assert model.training  # mode restored
     z = torch.tensor([0.0, 0.0, 1.0]).expand(40, 3)
     errors = angle_errors_deg(z, batch.gt_normal)
@@ -538,6 +596,33 @@ def test_train_writes_checkpoints_that_load(dataset, tmp_path):
     for name, value in model.state_dict().items():
         assert torch.equal(value, state["model"][name])
     assert len(_log(tmp_path / "run")) == 6
+
+
+def test_train_with_automatic_patch_support(dataset, tmp_path, monkeypatch):
+    """patch_support="auto": each shape trains and validates on the patches that
+    inference chooses for it: 16 points from 16 neighbours on the clean and unevenly sampled
+    spheres, 32 from 32 or 32 from 96 under noise."""
+    sizes = []
+
+    def recording_step(model, optimizer, batch, *args):
+        sizes.append(batch.points.shape[1])
+        return training_step(model, optimizer, batch, *args)
+
+    monkeypatch.setattr(train_module, "training_step", recording_step)
+    config = _config(dataset, tmp_path / "run", patch_support="auto", epochs=4)
+    train(config, progress=False)
+    names = read_shape_list(dataset / "train.txt")
+    chosen = [
+        auto_patch_sampling(
+            KDTree(torch.from_numpy(read_shape(dataset, n).points)), config.model, 32
+        )
+        for n in names
+    ]
+    assert {s.points_per_patch for s in chosen} == {16, 32}
+    assert set(sizes) == {16, 32} and len(sizes) == 12
+    meta = torch.load(tmp_path / "run" / LAST_CHECKPOINT, weights_only=True)["metadata"]
+    assert meta["train_config"]["patch_support"] == "auto"
+    assert all(0 <= entry["rmse_deg"] <= 90 for entry in meta["validation_history"])
 
 
 def test_train_is_deterministic(dataset, tmp_path):

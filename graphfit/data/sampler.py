@@ -5,8 +5,8 @@
 """
 
 import os
-from collections.abc import Sequence
-from typing import TYPE_CHECKING, NamedTuple
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING, NamedTuple, TypeAlias
 
 import torch
 from torch import Tensor
@@ -18,7 +18,11 @@ from graphfit.ops import KDTree
 if TYPE_CHECKING:  # the data layer names the sampling only as a type
     from graphfit.nn.config import PatchSampling
 
-__all__ = ["PatchBatch", "PatchSampler"]
+__all__ = ["PatchBatch", "PatchSampler", "SamplingChoice"]
+
+#: The patches of a sampler's shapes: one PatchSampling for all, or a function choosing each
+#: shape's from its kd-tree (e.g. by its noise level, as inference does).
+SamplingChoice: TypeAlias = "PatchSampling | Callable[[KDTree], PatchSampling]"
 
 
 class PatchBatch(NamedTuple):
@@ -51,20 +55,30 @@ class PatchSampler:
     The shapes are read once and a float32 :class:`graphfit.ops.KDTree` is built per shape once.
     Each patch is a uniformly random (shape, point) pair, so every shape gets the same number of
     patches on average (as in the paper); the patch is made by
-    :func:`graphfit.data.make_patches` exactly as at inference.
+    :func:`graphfit.data.make_patches` exactly as at inference, with its shape's sampling.
+
+    Shapes may have patches of different sizes P (a sampling chosen per shape); a batch then
+    holds one size: :meth:`sample` draws its first shape uniformly and the others uniformly among
+    the shapes of that P, so that each patch's shape is still uniform over all shapes.
 
     Args:
         root: the dataset folder.
         names: shape names in ``root`` (at least one); each shape needs normals and at least
-            ``sampling.patch_neighbors`` points.
+            its sampling's ``patch_neighbors`` points.
         sampling: the patches, ``points_per_patch`` (P) points from ``patch_neighbors`` (K)
-            neighbours (a :class:`graphfit.nn.PatchSampling`, e.g. ``TrainConfig.sampling``).
+            neighbours: a :class:`graphfit.nn.PatchSampling` for every shape (e.g.
+            ``TrainConfig.sampling``), or a function of a shape's kd-tree returning its own
+            (:data:`SamplingChoice`).
         generator: a CPU ``torch.Generator``, the only source of randomness; its state is the
             sampler's state.
 
+    Attributes:
+        names: the shape names, as given.
+        samplings: each shape's PatchSampling, in the order of ``names``.
+
     Raises:
-        TypeError: ``sampling`` is not a PatchSampling, ``generator`` not a CPU
-            torch.Generator.
+        TypeError: ``sampling`` (or what it returns) is not a PatchSampling, ``generator`` not
+            a CPU torch.Generator.
         ValueError: no names, a shape without normals, or with fewer than K points; the reader's
             errors for missing or malformed files.
     """
@@ -73,7 +87,7 @@ class PatchSampler:
         self,
         root: str | os.PathLike[str],
         names: Sequence[str],
-        sampling: "PatchSampling",
+        sampling: SamplingChoice,
         generator: torch.Generator,
     ) -> None:
         if not isinstance(generator, torch.Generator) or generator.device.type != "cpu":
@@ -82,13 +96,14 @@ class PatchSampler:
             raise ValueError("PatchSampler: expected at least one shape name, got none")
         self.names = list(names)
         self.generator = generator
-        if getattr(sampling, "_fields", None) != ("points_per_patch", "patch_neighbors"):
+        choose = sampling if callable(sampling) else None
+        if choose is None and not _is_sampling(sampling):
             raise TypeError(
-                "PatchSampler: expected sampling as a PatchSampling(P, K), "
-                f"got {type(sampling).__name__}"
+                "PatchSampler: expected sampling as a PatchSampling(P, K) or a function of a "
+                f"KDTree returning one, got {type(sampling).__name__}"
             )
-        self.points_per_patch, self.neighbors = sampling
         self._trees: list[KDTree] = []
+        self.samplings: list[PatchSampling] = []
         normals: list[Tensor] = []
         self._eval_indices: list[Tensor | None] = []
         for name in self.names:
@@ -98,12 +113,20 @@ class PatchSampler:
                     f"PatchSampler: shape {name!r} in {root} has no normals ({name}.normals), "
                     "which training needs as ground truth"
                 )
-            if len(shape.points) < self.neighbors:
+            tree = KDTree(torch.from_numpy(shape.points))
+            chosen = sampling if choose is None else choose(tree)
+            if not _is_sampling(chosen):
+                raise TypeError(
+                    "PatchSampler: expected the sampling function to return a "
+                    f"PatchSampling(P, K), got {type(chosen).__name__} for shape {name!r}"
+                )
+            if len(shape.points) < chosen.patch_neighbors:
                 raise ValueError(
                     f"PatchSampler: expected shapes of at least patch_neighbors = "
-                    f"{self.neighbors} points, got {len(shape.points)} in shape {name!r}"
+                    f"{chosen.patch_neighbors} points, got {len(shape.points)} in shape {name!r}"
                 )
-            self._trees.append(KDTree(torch.from_numpy(shape.points)))
+            self._trees.append(tree)
+            self.samplings.append(chosen)
             normals.append(torch.from_numpy(shape.normals))
             indices = shape.eval_indices
             self._eval_indices.append(None if indices is None else torch.from_numpy(indices))
@@ -111,22 +134,33 @@ class PatchSampler:
         self._normals = torch.cat(normals)  # (sum N, 3)
         self._counts = torch.tensor([len(n) for n in normals])  # (S,) points per shape
         self._offsets = self._counts.cumsum(0) - self._counts  # (S,) first row of each shape
+        sizes = torch.tensor([chosen.points_per_patch for chosen in self.samplings])
+        # The shapes of each patch size P, in shape order.
+        self._shapes_of_size = {
+            int(size): (sizes == size).nonzero()[:, 0] for size in sizes.unique()
+        }
 
     def __len__(self) -> int:
         """Number of shapes."""
         return len(self.names)
 
     def sample(self, batch_size: int) -> PatchBatch:
-        """Draws ``batch_size`` uniformly random (shape, point) pairs and makes their patches."""
+        """Draws ``batch_size`` uniformly random (shape, point) pairs and makes their patches
+        (of one size P: see the class docstring)."""
         shape_index = torch.randint(len(self.names), (batch_size,), generator=self.generator)
+        if len(self._shapes_of_size) > 1:
+            same_size = self._shapes_of_size[self.samplings[shape_index[0]].points_per_patch]
+            others = torch.randint(len(same_size), (batch_size - 1,), generator=self.generator)
+            shape_index[1:] = same_size[others]
         uniform = torch.rand(batch_size, generator=self.generator, dtype=torch.float64)
         sizes = self._counts[shape_index].double()
         # u < 1, but u * N can round up to N in float64: clamp to the last point.
         point_index = torch.minimum(uniform * sizes, sizes - 1).long()
         return self.patches(shape_index, point_index)
 
-    def fixed_patches(self, count: int) -> PatchBatch:
-        """A fixed set of ``count`` patches (e.g. for validation), spread equally over shapes.
+    def fixed_patches(self, count: int) -> list[PatchBatch]:
+        """A fixed set of ``count`` patches (e.g. for validation), spread equally over shapes:
+        one batch per patch size P, in increasing P (one batch when all shapes share P).
 
         Patch i belongs to shape ``i % len(self)``; its query is drawn from the shape's
         evaluation points (``.pidx``) if it has them, else from all points, without repetition
@@ -143,24 +177,33 @@ class PatchSampler:
             else:
                 picks = torch.randint(available, (len(rows),), generator=self.generator)
             point_index[rows] = picks if candidates is None else candidates[picks]
-        return self.patches(shape_index, point_index)
+        batches = []
+        for shapes in self._shapes_of_size.values():
+            rows = torch.isin(shape_index, shapes).nonzero()[:, 0]
+            if len(rows) > 0:
+                batches.append(self.patches(shape_index[rows], point_index[rows]))
+        return batches
 
     def patches(self, shape_index: Tensor, point_index: Tensor) -> PatchBatch:
         """Patches and ground truth of given (shape, point) pairs, in the order given.
 
         Args:
-            shape_index: (B,) int64 indices into the sampler's shapes.
+            shape_index: (B,) int64 indices into the sampler's shapes, all of one patch size P.
             point_index: (B,) int64 point indices of the respective shapes.
         """
         if len(shape_index) == 0:
             raise ValueError("PatchSampler: expected at least one (shape, point) pair, got none")
+        sizes = {self.samplings[shape].points_per_patch for shape in shape_index.unique().tolist()}
+        if len(sizes) > 1:
+            raise ValueError(
+                "PatchSampler: expected shapes of one patch size in a batch, got sizes "
+                f"{sorted(sizes)}"
+            )
         # One make_patches call per shape present, in shape order; then back to the given order.
         order = torch.argsort(shape_index, stable=True)
         shapes, counts = torch.unique_consecutive(shape_index[order], return_counts=True)
         pieces = [
-            make_patches(
-                self._trees[shape], point_index[rows], self.points_per_patch, self.neighbors
-            )
+            make_patches(self._trees[shape], point_index[rows], *self.samplings[shape])
             for shape, rows in zip(shapes.tolist(), order.split(counts.tolist()), strict=True)
         ]
         inverse = torch.empty_like(order)
@@ -174,3 +217,7 @@ class PatchSampler:
         return PatchBatch(
             points, gt_normal, gt_neighbor_normals, rotation, shape_index, point_index
         )
+
+
+def _is_sampling(value: object) -> bool:
+    return getattr(value, "_fields", None) == ("points_per_patch", "patch_neighbors")

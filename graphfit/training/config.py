@@ -28,6 +28,7 @@ from graphfit.validation import check_bool, check_float, check_int
 __all__ = [
     "LR_SCHEDULES",
     "MODEL_PRESETS",
+    "PATCH_SUPPORTS",
     "RUN_CONTROL_FIELDS",
     "Interval",
     "TrainConfig",
@@ -35,6 +36,9 @@ __all__ = [
     "load_train_config",
     "parse_overrides",
 ]
+
+#: How a run chooses each shape's patches (``TrainConfig.patch_support``).
+PATCH_SUPPORTS = ("fixed", "auto")
 
 #: Model presets that a config may name (``model = "small"`` or ``[model] preset = "small"``).
 MODEL_PRESETS = {
@@ -201,8 +205,15 @@ class TrainConfig(SerializableConfig):
             over the K neighbours. None (the paper) means K = P. A larger K widens the patch's
             support at the same network cost, which helps under noise. K = P is kept as None.
             The run's checkpoints
-            carry P and K (``metadata["patch_sampling"]``): the model's default patches at
-            inference.
+            carry P and K (``metadata["patch_sampling"]``): the model's patches at inference
+            for ``patch_neighbors="model"``.
+        patch_support: "fixed" (the default): every training and validation shape has the
+            patches above. "auto": each shape has the patches that inference chooses for it by
+            default (:func:`graphfit.support.auto_patch_sampling` from the shape's noise level
+            and P: P/2 points from P/2 neighbours on clean and unevenly sampled shapes, P from
+            P under mild noise, P from 3P under more), so that the model trains on what it
+            runs on; ``patch_neighbors`` is then only the checkpoint's record. A batch holds
+            one patch size (see :class:`graphfit.data.PatchSampler`).
         loss: the loss weights (:class:`LossConfig`, or a dict of its fields).
         train_list: file name, inside ``data_root``, of the list of training shapes (an
             absolute path is used as it is).
@@ -267,6 +278,7 @@ class TrainConfig(SerializableConfig):
     model: GraphFitConfig = field(default_factory=GraphFitConfig.paper)
     points_per_patch: int = _PAPER_POINTS_PER_PATCH
     patch_neighbors: int | None = None
+    patch_support: str = "fixed"
     loss: LossConfig = field(default_factory=LossConfig)
     train_list: str = TRAIN_LIST
     validation_list: str = VALIDATION_LIST
@@ -304,6 +316,10 @@ class TrainConfig(SerializableConfig):
         if self.patch_neighbors == self.points_per_patch:  # K = P, written None
             set_field(self, "patch_neighbors", None)
         self.model.check_patch_points(self.points_per_patch, _OWNER)
+        if self.patch_support not in PATCH_SUPPORTS:
+            raise ValueError(
+                f"{_OWNER}: expected patch_support in {PATCH_SUPPORTS}, got {self.patch_support!r}"
+            )
         set_field(self, "loss", _loss_config(self.loss))
         check_int(_OWNER, "batch_size", self.batch_size, 2)
         for name in ("patches_per_shape", "epochs", "validation_patches"):

@@ -23,9 +23,10 @@ from tqdm import tqdm
 
 from graphfit._version import __version__ as graphfit_version
 from graphfit.data.pcpnet import read_shape_list
-from graphfit.data.sampler import PatchSampler
+from graphfit.data.sampler import PatchSampler, SamplingChoice
 from graphfit.nn.model import GraphFit, save_checkpoint
 from graphfit.nn.precision import resolve_precision
+from graphfit.support import auto_patch_sampling
 from graphfit.training.config import RUN_CONTROL_FIELDS, Interval, TrainConfig
 from graphfit.training.step import training_step, validate
 from graphfit.validation import check_int
@@ -221,6 +222,14 @@ def _load_state(path: Path, config: TrainConfig) -> dict[str, Any]:
     return state
 
 
+def _shape_sampling(config: TrainConfig) -> SamplingChoice:
+    """The patches of the run's shapes: the config's for all ("fixed"), or each shape's choice
+    at inference ("auto")."""
+    if config.patch_support == "fixed":
+        return config.sampling
+    return lambda tree: auto_patch_sampling(tree, config.model, config.points_per_patch)
+
+
 def _initial_weights(config: TrainConfig) -> dict[str, Tensor]:
     """The state dict of ``config.init_checkpoint``, checked to be a model of ``config.model``."""
     path = Path(config.init_checkpoint)
@@ -342,13 +351,15 @@ class _Run:
         self.generator = torch.Generator().manual_seed(
             _derived_seed(config.seed, _SAMPLER_SEED_TAG)
         )
-        self.sampler = PatchSampler(root, train_names, config.sampling, self.generator)
+        sampling = _shape_sampling(config)
+        self.sampler = PatchSampler(root, train_names, sampling, self.generator)
         validation_generator = torch.Generator().manual_seed(config.validation_seed)
-        self.validation = (
-            PatchSampler(root, validation_names, config.sampling, validation_generator)
-            .fixed_patches(config.validation_patches)
-            .to(device)
-        )
+        self.validation = [
+            batch.to(device)
+            for batch in PatchSampler(
+                root, validation_names, sampling, validation_generator
+            ).fixed_patches(config.validation_patches)
+        ]
 
         length = run_length(config, len(train_names))
         self.steps_per_epoch, self.total_steps = length.steps_per_epoch, length.total_steps
@@ -356,7 +367,8 @@ class _Run:
         self.scheduler = _lr_scheduler(self.optimizer, config, length)
         self.precision = resolve_precision(TrainConfig.__name__, config.precision)
         # The compiled wrapper shares the model's parameters; validation uses the model itself.
-        self.trained = torch.compile(self.model) if config.compile else self.model
+        # Static shapes: one graph per patch size (patch_support="auto" has two or three).
+        self.trained = torch.compile(self.model, dynamic=False) if config.compile else self.model
         self.step = 0
         self.patches_seen = 0
         self.hours_before = 0.0  # training time of earlier calls (resume)

@@ -1,6 +1,7 @@
 """One training step and one validation pass: what the run loop repeats."""
 
 import math
+from collections.abc import Sequence
 
 import torch
 
@@ -52,13 +53,14 @@ def training_step(
 
 
 @torch.no_grad()
-def validate(model: GraphFit, batch: PatchBatch, batch_size: int) -> dict[str, float]:
+def validate(model: GraphFit, batches: Sequence[PatchBatch], batch_size: int) -> dict[str, float]:
     """Angle errors of the model's normals on fixed patches, without gradients, on its
     inference copy (:func:`graphfit.nn.fused.for_inference`: eval mode, the fused kernels).
 
     Args:
         model: the network (untouched: its copy runs).
-        batch: the validation patches, on the model's device.
+        batches: the validation patches (:meth:`PatchSampler.fixed_patches`: one batch per
+            patch size), on the model's device.
         batch_size: patches per forward pass.
 
     Returns:
@@ -67,9 +69,12 @@ def validate(model: GraphFit, batch: PatchBatch, batch_size: int) -> dict[str, f
         error below 5 and 10 degrees (over all patches).
     """
     network = for_inference(model)
-    normals = torch.cat([network(chunk).normal for chunk in batch.points.split(batch_size)])
-    errors = angle_errors_deg(normals, batch.gt_normal).cpu()  # (V,) float64
-    shapes = batch.shape_index.cpu()
+    normals = torch.cat(
+        [network(chunk).normal for batch in batches for chunk in batch.points.split(batch_size)]
+    )
+    truth = torch.cat([batch.gt_normal for batch in batches])
+    errors = angle_errors_deg(normals, truth).cpu()  # (V,) float64
+    shapes = torch.cat([batch.shape_index for batch in batches]).cpu()
     counts = torch.bincount(shapes)
     sums = torch.zeros(len(counts), dtype=torch.float64).index_add_(0, shapes, errors.square())
     present = counts > 0
