@@ -35,7 +35,11 @@ Tried and not kept: a C++ forward and hand-written backward of each EdgeConv bra
 BatchNorm on the batch's statistics, a few points at a time in cache, one saved tensor per layer
 (git branch ``fused-edge-train``). Exact (float64 gradcheck) but slower than the compiled loops:
 the whole step at 65-69 patches/s (2 threads) against 195 for compiled bfloat16 the same day;
-its elementwise passes, not its products (already in at::mm), took the time.
+its elementwise passes, not its products (already in at::mm), took the time. Also tried: max-pools
+whose backward is an elementwise mask (``where(position == argmax, grad, 0)``) instead of
+``max``'s zero tensor and scatter, for TorchInductor to fuse into the BatchNorm backward: the
+compiled step fell from 75.7 to 60.1 patches/s in float32 and from 114.7 to 77.2 in bfloat16
+(1 thread, same run), so the layers keep ``max(dim).values``.
 
     python benchmarks/bench_training.py            # small and paper presets, 1 and all threads
     python benchmarks/bench_training.py --quick    # tiny preset, all threads, eager paths only
