@@ -3,12 +3,14 @@
 # repository root, with .gpu/ carried (see scripts/prepare_gpu_run.sh): builds graphfit against
 # the image's torch, runs the CUDA tests, makes the training data from the carried meshes and
 # trains on the GPU for GPU_TRAIN_HOURS (default 0.08: the whole call fits 9 minutes),
-# continuing the carried campaign state if there is one. The checkpoints, the run's log and
+# continuing the carried campaign state if there is one (the campaign that prepare_gpu_run.sh
+# named in .gpu/run/campaign). The checkpoints, the run's log and
 # record come back in $OUT.
 set -eu
 cd "$(dirname "$0")/.."
 OUT=${OUT:-/tmp/gpu-out}
 HOURS=${GPU_TRAIN_HOURS:-0.08}
+CAMPAIGN=$(cat .gpu/run/campaign)
 SITE=/tmp/site
 SYSROOT=/tmp/sysroot
 export PYTHONUNBUFFERED=1
@@ -31,16 +33,16 @@ cd "$OLDPWD"
 python3 -m graphfit prepare-data .gpu/meshes data/meshes100k \
   --validation bull pinion helmet hand three_peaks joint
 echo "data ready at $(( $(date +%s) - start )) s"
-mkdir -p runs/campaign
+mkdir -p "runs/$CAMPAIGN"
 resume=""
 if [ -f .gpu/run/last_state.pt ]; then
-  cp .gpu/run/last_state.pt .gpu/run/best.pt runs/campaign/
-  resume="--resume runs/campaign"
+  cp .gpu/run/last_state.pt .gpu/run/best.pt "runs/$CAMPAIGN/"
+  resume="--resume runs/$CAMPAIGN"
 fi
 # shellcheck disable=SC2086
-python3 -m graphfit train --config configs/campaign.toml $resume --set device=cuda \
+python3 -m graphfit train --config "configs/$CAMPAIGN.toml" $resume --set device=cuda \
   --set num_threads=16 --set max_hours="$HOURS" --set checkpoint_every="2 minutes" \
   --quiet 2>&1 | tee "$OUT/train.log"
-cp runs/campaign/last_state.pt runs/campaign/best.pt runs/campaign/last.pt "$OUT/"
-tail -n 400 runs/campaign/train_log.csv > "$OUT/train_log_tail.csv"
+cp "runs/$CAMPAIGN/last_state.pt" "runs/$CAMPAIGN/best.pt" "runs/$CAMPAIGN/last.pt" "$OUT/"
+tail -n 400 "runs/$CAMPAIGN/train_log.csv" > "$OUT/train_log_tail.csv"
 echo "done in $(( $(date +%s) - start )) s"
