@@ -1,5 +1,6 @@
-"""The shipped checkpoint and those written before the model config held the architecture only:
-they load (their patch sampling from the old config fields) and give the normals they gave."""
+"""The shipped checkpoint gives the normals it gave when it was shipped; checkpoints written before
+the model config held the architecture only (format 1) load, their patch sampling from the old
+config fields."""
 
 import importlib.util
 from pathlib import Path
@@ -23,7 +24,7 @@ SAME_NORMALS_MAX_DEG = 0.1
 
 
 def _reference_script():
-    """tests/data/pretrained_normals.py, which wrote the stored normals at commit 344a5c9."""
+    """tests/data/pretrained_normals.py, which wrote the stored normals."""
     spec = importlib.util.spec_from_file_location(
         "pretrained_normals", DATA / "pretrained_normals.py"
     )
@@ -37,10 +38,10 @@ def _angles_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b), axis=1), (a * b).sum(1)))
 
 
-def test_the_shipped_checkpoint_is_a_format_1_file_with_its_sampling_in_the_config():
+def test_the_shipped_checkpoint_is_a_format_2_file_with_its_sampling_in_the_metadata():
     raw = torch.load(pretrained_path(), weights_only=True)
-    assert raw["format_version"] == 1
-    assert (raw["config"]["points_per_patch"], raw["config"]["patch_neighbors"]) == (128, 160)
+    assert raw["format_version"] == 2 and "points_per_patch" not in raw["config"]
+    assert raw["metadata"]["patch_sampling"] == {"points": 128, "neighbors": 160}
     model = load_pretrained()
     assert model.patch_sampling == SHIPPED_SAMPLING
     assert model.config == GraphFitConfig.small() and not model.reference_ops
@@ -48,8 +49,8 @@ def test_the_shipped_checkpoint_is_a_format_1_file_with_its_sampling_in_the_conf
 
 def test_the_shipped_model_gives_the_normals_it_gave_before():
     """estimate_normals with the shipped model on two 200-point spheres (clean, noisy), with
-    "auto" and "model" patches: the normals that the code of commit 344a5c9 gave, up to float32
-    rounding (tests/data/pretrained_normals.npz, written by pretrained_normals.py there)."""
+    "auto" and "model" patches: the normals stored when the weights were shipped, up to float32
+    rounding (tests/data/pretrained_normals.npz, written by pretrained_normals.py)."""
     stored = np.load(DATA / "pretrained_normals.npz")
     now = _reference_script().normals()
     assert sorted(now) == sorted(stored.files) == [

@@ -1,12 +1,13 @@
 """Writes pretrained_normals.npz: the shipped model's normals (graphfit.estimate_normals, float32
 precision, progress off) on two small synthetic clouds, with the automatic patches and the
-model's own. The file in the repository was written by this script with graphfit at commit
-344a5c9 (before the model config lost its patch sampling), on the project's CPU machine:
+model's own. Run it whenever the shipped weights change, with the code that ships them:
 
     python tests/data/pretrained_normals.py tests/data/pretrained_normals.npz
 
-tests/test_pretrained.py compares today's normals with it. Only names that every version of
-graphfit since then has are used here.
+tests/test_pretrained.py compares today's normals with it: any later change of the code that
+moves the shipped model's normals beyond float32 rounding fails there. The file in the
+repository holds the normals of the weights of 2026-12-15 (campaign step 13,338; see
+graphfit/pretrained/README.md), written on an Intel Xeon with AVX-512, x86-64-v3 build.
 """
 
 import sys
