@@ -31,6 +31,15 @@ Measured at 1 thread, every other process stopped (2026-12-15, x86-64-v3 build):
 patches/s; eager float32 46.9 (1.66x); compiled float32 70.4 (2.50x, 18% of the float32 matmul
 rate); eager bfloat16 71.3; compiled bfloat16 133.4 (4.73x, 1.89x compiled float32).
 
+Where the compiled float32 step's time goes (torch.profiler with Inductor's kernel profile, small
+preset, batch 64, 1 thread, 0.84 s a step): matrix products 33% (aten::mm and addmm, at about 58%
+of the 2048-square matmul rate: the edge layers' products are thin, C = 32 or 64), Inductor's
+generated loops 55% (each a pass over the (B, P, k, C) edge tensors: BatchNorm statistics and
+normalisation, LeakyReLU, the gathers' scatter-add backward, the max-pools' zero-and-scatter
+backward; the largest, a max-pool's backward fused with BatchNorm's, 8%), feature kNN 2%, Adam
+1%. The edge tensors are recomputed from per-point terms where Inductor can, so what is left is
+memory traffic that only fusing whole branches in cache would remove.
+
 Tried and not kept: a C++ forward and hand-written backward of each EdgeConv branch with
 BatchNorm on the batch's statistics, a few points at a time in cache, one saved tensor per layer
 (git branch ``fused-edge-train``). Exact (float64 gradcheck) but slower than the compiled loops:
@@ -39,7 +48,8 @@ its elementwise passes, not its products (already in at::mm), took the time. Als
 whose backward is an elementwise mask (``where(position == argmax, grad, 0)``) instead of
 ``max``'s zero tensor and scatter, for TorchInductor to fuse into the BatchNorm backward: the
 compiled step fell from 75.7 to 60.1 patches/s in float32 and from 114.7 to 77.2 in bfloat16
-(1 thread, same run), so the layers keep ``max(dim).values``.
+(1 thread, same run), so the layers keep ``max(dim).values``. Inductor's ``aggressive_fusion``
+(with ``max_fusion_size`` 256 or not) moved the step by -4% to +5%, within noise.
 
     python benchmarks/bench_training.py            # small and paper presets, 1 and all threads
     python benchmarks/bench_training.py --quick    # tiny preset, all threads, eager paths only
