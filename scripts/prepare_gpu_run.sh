@@ -4,13 +4,13 @@
 # Debian packages of the header-only C++ dependencies (Eigen, nanoflann), the Python 3.12 wheels
 # of graphfit's dependencies that its image lacks, the training meshes and, if there is one, the
 # training campaign's last state (so that the GPU run continues it; CAMPAIGN names its config,
-# default campaign_auto, the second phase: configs/$CAMPAIGN.toml, runs/$CAMPAIGN). Then
+# default campaign: configs/$CAMPAIGN.toml, runs/$CAMPAIGN). Then
 #   device run, carry [".gpu"], command "sh scripts/gpu_train.sh"
 # Nothing of .gpu/ is committed; it stays under the 64 MiB that a device call carries.
 set -eu
 cd "$(dirname "$0")/.."
 MESHES=${MESHES:-../shared/data/meshes/train}
-CAMPAIGN=${CAMPAIGN:-campaign_auto}
+CAMPAIGN=${CAMPAIGN:-campaign}
 grep -qx '/.gpu/' .git/info/exclude 2>/dev/null || echo '/.gpu/' >> .git/info/exclude
 rm -rf .gpu && mkdir -p .gpu/debs .gpu/wheels .gpu/run
 (cd .gpu/debs && apt-get download libeigen3-dev libnanoflann-dev)
