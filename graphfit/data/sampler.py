@@ -193,18 +193,19 @@ class PatchSampler:
         """
         if len(shape_index) == 0:
             raise ValueError("PatchSampler: expected at least one (shape, point) pair, got none")
-        sizes = {self.samplings[shape].points_per_patch for shape in shape_index.unique().tolist()}
+        # One make_patches call per shape present, in shape order; then back to the given order.
+        order = torch.argsort(shape_index, stable=True)
+        shapes, counts = torch.unique_consecutive(shape_index[order], return_counts=True)
+        shapes = shapes.tolist()
+        sizes = {self.samplings[shape].points_per_patch for shape in shapes}
         if len(sizes) > 1:
             raise ValueError(
                 "PatchSampler: expected shapes of one patch size in a batch, got sizes "
                 f"{sorted(sizes)}"
             )
-        # One make_patches call per shape present, in shape order; then back to the given order.
-        order = torch.argsort(shape_index, stable=True)
-        shapes, counts = torch.unique_consecutive(shape_index[order], return_counts=True)
         pieces = [
             make_patches(self._trees[shape], point_index[rows], *self.samplings[shape])
-            for shape, rows in zip(shapes.tolist(), order.split(counts.tolist()), strict=True)
+            for shape, rows in zip(shapes, order.split(counts.tolist()), strict=True)
         ]
         inverse = torch.empty_like(order)
         inverse[order] = torch.arange(len(order))
