@@ -31,6 +31,7 @@ Python_add_library(_C MODULE WITH_SOABI
   csrc/kdtree.cpp
   csrc/feature_knn.cpp
   csrc/edge_mlp.cpp
+  csrc/edge_mlp_train.cpp
   csrc/jet_fit.cpp
   csrc/jet_fit_backward.cpp)
 target_include_directories(_C PRIVATE csrc)
@@ -39,6 +40,9 @@ target_link_libraries(_C PRIVATE torch Eigen3::Eigen nanoflann::nanoflann)
 target_compile_definitions(_C PRIVATE EIGEN_DONT_PARALLELIZE)
 # `#pragma omp simd` only: threads come from at::parallel_for, so no OpenMP runtime is linked.
 target_compile_options(_C PRIVATE -fopenmp-simd)
+# The training kernels' selects (leaky ReLU, its derivative, the max-pool) vectorise only where
+# gcc may evaluate both sides of a comparison: floating-point operations are assumed not to trap.
+set_source_files_properties(csrc/edge_mlp_train.cpp PROPERTIES COMPILE_OPTIONS -fno-trapping-math)
 
 if(GRAPHFIT_DEBUG)
   target_compile_options(_C PRIVATE -O0 -g)

@@ -6,7 +6,7 @@ sampler's share of a step.
 A step is what ``graphfit train`` runs: forward, ``graphfit_loss``, backward and an Adam update
 of a batch of 64 patches (the small() and paper() presets). Before timing, the loss and every
 gradient of graphfit's paths are checked against the model as written (float32: loss within
-1e-4 relative, each gradient within 5% of its norm or of 1% of the largest one's: float32
+5e-4 relative, each gradient within 5% of its norm or of 1% of the largest one's: float32
 rounding, which compilation reorders, moves the first layers' gradients by up to 1.7% on the
 small preset, while in float64 the compiled step equals the model as written to 1e-6; bfloat16: a
 loss within 25% and finite gradients; their cosine with float32's is printed: 0.99 on the
@@ -25,26 +25,37 @@ and AMX, 2026-12-15; rates from one run of this script, see the README):
 - ``torch.compile`` (TorchInductor): the BatchNorms, activations, gathers and poolings around the
   matrix products fused into generated loops, forward and backward: "compiled" against "eager";
 - bfloat16 autocast where the CPU has AMX/AVX-512 BF16 (``precision="auto"``): the matrix
-  products on the bfloat16 units, the per-edge tensors at half the bytes.
+  products on the bfloat16 units, the per-edge tensors at half the bytes;
+- the C++ ``graphfit::edge_mlp_max_train`` (float32 on the CPU, the default there outside
+  bfloat16 autocast): each EdgeConv branch's gather, BatchNorms, activations, second products
+  and max-pool, forward and hand-written backward, 32 points at a time in cache, the first
+  layer's BatchNorm backward folded into per-point sums (no pass of its own, no saved tensor),
+  compiled with ``-fno-trapping-math`` so that its selects vectorise: "compiled, float32" against
+  "compiled, float32, tensor form".
 
-Measured at 1 thread, every other process stopped (2026-12-15, x86-64-v3 build): as written 28.2
-patches/s; eager float32 46.9 (1.66x); compiled float32 70.4 (2.50x, 18% of the float32 matmul
-rate); eager bfloat16 71.3; compiled bfloat16 133.4 (4.73x, 1.89x compiled float32).
+Measured in one run, every other process stopped (2026-12-15, 2 cores of an Intel Xeon with
+AVX-512 and AMX, x86-64-v3 build; ``--presets small``), patches/s at 1 / 2 threads: as written
+29.1 / 48.8; eager float32 (kernel) 106.3 / 138.1; compiled float32 (kernel) 129.4 / 154.6 (4.45x
+/ 3.17x, 32.8% / 20.1% of the float32 matmul rate); compiled float32, tensor form 89.0 / 138.9;
+eager bfloat16 75.4 / 133.2; compiled bfloat16 (tensor form) 113.7 / 183.5; compiled bfloat16 on
+the kernel (its products in bfloat16 on at::mm, 640 by 64 by 64, the rest in float32) 116.2 /
+126.1: small bfloat16 products pay oneDNN's per-call cost, and the route stays the tensor form
+under bfloat16 autocast.
 
-Where the compiled float32 step's time goes (torch.profiler with Inductor's kernel profile, small
-preset, batch 64, 1 thread, 0.84 s a step): matrix products 33% (aten::mm and addmm, at about 58%
-of the 2048-square matmul rate: the edge layers' products are thin, C = 32 or 64), Inductor's
-generated loops 55% (each a pass over the (B, P, k, C) edge tensors: BatchNorm statistics and
-normalisation, LeakyReLU, the gathers' scatter-add backward, the max-pools' zero-and-scatter
-backward; the largest, a max-pool's backward fused with BatchNorm's, 8%), feature kNN 2%, Adam
-1%. The edge tensors are recomputed from per-point terms where Inductor can, so what is left is
-memory traffic that only fusing whole branches in cache would remove.
+Before that kernel, where the compiled float32 step's time went (torch.profiler with Inductor's
+kernel profile, small preset, batch 64, 1 thread, tensor form, 0.84 s a step): matrix products 33%
+(aten::mm and addmm, at about 58% of the 2048-square matmul rate: the edge layers' products are
+thin, C = 32 or 64), Inductor's generated loops 55% (each a pass over the (B, P, k, C) edge tensors:
+BatchNorm statistics and normalisation, LeakyReLU, the gathers' scatter-add backward, the max-pools'
+zero-and-scatter backward; the largest, a max-pool's backward fused with BatchNorm's, 8%), feature
+kNN 2%, Adam 1%. The edge tensors are recomputed from per-point terms where Inductor can, so what is
+left is memory traffic that only fusing whole branches in cache would remove.
 
-Tried and not kept: a C++ forward and hand-written backward of each EdgeConv branch with
-BatchNorm on the batch's statistics, a few points at a time in cache, one saved tensor per layer
-(git branch ``fused-edge-train``). Exact (float64 gradcheck) but slower than the compiled loops:
-the whole step at 65-69 patches/s (2 threads) against 195 for compiled bfloat16 the same day;
-its elementwise passes, not its products (already in at::mm), took the time. Also tried: max-pools
+The kernel's first version (git branch ``fused-edge-train``, Eigen expressions, a dense
+per-edge gradient buffer, a pass for the first layer) ran the step at 65-69 patches/s (2 threads,
+SSE2 build) and 84 (1 thread, x86-64-v3): its selects did not vectorise (gcc keeps the branches
+of a comparison whose sides may trap) and its max-pool allocated per edge; rewritten as above,
+its backward on the small preset's second graph layer went from 151 to 82 ms. Also tried: max-pools
 whose backward is an elementwise mask (``where(position == argmax, grad, 0)``) instead of
 ``max``'s zero tensor and scatter, for TorchInductor to fuse into the BatchNorm backward: the
 compiled step fell from 75.7 to 60.1 patches/s in float32 and from 114.7 to 77.2 in bfloat16
@@ -68,6 +79,7 @@ from graphfit.data.patches import make_patches, to_patch_frame
 from graphfit.inference import load_pretrained
 from graphfit.losses import LossConfig, graphfit_loss
 from graphfit.nn import GraphFit, GraphFitConfig, PatchSampling
+from graphfit.nn.layers import MultiScaleGraphLayer
 from graphfit.nn.precision import autocast_for, native_bfloat16
 from graphfit.ops import KDTree
 
@@ -81,7 +93,9 @@ TIMED_STEPS = 3
 QUICK_TIMED_STEPS = 1
 MATMUL_SIZE = 2048
 QUICK_MATMUL_SIZE = 256
-LOSS_RTOL = 1e-4
+# Compiled float32 at 2 threads moves the small preset's loss by 1.4e-4 (reordered reductions,
+# either route of the graph layers).
+LOSS_RTOL = 5e-4
 GRADIENT_TOLERANCE = 5e-2  # of the gradient's norm, float32 (compiled, small: 1.7% at worst)
 GRADIENT_FLOOR = 1e-2  # of the largest gradient's norm: the scale of rounding noise
 BFLOAT16_LOSS_RTOL = 0.25
@@ -102,17 +116,25 @@ class TrainingPath:
     reference_ops: bool
     compiled: bool
     precision: str
+    # MultiScaleGraphLayer.training_kernel: None for the default route, True for the C++ kernel,
+    # False for the layers' tensor form.
+    training_kernel: bool | None = None
 
 
 def paths(compiled: bool) -> list[TrainingPath]:
     """The model as written, then graphfit's path eager and (``compiled``) compiled, in float32
-    and, where the CPU has it natively, bfloat16."""
+    and, where the CPU has it natively, bfloat16; compiled, each precision also on the graph
+    layers' other route (the C++ kernel in float32 by default, the tensor form in bfloat16)."""
     precisions = ["float32", "bfloat16"] if native_bfloat16() else ["float32"]
     rows = [TrainingPath("as written (reference ops), float32", True, False, "float32")]
     for precision in precisions:
         rows.append(TrainingPath(f"graphfit eager, {precision}", False, False, precision))
         if compiled:
             rows.append(TrainingPath(f"graphfit compiled, {precision}", False, True, precision))
+            other = precision == "bfloat16"  # the kernel where the default is the tensor form
+            route = "kernel" if other else "tensor form"
+            name = f"  compiled, {precision}, {route}"
+            rows.append(TrainingPath(name, False, True, precision, training_kernel=other))
     return rows
 
 
@@ -137,6 +159,9 @@ def build(config: GraphFitConfig, path: TrainingPath, state: dict) -> tuple[Grap
     model = GraphFit(config, reference_ops=path.reference_ops)
     model.load_state_dict(state)
     model.train()
+    for layer in model.modules():
+        if isinstance(layer, MultiScaleGraphLayer):
+            layer.training_kernel = path.training_kernel
     forward = torch.compile(model) if path.compiled else model
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-4)
 

@@ -40,6 +40,16 @@ TORCH_LIBRARY(graphfit, m) {
   // A shared MLP over kNN edges, max-pooled per point, for inference: see edge_mlp.h.
   m.def("edge_mlp_max(Tensor per_neighbor, Tensor per_center, Tensor idx, Tensor[] weights, "
         "Tensor[] shifts, float negative_slope) -> Tensor");
+  // Its training form, BatchNorm on the batch's statistics, and its backward: see edge_mlp_train.h.
+  m.def("edge_mlp_max_train(Tensor per_neighbor, Tensor per_center, Tensor idx, Tensor[] weights, "
+        "Tensor[] shifts, Tensor[] gammas, Tensor[] betas, float eps, float negative_slope) -> "
+        "(Tensor out, Tensor argmax, Tensor[] pre_activations, Tensor[] means, "
+        "Tensor[] variances)");
+  m.def("_edge_mlp_max_train_backward(Tensor grad_out, Tensor per_neighbor, Tensor per_center, "
+        "Tensor idx, Tensor[] weights, Tensor[] gammas, Tensor[] betas, Tensor argmax, "
+        "Tensor[] pre_activations, Tensor[] means, Tensor[] variances, float eps, "
+        "float negative_slope) -> (Tensor grad_per_neighbor, Tensor grad_per_center, "
+        "Tensor[] grad_weights, Tensor[] grad_shifts, Tensor[] grad_gammas, Tensor[] grad_betas)");
   // Weighted least-squares jets: see jet_fit.h.
   m.def("jet_fit(Tensor points, Tensor weights, int order) -> "
         "(Tensor beta, Tensor normal, Tensor neighbor_normals, Tensor fitted_order)");

@@ -14,7 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from graphfit.ops import feature_knn
+from graphfit.ops import edge_mlp_max_train, feature_knn
 from graphfit.ops.reference import edge_features_ref
 
 __all__ = [
@@ -253,9 +253,12 @@ class MultiScaleGraphLayer(nn.Module):
     - training (``train()``): each branch's first conv is linear in ``[f_j - f_i, f_i]``,
       ``W [f_j - f_i, f_i] = W1 f_j + (W2 - W1) f_i``, so both maps run once per point (the C++
       ``feature_knn`` finds the graph); likewise the fuse conv of ``[small, large repeated]``
-      splits into a per-edge and a per-point part: only the maps' results are gathered per edge,
-      where BatchNorm (the batch's statistics), the activations, the second convs and the
-      max-pools run as tensor operations (which ``torch.compile`` fuses in training).
+      splits into a per-edge and a per-point part. What is left per edge (gather, BatchNorm on
+      the batch's statistics, activations, second convs, fuse conv, max-pools) runs, on the
+      CPU, in the C++ ``edge_mlp_max_train`` and its backward, one call per branch, a few
+      points at a time in cache; elsewhere, and under bfloat16 autocast (where
+      ``torch.compile``'s fused loops over bfloat16 edge tensors measured faster,
+      benchmarks/bench_training.py), as tensor operations on the gathered maps' results.
     - fused inference (``graphfit.nn.fused.for_inference``): the decomposed form with BatchNorm
       folded into the convs and every per-edge step in the C++ ``edge_mlp_max``: no per-edge
       tensor is written to memory.
@@ -265,6 +268,11 @@ class MultiScaleGraphLayer(nn.Module):
         k1: neighbours of the large-scale branch, k1 <= P.
         k2: neighbours of the small-scale branch, k2 <= k1.
         use_reference_ops: run the layer as written on the reference operators.
+
+    Attributes:
+        training_kernel: how the training form runs its edges: None (the default) as above,
+            True always on ``edge_mlp_max_train`` (CPU only), False always as tensor operations.
+            The same results up to rounding; for the benchmarks and tests.
 
     Shapes:
         forward(features (B, P, C)) -> (B, P, C).
@@ -277,6 +285,7 @@ class MultiScaleGraphLayer(nn.Module):
         self.k1 = k1
         self.k2 = k2
         self.use_reference_ops = use_reference_ops
+        self.training_kernel: bool | None = None
         edge_mlp: dict[str, Any] = {
             "edges": True,
             "bias": False,
@@ -301,15 +310,25 @@ class MultiScaleGraphLayer(nn.Module):
         return self.fuse(both).amax(2)  # (B, P, C)
 
     def _forward_training(self, features: Tensor, idx: Tensor) -> Tensor:
-        """Linear maps before the gathers; BatchNorm and activations on the edges."""
-        large = after_first_conv(self.large, _first_edge_conv(self.large, features, idx))
-        large = large.max(2).values  # (B, P, C)
-        small = _first_edge_conv(self.small, features, idx[..., : self.k2])
-        small = after_first_conv(self.small, small)  # (B, P, k2, C)
+        """Linear maps before the gathers; BatchNorm and activations on the edges, in the
+        kernel or as tensor operations."""
+        kernel = self.training_kernel
+        if kernel is None:
+            kernel = features.device.type == "cpu" and not _bfloat16_autocast()
+        if kernel:
+            large = _train_branch(self.large, [], features, idx)  # (B, P, C)
+        else:
+            large = after_first_conv(self.large, _first_edge_conv(self.large, features, idx))
+            large = large.max(2).values  # (B, P, C)
         fuse_weight = self.fuse[0].matrix  # (C, 2C): [small part | large part]
-        half = small.shape[-1]
+        half = large.shape[-1]
         per_point = F.linear(large, fuse_weight[:, half:], self.fuse[0].bias)  # (B, P, C)
-        fused = F.linear(small, fuse_weight[:, :half]) + per_point[:, :, None]
+        small_idx = idx[..., : self.k2]
+        if kernel:
+            fuse = (self.fuse, fuse_weight[:, :half], per_point)
+            return _train_branch(self.small, [fuse], features, small_idx.contiguous())
+        small = after_first_conv(self.small, _first_edge_conv(self.small, features, small_idx))
+        fused = F.linear(small, fuse_weight[:, :half]) + per_point[:, :, None]  # (B, P, k2, C)
         return after_first_conv(nn.Sequential(self.fuse), fused).max(2).values  # (B, P, C)
 
 
@@ -322,6 +341,63 @@ def _edge_maps(affine: tuple[Tensor, Tensor | None], features: Tensor) -> tuple[
     per_neighbor = F.linear(features, neighbor_map)
     per_center = F.linear(features, weight[:, channels:] - neighbor_map, bias)
     return per_neighbor, per_center
+
+
+def _bfloat16_autocast() -> bool:
+    """Whether CPU autocast to bfloat16 is on."""
+    return torch.is_autocast_enabled("cpu") and torch.get_autocast_dtype("cpu") == torch.bfloat16
+
+
+def _train_branch(
+    mlp: nn.Sequential,
+    extra: list[tuple["PointConv", Tensor, Tensor]],
+    features: Tensor,
+    idx: Tensor,
+) -> Tensor:
+    """One EdgeConv branch in training mode on ``edge_mlp_max_train``: the PointConvs of ``mlp``
+    (the first on ``[f_j - f_i, f_i]``, split into its per-point terms), then each ``(layer,
+    weight, shift)`` of ``extra``: a PointConv whose product is ``weight`` (a part of its matrix)
+    plus the per-point ``shift`` (the rest of its input's contribution, and its bias); max over
+    the k edges of ``idx``.
+
+    Shapes: features (B, P, C), idx (B, P, k), shifts (B, P, C_out) -> (B, P, C_out).
+    """
+    first, *rest = mlp
+    batch, points, _ = features.shape
+    per_neighbor, per_center = _edge_maps((first[0].matrix, first[0].bias), features)
+    weights = [layer[0].matrix for layer in rest] + [weight for _, weight, _ in extra]
+    shifts = [
+        None if layer[0].bias is None else layer[0].bias.expand(batch, points, -1) for layer in rest
+    ] + [shift for _, _, shift in extra]
+    norms = [layer[1] for layer in (first, *rest, *(layer for layer, _, _ in extra))]
+    result = edge_mlp_max_train(
+        per_neighbor,
+        per_center,
+        idx,
+        weights,
+        shifts,
+        [norm.weight for norm in norms],
+        [norm.bias for norm in norms],
+        norms[0].eps,
+        first[2].negative_slope,
+    )
+    edges = idx.numel()
+    with torch.no_grad():
+        for norm, mean, variance in zip(norms, result.means, result.variances, strict=True):
+            _update_running_statistics(norm, mean, variance, edges)
+    return result.out
+
+
+def _update_running_statistics(
+    norm: nn.modules.batchnorm._BatchNorm, mean: Tensor, variance: Tensor, count: int
+) -> None:
+    """What a BatchNorm's training forward does to its running averages, from the batch mean
+    and biased variance of ``count`` rows (the running variance takes the unbiased one)."""
+    momentum = norm.momentum
+    unbiased = variance * (count / max(count - 1, 1))
+    norm.running_mean.lerp_(mean.to(norm.running_mean.dtype), momentum)
+    norm.running_var.lerp_(unbiased.to(norm.running_var.dtype), momentum)
+    norm.num_batches_tracked.add_(1)
 
 
 def _first_edge_conv(mlp: nn.Sequential, features: Tensor, idx: Tensor) -> Tensor:

@@ -1,5 +1,5 @@
 """The graphfit operators: kNN queries and patch extraction on a cloud, feature-space kNN graphs
-(and the fused edge MLP of inference) and jet fitting.
+(and the fused edge MLPs of inference and training) and jet fitting.
 
 Each is a C++ torch operator (namespace ``graphfit``) with a pure-PyTorch twin in
 :mod:`graphfit.ops.reference`. Importing this package loads the operator library
@@ -12,6 +12,7 @@ import torch  # noqa: F401  (libtorch must be loaded before the operator library
 
 from graphfit import _C  # noqa: F401  (registers the graphfit:: operators)
 from graphfit.ops._edge_mlp import edge_mlp_max
+from graphfit.ops._edge_mlp_train import EdgeMlpStatistics, edge_mlp_max_train
 from graphfit.ops._feature_knn import feature_knn
 from graphfit.ops._jet import (
     MAX_JET_ORDER,
@@ -33,7 +34,9 @@ __all__ = [
     "KDTree",
     "Knn",
     "Patches",
+    "EdgeMlpStatistics",
     "edge_mlp_max",
+    "edge_mlp_max_train",
     "extract_patches",
     "feature_knn",
     "jet_coefficient_count",

@@ -13,6 +13,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from graphfit.ops._edge_mlp_train import EdgeMlpStatistics
 from graphfit.ops._jet import JetFit, jet_coefficient_count, jet_monomials
 from graphfit.ops._patches import Knn, Patches
 
@@ -151,6 +152,41 @@ def edge_mlp_max_ref(
     for weight, shift in zip(weights, shifts, strict=True):
         hidden = F.leaky_relu(hidden @ weight.T + shift[:, :, None], negative_slope)
     return hidden.amax(2)
+
+
+def edge_mlp_max_train_ref(
+    per_neighbor: Tensor,
+    per_center: Tensor,
+    idx: Tensor,
+    weights: list[Tensor],
+    shifts: list[Tensor | None],
+    gammas: list[Tensor],
+    betas: list[Tensor],
+    eps: float,
+    negative_slope: float,
+) -> EdgeMlpStatistics:
+    """Twin of :func:`graphfit.ops.edge_mlp_max_train`: the (B, P, k, C) pre-activations written
+    out, BatchNorm from their batch statistics, differentiable by autograd."""
+    batch, points, k = idx.shape
+    flat = idx.reshape(batch, points * k, 1).expand(-1, -1, per_neighbor.shape[2])
+    gathered = per_neighbor.gather(1, flat).view(batch, points, k, -1)  # (B, P, k, C_0)
+    pre_activation = gathered + per_center[:, :, None]
+    means, variances = [], []
+    for layer, (gamma, beta) in enumerate(zip(gammas, betas, strict=True)):
+        rows = pre_activation.reshape(-1, pre_activation.shape[-1])
+        mean, variance = rows.mean(0), rows.var(0, correction=0)
+        means.append(mean.detach())
+        variances.append(variance.detach())
+        normalised = (pre_activation - mean) * torch.rsqrt(variance + eps)
+        hidden = F.leaky_relu(gamma * normalised + beta, negative_slope)
+        if layer == len(weights):
+            break
+        # In the weight's dtype, as the kernel multiplies (bfloat16 weights round the inputs).
+        weight = weights[layer]
+        pre_activation = (hidden.to(weight.dtype) @ weight.T).to(hidden.dtype)
+        if shifts[layer] is not None:
+            pre_activation = pre_activation + shifts[layer][:, :, None]
+    return EdgeMlpStatistics(hidden.amax(2), means, variances)
 
 
 def _evaluate(gamma: Tensor, u: Tensor, v: Tensor, order: int, derivative: str = "") -> Tensor:
