@@ -94,25 +94,15 @@ def test_gradcheck(generator):
     assert torch.autograd.gradcheck(function, tuple(inputs), atol=1e-7)
 
 
-def at_one_and_two_threads(args):
-    """Outputs and gradients at 1 and at 2 threads (the caller's setting restored)."""
-    previous = torch.get_num_threads()
-    results = []
-    try:
-        for threads in (1, 2):
-            torch.set_num_threads(threads)
-            inputs = leaves(args)
-            out = edge_mlp_max_train(*args, EPS, SLOPE).out
-            results.append([out, *torch.autograd.grad(out.sum(), inputs)])
-    finally:
-        torch.set_num_threads(previous)
-    return results
-
-
-def test_independent_of_thread_count(generator):
+def test_independent_of_thread_count(generator, thread_counts):
     args = make_inputs(generator, torch.float32, batch=9, points=64, widths=(32, 32, 32), k=10)
-    single, double = at_one_and_two_threads(args)
-    for a, b in zip(single, double, strict=True):
+    results = []
+    for threads in thread_counts:
+        torch.set_num_threads(threads)
+        inputs = leaves(args)
+        out = edge_mlp_max_train(*args, EPS, SLOPE).out
+        results.append([out, *torch.autograd.grad(out.sum(), inputs)])
+    for a, b in zip(*results, strict=True):
         assert torch.equal(a, b)
 
 
