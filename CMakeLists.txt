@@ -36,10 +36,12 @@ Python_add_library(_C MODULE WITH_SOABI
   csrc/jet_fit_backward.cpp)
 target_include_directories(_C PRIVATE csrc)
 # Only libtorch (not libtorch_python) is needed: the ops register through TORCH_LIBRARY.
-target_link_libraries(_C PRIVATE torch Eigen3::Eigen nanoflann::nanoflann)
+# OpenMP: at::parallel_for's OpenMP backend is inline in ATen's headers (ParallelOpenMP.h), so
+# without it every kernel's parallel loop compiles to a serial one. libgomp resolves to the copy
+# that torch has already loaded (same soname), so there is one thread pool.
+find_package(OpenMP REQUIRED COMPONENTS CXX)
+target_link_libraries(_C PRIVATE torch Eigen3::Eigen nanoflann::nanoflann OpenMP::OpenMP_CXX)
 target_compile_definitions(_C PRIVATE EIGEN_DONT_PARALLELIZE)
-# `#pragma omp simd` only: threads come from at::parallel_for, so no OpenMP runtime is linked.
-target_compile_options(_C PRIVATE -fopenmp-simd)
 # The training kernels' selects (leaky ReLU, its derivative, the max-pool) vectorise only where
 # gcc may evaluate both sides of a comparison: floating-point operations are assumed not to trap.
 set_source_files_properties(csrc/edge_mlp_train.cpp PROPERTIES COMPILE_OPTIONS -fno-trapping-math)

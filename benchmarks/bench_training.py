@@ -26,21 +26,23 @@ and AMX, 2026-12-15; rates from one run of this script, see the README):
   matrix products fused into generated loops, forward and backward: "compiled" against "eager";
 - bfloat16 autocast where the CPU has AMX/AVX-512 BF16 (``precision="auto"``): the matrix
   products on the bfloat16 units, the per-edge tensors at half the bytes;
-- the C++ ``graphfit::edge_mlp_max_train`` (float32 on the CPU, the default there outside
-  bfloat16 autocast): each EdgeConv branch's gather, BatchNorms, activations, second products
-  and max-pool, forward and hand-written backward, 32 points at a time in cache, the first
-  layer's BatchNorm backward folded into per-point sums (no pass of its own, no saved tensor),
-  compiled with ``-fno-trapping-math`` so that its selects vectorise: "compiled, float32" against
-  "compiled, float32, tensor form".
+- the C++ ``graphfit::edge_mlp_max_train`` (the default on the CPU): each EdgeConv branch's
+  gather, BatchNorms, activations, second products and max-pool, forward and hand-written
+  backward, 32 points at a time in cache, the first layer's BatchNorm backward folded into
+  per-point sums (no pass of its own, no saved tensor), compiled with ``-fno-trapping-math`` so
+  that its selects vectorise, its products in bfloat16 under bfloat16 autocast: "compiled"
+  against "compiled, tensor form";
+- OpenMP linked again (at::parallel_for's OpenMP loop is inline in ATen's headers: built with
+  ``-fopenmp-simd`` only, every graphfit operator ran on one thread).
 
 Measured in one run, every other process stopped (2026-12-15, 2 cores of an Intel Xeon with
 AVX-512 and AMX, x86-64-v3 build; ``--presets small``), patches/s at 1 / 2 threads: as written
-29.1 / 48.8; eager float32 (kernel) 106.3 / 138.1; compiled float32 (kernel) 129.4 / 154.6 (4.45x
-/ 3.17x, 32.8% / 20.1% of the float32 matmul rate); compiled float32, tensor form 89.0 / 138.9;
-eager bfloat16 75.4 / 133.2; compiled bfloat16 (tensor form) 113.7 / 183.5; compiled bfloat16 on
-the kernel (its products in bfloat16 on at::mm, 640 by 64 by 64, the rest in float32) 116.2 /
-126.1: small bfloat16 products pay oneDNN's per-call cost, and the route stays the tensor form
-under bfloat16 autocast.
+28.6 / 49.9; eager float32 106.5 / 189.3; compiled float32 125.0 / 206.1 (4.37x / 4.13x, 31.5% /
+27.2% of the float32 matmul rate); compiled float32, tensor form 88.8 / 130.8; eager bfloat16
+74.5 / 133.0; compiled bfloat16 119.8 / 213.4 (1.04x float32 at 2 threads); compiled bfloat16,
+tensor form 115.1 / 181.2. Gradient cosine with float32's on the shipped weights: 0.25 for the
+compiled bfloat16 step, 0.49 for its tensor form (the BatchNorm backwards cancel in bfloat16
+products); the training campaign runs in float32, which costs 3% here.
 
 Before that kernel, where the compiled float32 step's time went (torch.profiler with Inductor's
 kernel profile, small preset, batch 64, 1 thread, tensor form, 0.84 s a step): matrix products 33%
@@ -123,18 +125,16 @@ class TrainingPath:
 
 def paths(compiled: bool) -> list[TrainingPath]:
     """The model as written, then graphfit's path eager and (``compiled``) compiled, in float32
-    and, where the CPU has it natively, bfloat16; compiled, each precision also on the graph
-    layers' other route (the C++ kernel in float32 by default, the tensor form in bfloat16)."""
+    and, where the CPU has it natively, bfloat16; compiled, each precision also with the graph
+    layers as tensor operations instead of the C++ kernel."""
     precisions = ["float32", "bfloat16"] if native_bfloat16() else ["float32"]
     rows = [TrainingPath("as written (reference ops), float32", True, False, "float32")]
     for precision in precisions:
         rows.append(TrainingPath(f"graphfit eager, {precision}", False, False, precision))
         if compiled:
             rows.append(TrainingPath(f"graphfit compiled, {precision}", False, True, precision))
-            other = precision == "bfloat16"  # the kernel where the default is the tensor form
-            route = "kernel" if other else "tensor form"
-            name = f"  compiled, {precision}, {route}"
-            rows.append(TrainingPath(name, False, True, precision, training_kernel=other))
+            name = f"  compiled, {precision}, tensor form"
+            rows.append(TrainingPath(name, False, True, precision, training_kernel=False))
     return rows
 
 

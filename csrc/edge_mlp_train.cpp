@@ -6,6 +6,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <memory>
 #include <string>
 #include <vector>
 
@@ -23,7 +24,7 @@ constexpr int64_t kPointsPerBlock = 32;
 
 // A row-major (rows, cols) block as a tensor on the same memory, for at::mm: the products run in
 // the BLAS that torch dispatches at run time (AVX-512 or AMX where the CPU has them), whatever this
-// file was compiled for; inside at::parallel_for they run on the calling thread.
+// file was compiled for; inside at::parallel_for they run on the calling worker thread.
 template <typename T>
 at::Tensor as_tensor(const T* data, int64_t rows, int64_t cols) {
   return at::from_blob(const_cast<T*>(data), {rows, cols},
@@ -43,6 +44,13 @@ void multiply_transposed(at::Tensor& out, const at::Tensor& x, const at::Tensor&
   } else {
     out.copy_(at::mm(in_product_dtype(x, weight), weight.t()));
   }
+}
+
+// n values, not initialised: for arrays that are written in full, or zeroed patch by patch, inside
+// a parallel loop (their pages are then first touched by the threads that use them).
+template <typename T>
+std::unique_ptr<T[]> uninitialised(int64_t n) {
+  return std::unique_ptr<T[]>(new T[n]);
 }
 
 // A layer's BatchNorm in training mode as the per-channel affine map u = scale z + shift, from
@@ -209,7 +217,7 @@ void forward(const EdgeMlp<T>& mlp, const std::vector<at::Tensor>& gammas,
   std::vector<Normalisation<T>> norms;
   // The last layer's extreme pre-activation per point and channel (max, or min where gamma < 0):
   // the activation and the normalisation are monotone per channel.
-  std::vector<T> extremes(batch * points * out_width);
+  const std::unique_ptr<T[]> extremes = uninitialised<T>(batch * points * out_width);
   std::vector<T> last_sign(out_width);
   const T* last_gamma = gammas.back().data_ptr<T>();
   for (int64_t c = 0; c < out_width; ++c) last_sign[c] = last_gamma[c] >= T(0) ? T(1) : T(-1);
@@ -221,6 +229,9 @@ void forward(const EdgeMlp<T>& mlp, const std::vector<at::Tensor>& gammas,
     const int64_t width = mlp.widths[l];
     std::vector<double> sums(batch * width, 0.0), squares(batch * width, 0.0);
     at::parallel_for(0, batch, 1, [&](int64_t begin, int64_t end) {
+      // The products below run on worker threads, whose dispatch state is the default one: they
+      // skip autograd as the calling thread does.
+      const at::AutoDispatchBelowADInplaceOrView below_autograd;
       std::vector<T> gathered(kPointsPerBlock * k * mlp.widths[0]);
       std::vector<T> x(kPointsPerBlock * k * mlp.widest());
       std::vector<T> scratch;
@@ -255,7 +266,7 @@ void forward(const EdgeMlp<T>& mlp, const std::vector<at::Tensor>& gammas,
           // The extreme of each channel over each point's edges, channels side by side.
           for (int64_t p = 0; p < count; ++p) {
             const int64_t point = b * points + first + p;
-            T* best = extremes.data() + point * width;
+            T* best = extremes.get() + point * width;
             int64_t* arg = argmax_data + point * width;
             const T* edge = z + p * k * width;
 #pragma omp simd
@@ -290,7 +301,7 @@ void forward(const EdgeMlp<T>& mlp, const std::vector<at::Tensor>& gammas,
     }
     norms.emplace_back(means[l], variances[l], gammas[l], betas[l], eps);
   }
-  mlp.activate(layers, extremes.data(), batch * points, norms.back(), out.data_ptr<T>());
+  mlp.activate(layers, extremes.get(), batch * points, norms.back(), out.data_ptr<T>());
 }
 
 // The first layer's gradient, folded: dz_0 = scale du_0 + (z_0 - mean) z_slope + offset is linear
@@ -298,20 +309,25 @@ void forward(const EdgeMlp<T>& mlp, const std::vector<at::Tensor>& gammas,
 // those of du_0 and z_0 - mean, accumulated (without dz_0) in the pass that makes du_0.
 template <typename T>
 struct FirstLayerSums {
-  std::vector<T> du_into, z_into;  // (B P, C_0): sums over the edges whose neighbour is j
-  std::vector<T> du_out, z_out;    // (B P, C_0): sums over the k edges of point i
-  std::vector<int64_t> in_degree;  // (B P): edges whose neighbour is j
+  std::unique_ptr<T[]> du_into, z_into;  // (B P, C_0): sums over the edges whose neighbour is j
+  std::unique_ptr<T[]> du_out, z_out;    // (B P, C_0): sums over the k edges of point i
+  std::unique_ptr<int64_t[]> in_degree;  // (B P): edges whose neighbour is j
 
   explicit FirstLayerSums(const EdgeMlp<T>& mlp)
-      : du_into(mlp.batch * mlp.points * mlp.widths[0], T(0)),
-        z_into(du_into.size(), T(0)),
-        du_out(du_into.size(), T(0)),
-        z_out(du_into.size(), T(0)),
-        in_degree(mlp.batch * mlp.points, 0) {
-    for (int64_t point = 0; point < mlp.batch * mlp.points; ++point) {
-      const int64_t patch_start = point / mlp.points * mlp.points;
-      for (int64_t n = 0; n < mlp.k; ++n) ++in_degree[patch_start + mlp.idx[point * mlp.k + n]];
+      : du_into(uninitialised<T>(mlp.batch * mlp.points * mlp.widths[0])),
+        z_into(uninitialised<T>(mlp.batch * mlp.points * mlp.widths[0])),
+        du_out(uninitialised<T>(mlp.batch * mlp.points * mlp.widths[0])),
+        z_out(uninitialised<T>(mlp.batch * mlp.points * mlp.widths[0])),
+        in_degree(uninitialised<int64_t>(mlp.batch * mlp.points)) {}
+
+  // Zeroes patch b's sums and counts its points' in-degrees: by the thread that adds to them.
+  void start_patch(const EdgeMlp<T>& mlp, int64_t b) {
+    const int64_t first = b * mlp.points, end = (b + 1) * mlp.points, width = mlp.widths[0];
+    for (T* sums : {du_into.get(), z_into.get(), du_out.get(), z_out.get()}) {
+      std::fill(sums + first * width, sums + end * width, T(0));
     }
+    std::fill(in_degree.get() + first, in_degree.get() + end, 0);
+    for (int64_t e = first * mlp.k; e < end * mlp.k; ++e) ++in_degree[first + mlp.idx[e]];
   }
 
   // Adds a block's du_0 (or nothing, for du = nullptr) and z_0 (count k, C_0) rows.
@@ -320,12 +336,12 @@ struct FirstLayerSums {
     const int64_t width = mlp.widths[0], k = mlp.k;
     for (int64_t p = 0; p < count; ++p) {
       const int64_t i = b * mlp.points + first + p;
-      T* du_i = du_out.data() + i * width;
-      T* z_i = z_out.data() + i * width;
+      T* du_i = du_out.get() + i * width;
+      T* z_i = z_out.get() + i * width;
       for (int64_t n = 0; n < k; ++n) {
         const int64_t j = b * mlp.points + mlp.idx[i * k + n];
         const T* z = z0 + (p * k + n) * width;
-        T* z_j = z_into.data() + j * width;
+        T* z_j = z_into.get() + j * width;
 #pragma omp simd
         for (int64_t c = 0; c < width; ++c) {
           const T centred = z[c] - mean[c];
@@ -334,7 +350,7 @@ struct FirstLayerSums {
         }
         if (du == nullptr) continue;
         const T* d = du + (p * k + n) * width;
-        T* du_j = du_into.data() + j * width;
+        T* du_j = du_into.get() + j * width;
 #pragma omp simd
         for (int64_t c = 0; c < width; ++c) {
           du_j[c] += d[c];
@@ -361,7 +377,7 @@ void backward(const EdgeMlp<T>& mlp, const at::Tensor& grad_out, const at::Tenso
   const T* grad_out_data = grad_out.data_ptr<T>();
 
   // The last layer's du lives on the argmax edges only: du there, and its BatchNorm sums.
-  std::vector<T> sparse(batch * points * out_width);
+  const std::unique_ptr<T[]> sparse = uninitialised<T>(batch * points * out_width);
   std::vector<double> beta_sums(batch * out_width, 0.0), gamma_sums(batch * out_width, 0.0);
   {
     const Normalisation<T>& norm = norms[layers];
@@ -412,17 +428,21 @@ void backward(const EdgeMlp<T>& mlp, const at::Tensor& grad_out, const at::Tenso
     const T* inv_std_below = norm_below.inv_std.data();
     T* dense_data = dense.defined() ? dense.data_ptr<T>() : nullptr;
     const int64_t dense_width = dense.defined() ? dense.size(1) : 0;
-    std::vector<T> weight_partials(batch * width * below);
+    const std::unique_ptr<T[]> weight_partials = uninitialised<T>(batch * width * below);
     std::vector<double> next_beta(batch * below, 0.0), next_gamma(batch * below, 0.0);
     T* shift_grad = grad_shifts[l - 1].data_ptr<T>();
     at::parallel_for(0, batch, 1, [&](int64_t begin, int64_t end) {
+      // The products below run on worker threads, whose dispatch state is the default one: they
+      // skip autograd as the calling thread does.
+      const at::AutoDispatchBelowADInplaceOrView below_autograd;
       std::vector<T> gathered(block_rows * mlp.widths[0]), x(block_rows * below);
       std::vector<T> dz(block_rows * width), dx(block_rows * below), scratch;
       std::vector<T> normalised(block_rows * below);
       for (int64_t b = begin; b < end; ++b) {
-        at::Tensor weight_partial = as_tensor<T>(weight_partials.data() + b * width * below,
+        at::Tensor weight_partial = as_tensor<T>(weight_partials.get() + b * width * below,
                                                  width, below);
         weight_partial.zero_();
+        if (l == 1) first_layer.start_patch(mlp, b);
         for (int64_t first = 0; first < points; first += kPointsPerBlock) {
           const int64_t count = std::min(kPointsPerBlock, points - first);
           const int64_t rows = count * k;
@@ -479,6 +499,10 @@ void backward(const EdgeMlp<T>& mlp, const at::Tensor& grad_out, const at::Tenso
           }
           // du_{l-1} = dx act'(u_{l-1}): 1 where x = act(u) > 0, the slope elsewhere (as torch's
           // leaky ReLU); its BatchNorm sums.
+          // (Local copies of the captured values: gcc vectorises the loop on them.)
+          const T leak = slope;
+          const T* centre = mean_below;
+          const T* inv_std = inv_std_below;
           for (int64_t r = 0; r < rows; ++r) {
             const T* xr = x.data() + r * below;
             const T* zr = z_below + r * below;
@@ -486,8 +510,8 @@ void backward(const EdgeMlp<T>& mlp, const at::Tensor& grad_out, const at::Tenso
             T* zhat_du = normalised.data() + r * below;
 #pragma omp simd
             for (int64_t c = 0; c < below; ++c) {
-              d[c] *= xr[c] > T(0) ? T(1) : slope;
-              zhat_du[c] = d[c] * (zr[c] - mean_below[c]) * inv_std_below[c];
+              d[c] *= xr[c] > T(0) ? T(1) : leak;
+              zhat_du[c] = d[c] * (zr[c] - centre[c]) * inv_std[c];
             }
           }
           add_column_sums(dx.data(), rows, below, scratch, next_beta.data() + b * below, nullptr);
@@ -521,6 +545,7 @@ void backward(const EdgeMlp<T>& mlp, const at::Tensor& grad_out, const at::Tenso
     at::parallel_for(0, batch, 1, [&](int64_t begin, int64_t end) {
       std::vector<T> gathered(block_rows * width);
       for (int64_t b = begin; b < end; ++b) {
+        first_layer.start_patch(mlp, b);
         for (int64_t first = 0; first < points; first += kPointsPerBlock) {
           const int64_t count = std::min(kPointsPerBlock, points - first);
           mlp.gather(b, first, count, gathered.data());
@@ -542,16 +567,23 @@ void backward(const EdgeMlp<T>& mlp, const at::Tensor& grad_out, const at::Tenso
   T* gn = grad_neighbor.data_ptr<T>();
   T* gc = grad_center.data_ptr<T>();
   const T* scale = norms[0].scale.data();
-  for (int64_t point = 0; point < batch * points; ++point) {
-    const T degree = static_cast<T>(first_layer.in_degree[point]);
-    for (int64_t c = 0; c < width; ++c) {
-      const int64_t e = point * width + c;
-      gn[e] = scale[c] * first_layer.du_into[e] + gradient.z_slope[c] * first_layer.z_into[e] +
-              degree * gradient.offset[c];
-      gc[e] = scale[c] * first_layer.du_out[e] + gradient.z_slope[c] * first_layer.z_out[e] +
-              static_cast<T>(k) * gradient.offset[c];
+  const T* z_slope = gradient.z_slope.data();
+  const T* offset = gradient.offset.data();
+  at::parallel_for(0, batch * points, points, [&](int64_t begin, int64_t end) {
+    for (int64_t point = begin; point < end; ++point) {
+      const T degree = static_cast<T>(first_layer.in_degree[point]);
+      const T* du_into = first_layer.du_into.get() + point * width;
+      const T* z_into = first_layer.z_into.get() + point * width;
+      const T* du_out = first_layer.du_out.get() + point * width;
+      const T* z_out = first_layer.z_out.get() + point * width;
+#pragma omp simd
+      for (int64_t c = 0; c < width; ++c) {
+        gn[point * width + c] = scale[c] * du_into[c] + z_slope[c] * z_into[c] + degree * offset[c];
+        gc[point * width + c] =
+            scale[c] * du_out[c] + z_slope[c] * z_out[c] + static_cast<T>(k) * offset[c];
+      }
     }
-  }
+  });
 }
 
 std::vector<at::Tensor> contiguous(at::TensorList tensors) {

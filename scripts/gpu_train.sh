@@ -39,9 +39,11 @@ if [ -f .gpu/run/last_state.pt ]; then
   cp .gpu/run/last_state.pt .gpu/run/best.pt "runs/$CAMPAIGN/"
   resume="--resume runs/$CAMPAIGN"
 fi
+# precision=auto: bfloat16 on the GPU (the CPU campaign runs in float32 on its C++ kernel).
 # shellcheck disable=SC2086
 python3 -m graphfit train --config "configs/$CAMPAIGN.toml" $resume --set device=cuda \
-  --set num_threads=16 --set max_hours="$HOURS" --set checkpoint_every="2 minutes" \
+  --set precision=auto --set num_threads=16 --set max_hours="$HOURS" \
+  --set checkpoint_every="2 minutes" \
   --quiet 2>&1 | tee "$OUT/train.log"
 cp "runs/$CAMPAIGN/last_state.pt" "runs/$CAMPAIGN/best.pt" "runs/$CAMPAIGN/last.pt" "$OUT/"
 tail -n 400 "runs/$CAMPAIGN/train_log.csv" > "$OUT/train_log_tail.csv"

@@ -192,7 +192,7 @@ def test_a_training_layer_on_the_kernel_equals_its_tensor_form(dtype, generator)
         torch.testing.assert_close(mine, theirs, msg=name, **tolerance)
 
 
-def test_a_training_layer_picks_the_kernel_on_the_cpu_outside_bfloat16_autocast(monkeypatch):
+def test_a_training_layer_trains_on_the_kernel_on_the_cpu(monkeypatch):
     calls = []
     original = layers_module.edge_mlp_max_train
     monkeypatch.setattr(
@@ -204,7 +204,10 @@ def test_a_training_layer_picks_the_kernel_on_the_cpu_outside_bfloat16_autocast(
     assert len(calls) == 2  # one per branch
     with torch.autocast("cpu", dtype=torch.bfloat16):
         layer(features)
-    assert len(calls) == 2
+    assert len(calls) == 4
+    layer.training_kernel = False
+    layer(features)
+    assert len(calls) == 4
 
 
 def test_empty_batch(generator):

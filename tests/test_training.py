@@ -312,14 +312,21 @@ def test_shipped_configs_load():
     # The campaign: cosine cycles of 21, 42, 84, 168 and 336 epochs end exactly with the run,
     # at 9.75M patches (10M with the shipped model's 0.5M before)
     campaign = load_train_config(CONFIGS / "campaign.toml")
-    assert (campaign.lr_schedule, campaign.precision, campaign.compile) == ("cosine", "auto", True)
+    assert (campaign.lr_schedule, campaign.precision, campaign.compile) == (
+        "cosine",
+        "float32",
+        True,
+    )
     assert campaign.epochs == sum(campaign.lr_cycle_epochs * 2**cycle for cycle in range(5))
     length = run_length(campaign, 39 * len(TRAINING_SETTINGS))
     assert 9.7e6 < length.total_steps * campaign.batch_size < 9.8e6
-    # Its second phase differs only in the patches (and where it writes)
+    # Its experiment differs only in the patches (and where it writes; it ran in bfloat16, before
+    # the campaign moved to float32)
     second = load_train_config(CONFIGS / "campaign_auto.toml")
     assert (campaign.patch_support, second.patch_support) == ("fixed", "auto")
-    assert dataclasses.replace(second, patch_support="fixed", out_dir=campaign.out_dir) == campaign
+    assert (second.precision, campaign.precision) == ("auto", "float32")
+    fixed = dataclasses.replace(second, patch_support="fixed", out_dir=campaign.out_dir)
+    assert dataclasses.replace(fixed, precision=campaign.precision) == campaign
     paper = load_train_config(CONFIGS / "paper.toml")
     assert paper.model == GraphFitConfig.paper() and paper.device == "cuda"
     assert run_length(paper, 32) == (125, 75_000, (25_000, 62_500))

@@ -256,9 +256,8 @@ class MultiScaleGraphLayer(nn.Module):
       splits into a per-edge and a per-point part. What is left per edge (gather, BatchNorm on
       the batch's statistics, activations, second convs, fuse conv, max-pools) runs, on the
       CPU, in the C++ ``edge_mlp_max_train`` and its backward, one call per branch, a few
-      points at a time in cache; elsewhere, and under bfloat16 autocast (where
-      ``torch.compile``'s fused loops over bfloat16 edge tensors measured faster,
-      benchmarks/bench_training.py), as tensor operations on the gathered maps' results.
+      points at a time in cache (its products in bfloat16 under bfloat16 autocast); elsewhere
+      as tensor operations on the gathered maps' results (which ``torch.compile`` fuses).
     - fused inference (``graphfit.nn.fused.for_inference``): the decomposed form with BatchNorm
       folded into the convs and every per-edge step in the C++ ``edge_mlp_max``: no per-edge
       tensor is written to memory.
@@ -314,7 +313,7 @@ class MultiScaleGraphLayer(nn.Module):
         kernel or as tensor operations."""
         kernel = self.training_kernel
         if kernel is None:
-            kernel = features.device.type == "cpu" and not _bfloat16_autocast()
+            kernel = features.device.type == "cpu"
         if kernel:
             large = _train_branch(self.large, [], features, idx)  # (B, P, C)
         else:
@@ -341,11 +340,6 @@ def _edge_maps(affine: tuple[Tensor, Tensor | None], features: Tensor) -> tuple[
     per_neighbor = F.linear(features, neighbor_map)
     per_center = F.linear(features, weight[:, channels:] - neighbor_map, bias)
     return per_neighbor, per_center
-
-
-def _bfloat16_autocast() -> bool:
-    """Whether CPU autocast to bfloat16 is on."""
-    return torch.is_autocast_enabled("cpu") and torch.get_autocast_dtype("cpu") == torch.bfloat16
 
 
 def _train_branch(
