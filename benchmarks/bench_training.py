@@ -42,7 +42,7 @@ AVX-512 and AMX, x86-64-v3 build; ``--presets small``), patches/s at 1 / 2 threa
 74.5 / 133.0; compiled bfloat16 119.8 / 213.4 (1.04x float32 at 2 threads); compiled bfloat16,
 tensor form 115.1 / 181.2. Gradient cosine with float32's on the shipped weights: 0.25 for the
 compiled bfloat16 step, 0.49 for its tensor form (the BatchNorm backwards cancel in bfloat16
-products); the training campaign runs in float32, which costs 3% here.
+products); the training campaign runs in float32, 7% slower in its loop (174 against 186).
 
 Before that kernel, where the compiled float32 step's time went (torch.profiler with Inductor's
 kernel profile, small preset, batch 64, 1 thread, tensor form, 0.84 s a step): matrix products 33%
