@@ -142,6 +142,16 @@ def test_graphfit_ops_loads_torch_then_the_operator_library():
     assert done.stdout.strip() == "graphfit::jet_fit", done.stderr
 
 
+def test_the_operator_library_runs_its_parallel_loops_on_openmp():
+    """at::parallel_for's OpenMP loop is inline in ATen's headers: a library built without
+    OpenMP (``-fopenmp-simd`` alone) compiles it to a serial loop and every operator runs on one
+    thread whatever torch.set_num_threads says. Built with it, the library imports libgomp's
+    parallel-region entry."""
+    import graphfit.ops  # noqa: F401, PLC0415 (loads torch, then the library)
+
+    assert b"GOMP_parallel" in Path(sys.modules["graphfit._C"].__file__).read_bytes()
+
+
 def test_every_public_name_resolves_on_first_use():
     # In a fresh interpreter, where no test has imported the submodules already.
     code = (
