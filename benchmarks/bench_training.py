@@ -42,7 +42,7 @@ AVX-512 and AMX, x86-64-v3 build; ``--presets small``), patches/s at 1 / 2 threa
 74.5 / 133.0; compiled bfloat16 119.8 / 213.4 (1.04x float32 at 2 threads); compiled bfloat16,
 tensor form 115.1 / 181.2. Gradient cosine with float32's on the shipped weights: 0.25 for the
 compiled bfloat16 step, 0.49 for its tensor form (the BatchNorm backwards cancel in bfloat16
-products); the training campaign runs in float32, 7% slower in its loop (174 against 186).
+products); the training campaign runs in float32, as fast in its loop (179-184 against 182).
 Where its time goes now (torch.profiler, compiled float32, 2 threads): matrix products 41%
 (aten::mm 30%, mostly the kernel's 640-row blocks of C = 32 or 64, addmm 6%, the weight
 gradients' addmm_ 5%), the kernel's own loops 27% (backward 19%, forward 8%), Inductor's loops
