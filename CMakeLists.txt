@@ -32,6 +32,7 @@ Python_add_library(_C MODULE WITH_SOABI
   csrc/feature_knn.cpp
   csrc/edge_mlp.cpp
   csrc/edge_mlp_train.cpp
+  csrc/edge_mlp_train_backward.cpp
   csrc/jet_fit.cpp
   csrc/jet_fit_backward.cpp)
 target_include_directories(_C PRIVATE csrc)
@@ -44,7 +45,8 @@ target_link_libraries(_C PRIVATE torch Eigen3::Eigen nanoflann::nanoflann OpenMP
 target_compile_definitions(_C PRIVATE EIGEN_DONT_PARALLELIZE)
 # The training kernels' selects (leaky ReLU, its derivative, the max-pool) vectorise only where
 # gcc may evaluate both sides of a comparison: floating-point operations are assumed not to trap.
-set_source_files_properties(csrc/edge_mlp_train.cpp PROPERTIES COMPILE_OPTIONS -fno-trapping-math)
+set_source_files_properties(csrc/edge_mlp_train.cpp csrc/edge_mlp_train_backward.cpp
+  PROPERTIES COMPILE_OPTIONS -fno-trapping-math)
 
 if(GRAPHFIT_DEBUG)
   target_compile_options(_C PRIVATE -O0 -g)
