@@ -332,7 +332,8 @@ edge_mlp_max_train_backward_cpu(const at::Tensor& grad_out, const at::Tensor& pe
   detail::check_shape(grad_out, kBackwardOp, "grad_out", {batch, points, widths.back()},
                       "(B, P, C_L)");
   const at::TensorOptions options = per_neighbor.options();
-  at::Tensor grad_neighbor = at::zeros_like(per_neighbor, at::MemoryFormat::Contiguous);
+  // Written in full by the first layer's folded sums (no scatter into them any more).
+  at::Tensor grad_neighbor = at::empty_like(per_neighbor, at::MemoryFormat::Contiguous);
   at::Tensor grad_center = at::empty_like(per_center, at::MemoryFormat::Contiguous);
   std::vector<at::Tensor> grad_weights, grad_shifts, grad_gammas, grad_betas;
   for (size_t l = 0; l < widths.size(); ++l) {
@@ -346,6 +347,7 @@ edge_mlp_max_train_backward_cpu(const at::Tensor& grad_out, const at::Tensor& pe
     for (auto* list : {&grad_weights, &grad_shifts, &grad_gammas, &grad_betas}) {
       for (at::Tensor& tensor : *list) tensor.zero_();
     }
+    grad_neighbor.zero_();
     grad_center.zero_();
     return {grad_neighbor, grad_center, grad_weights, grad_shifts, grad_gammas, grad_betas};
   }
