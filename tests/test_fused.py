@@ -124,6 +124,26 @@ def test_max_over_points_is_the_pooled_layer(negative_slope, generator, monkeypa
     torch.testing.assert_close(folded.max_over_points(wanting), expected)
 
 
+def test_max_over_points_under_autocast_pools_in_its_dtype(generator, monkeypatch):
+    """Under bfloat16 autocast the chunked pooling runs in bfloat16 (no (B, P, C_out) output, no
+    fallback): it gives bfloat16, within two bfloat16 roundings of the pooled layer's own
+    autocast output (the bias is added after the max, so rounded once more)."""
+    monkeypatch.setattr(fused_module, "POOLING_ROWS", 30)
+    layer = PointConv(16, 24).eval()
+    with torch.no_grad():
+        layer[1].running_mean.copy_(torch.randn(24, generator=generator))
+    folded = FoldedPointConv(layer)
+    features = torch.randn(7, 10, 16, generator=generator)
+    calls = []
+    monkeypatch.setattr(FoldedPointConv, "forward", lambda self, x: calls.append(x) or x)
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        pooled = folded.max_over_points(features)
+        expected = layer(features).amax(1)
+    assert not calls  # the chunked route, not self(features)
+    assert pooled.dtype == expected.dtype == torch.bfloat16
+    two_roundings = 2 * 2.0**-8 * expected.float().abs().amax()
+    assert (pooled.float() - expected.float()).abs().max() <= two_roundings
+
 def test_folded_affine_is_the_conv_then_batch_norm(generator):
     norm = torch.nn.BatchNorm1d(4).double().eval()
     with torch.no_grad():

@@ -83,19 +83,21 @@ class FoldedPointConv(nn.Sequential):
 
         It never holds the (B, P, C_out) output: the bias is added after the max (``max_p (W
         x_p) + c``), the activation (non-decreasing) commutes with the max, and the product runs
-        a few patches at a time (:data:`POOLING_ROWS`) into one reused buffer. Under autocast,
-        for features that require grad, or after a decreasing activation, it is
-        ``self(features).max(1).values``.
+        a few patches at a time (:data:`POOLING_ROWS`) into one reused buffer. Under autocast
+        the products, the max and the bias run in autocast's dtype, as the layer's ``linear``
+        would (the bias is rounded once more, after the max). For features that require grad,
+        or after a decreasing activation, it is ``self(features).max(1).values``.
         """
         decreasing = any(isinstance(m, nn.LeakyReLU) and m.negative_slope < 0 for m in self)
         if (
-            _autocast_enabled(features.device)
-            or (torch.is_grad_enabled() and features.requires_grad)
-            or decreasing  # the activation would not commute with the max
-        ):
+            torch.is_grad_enabled() and features.requires_grad
+        ) or decreasing:  # the activation would not commute with the max
             return self(features).max(1).values
         conv = self[0]
-        weight = conv.matrix
+        weight, bias = conv.matrix, conv.bias
+        if _autocast_enabled(features.device):
+            dtype = torch.get_autocast_dtype(features.device.type)
+            features, weight, bias = features.to(dtype), weight.to(dtype), bias.to(dtype)
         batch, points, channels = features.shape
         per_chunk = max(1, POOLING_ROWS // points)
         products = features.new_empty(min(batch, per_chunk) * points, weight.shape[0])
@@ -107,7 +109,7 @@ class FoldedPointConv(nn.Sequential):
             torch.amax(
                 rows.view(chunk.shape[0], points, -1), 1, out=pooled[start : start + len(chunk)]
             )
-        pooled += conv.bias
+        pooled += bias
         for activation in list(self)[1:]:
             pooled = activation(pooled)
         return pooled
