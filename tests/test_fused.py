@@ -144,6 +144,7 @@ def test_max_over_points_under_autocast_pools_in_its_dtype(generator, monkeypatc
     two_roundings = 2 * 2.0**-8 * expected.float().abs().amax()
     assert (pooled.float() - expected.float()).abs().max() <= two_roundings
 
+
 def test_folded_affine_is_the_conv_then_batch_norm(generator):
     norm = torch.nn.BatchNorm1d(4).double().eval()
     with torch.no_grad():
