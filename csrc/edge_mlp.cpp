@@ -10,6 +10,7 @@
 #include <cstdint>
 #include <cmath>
 #include <string>
+#include <type_traits>
 
 #include "checks.h"
 
@@ -61,9 +62,10 @@ at::Tensor with_contiguous_channels(const at::Tensor& tensor) {
 }
 
 template <typename scalar_t>
-void run(const at::Tensor& per_neighbor, const at::Tensor& per_center, const at::Tensor& idx,
-         const std::vector<at::Tensor>& weights, const std::vector<at::Tensor>& shifts,
-         scalar_t negative_slope, at::Tensor& out) {
+void run_on_eigen(const at::Tensor& per_neighbor, const at::Tensor& per_center,
+                  const at::Tensor& idx, const std::vector<at::Tensor>& weights,
+                  const std::vector<at::Tensor>& shifts, scalar_t negative_slope,
+                  at::Tensor& out) {
   const int64_t batch = idx.size(0);
   const int64_t points = idx.size(1);
   const int64_t k = idx.size(2);
@@ -146,6 +148,7 @@ void run(const at::Tensor& per_neighbor, const at::Tensor& per_center, const at:
 // bfloat16 <-> float32 on the raw bits, written so that gcc vectorises the loops around them
 // (c10::BFloat16's conversions branch per value). Rounding is to nearest even; NaN stays NaN.
 inline float widen(uint16_t value) { return std::bit_cast<float>(static_cast<uint32_t>(value) << 16); }
+inline float widen(float value) { return value; }
 
 inline uint16_t narrow(float value) {
   const uint32_t bits = std::bit_cast<uint32_t>(value);
@@ -153,19 +156,37 @@ inline uint16_t narrow(float value) {
   return value != value ? uint16_t{0x7FC0} : static_cast<uint16_t>(rounded >> 16);
 }
 
+// A float32 value as stored in a buffer of storage_t: float32 itself, or bfloat16's bits.
+template <typename storage_t>
+storage_t stored(float value) {
+  if constexpr (std::is_same_v<storage_t, float>) {
+    return value;
+  } else {
+    return narrow(value);
+  }
+}
+
 inline float leaky(float value, float negative_slope) {
   return std::max(value, 0.0f) + negative_slope * std::min(value, 0.0f);
 }
 
-// bfloat16: the products run in at::mm (oneDNN: AMX tiles or AVX-512 BF16 where the CPU has
-// them) on (block points * k, C) bfloat16 buffers that stay in cache; the gathers, sums,
-// activations and maxima run in float32 in vectorised loops between them. A block is larger than
-// in float32 so that each product has thousands of rows, enough for oneDNN to run near its peak.
-constexpr int64_t kBfloat16PointsPerBlock = 256;
+// Points per block of the at::mm route: each product has thousands of rows, enough for oneDNN
+// or the BLAS to run near its peak, while a block's two buffers stay in L2 (2.6 MB at k = 20,
+// C = 64 in bfloat16). Measured on the small preset's layers (2 threads, AVX-512 with AMX): 256
+// points ran fastest in bfloat16; in float32 64 and 128 did, 5-15% faster than 16, 32 or 256.
+template <typename storage_t>
+constexpr int64_t kPointsPerProductBlock = std::is_same_v<storage_t, float> ? 64 : 256;
 
-void run_bfloat16(const at::Tensor& per_neighbor, const at::Tensor& per_center,
-                  const at::Tensor& idx, const std::vector<at::Tensor>& weights,
-                  const std::vector<at::Tensor>& shifts, float negative_slope, at::Tensor& out) {
+// The at::mm route, for bfloat16 (storage_t = uint16_t, its bits) and float32 on CPUs with wider
+// vectors than the build's (see use_product_route): the products run in at::mm (oneDNN's AMX or
+// AVX-512 BF16 kernels, the BLAS's AVX-512 ones, chosen at run time) on (block points * k, C)
+// buffers of storage_t; the gathers, sums, activations and maxima run in float32 in vectorised
+// loops between them, each layer's activations stored as storage_t.
+template <typename storage_t>
+void run_on_products(const at::Tensor& per_neighbor, const at::Tensor& per_center,
+                     const at::Tensor& idx, const std::vector<at::Tensor>& weights,
+                     const std::vector<at::Tensor>& shifts, float negative_slope, at::Tensor& out) {
+  constexpr int64_t kBlock = kPointsPerProductBlock<storage_t>;
   const int64_t batch = idx.size(0);
   const int64_t points = idx.size(1);
   const int64_t k = idx.size(2);
@@ -177,48 +198,52 @@ void run_bfloat16(const at::Tensor& per_neighbor, const at::Tensor& per_center,
     transposed.push_back(weight.t());
   }
   const int64_t widest = *std::max_element(widths.begin(), widths.end());
-  const auto bits = [](const at::Tensor& tensor) {
-    return PointRows<uint16_t>{reinterpret_cast<const uint16_t*>(tensor.data_ptr()),
-                               tensor.stride(0), tensor.stride(1)};
+  const auto rows_of = [](const at::Tensor& tensor) {
+    return PointRows<storage_t>{reinterpret_cast<const storage_t*>(tensor.data_ptr()),
+                                tensor.stride(0), tensor.stride(1)};
   };
-  const PointRows<uint16_t> neighbor = bits(per_neighbor);
-  const PointRows<uint16_t> center = bits(per_center);
-  std::vector<PointRows<uint16_t>> shift_rows;
-  for (const at::Tensor& shift : shifts) shift_rows.push_back(bits(shift));
+  const PointRows<storage_t> neighbor = rows_of(per_neighbor);
+  const PointRows<storage_t> center = rows_of(per_center);
+  std::vector<PointRows<storage_t>> shift_rows;
+  for (const at::Tensor& shift : shifts) shift_rows.push_back(rows_of(shift));
   const int64_t* idx_data = idx.data_ptr<int64_t>();
-  uint16_t* out_data = reinterpret_cast<uint16_t*>(out.data_ptr());
+  storage_t* out_data = reinterpret_cast<storage_t*>(out.data_ptr());
   const int64_t out_width = widths.back();
   const bool pool_last_product = layers > 0 && negative_slope >= 0;
 
-  at::parallel_for(0, batch * points, kBfloat16PointsPerBlock, [&](int64_t begin, int64_t end) {
-    const at::Tensor input_buffer =
-        at::empty({kBfloat16PointsPerBlock * k * widest}, per_neighbor.options());
+  // Over whole blocks, so that each product's rows, and so its rounding, do not depend on the
+  // thread count.
+  const int64_t total = batch * points;
+  const int64_t blocks = (total + kBlock - 1) / kBlock;
+  at::parallel_for(0, blocks, 1, [&](int64_t begin_block, int64_t end_block) {
+    const at::Tensor input_buffer = at::empty({kBlock * k * widest}, per_neighbor.options());
     const at::Tensor product_buffer = at::empty_like(input_buffer);
     std::vector<float> pooled(widest);
-    for (int64_t first = begin; first < end; first += kBfloat16PointsPerBlock) {
-      const int64_t count = std::min(kBfloat16PointsPerBlock, end - first);
+    for (int64_t first = begin_block * kBlock; first < std::min(end_block * kBlock, total);
+         first += kBlock) {
+      const int64_t count = std::min(kBlock, total - first);
       const int64_t rows = count * k;
-      // A (rows, width) contiguous view of a buffer, and its bits.
+      // A (rows, width) contiguous view of a buffer, and its elements.
       const auto block = [rows](const at::Tensor& buffer, int64_t width) {
         return buffer.narrow(0, 0, rows * width).view({rows, width});
       };
       const auto data = [](const at::Tensor& tensor) {
-        return reinterpret_cast<uint16_t*>(tensor.data_ptr());
+        return reinterpret_cast<storage_t*>(tensor.data_ptr());
       };
-      const auto point_row = [&](const PointRows<uint16_t>& tensor, int64_t point) {
+      const auto point_row = [&](const PointRows<storage_t>& tensor, int64_t point) {
         return tensor.row((first + point) / points, (first + point) % points);
       };
       at::Tensor input = block(input_buffer, widths[0]);
-      uint16_t* activations = data(input);
+      storage_t* activations = data(input);
       for (int64_t p = 0; p < count; ++p) {
-        const uint16_t* c = point_row(center, p);
+        const storage_t* c = point_row(center, p);
         const int64_t b = (first + p) / points;
         const int64_t* neighbors = idx_data + (first + p) * k;
         for (int64_t n = 0; n < k; ++n) {
-          const uint16_t* f = neighbor.row(b, neighbors[n]);
-          uint16_t* row = activations + (p * k + n) * widths[0];
+          const storage_t* f = neighbor.row(b, neighbors[n]);
+          storage_t* row = activations + (p * k + n) * widths[0];
           for (int64_t ch = 0; ch < widths[0]; ++ch) {
-            row[ch] = narrow(leaky(widen(f[ch]) + widen(c[ch]), negative_slope));
+            row[ch] = stored<storage_t>(leaky(widen(f[ch]) + widen(c[ch]), negative_slope));
           }
         }
       }
@@ -227,18 +252,18 @@ void run_bfloat16(const at::Tensor& per_neighbor, const at::Tensor& per_center,
         width = widths[l + 1];
         at::Tensor product = block(product_buffer, width);
         at::mm_out(product, input, transposed[l]);
-        const uint16_t* values = data(product);
-        if (pool_last_product && l == layers - 1) {  // as in run(): pool, then shift and activate
+        const storage_t* values = data(product);
+        if (pool_last_product && l == layers - 1) {  // as in run_on_eigen: pool, shift, activate
           for (int64_t p = 0; p < count; ++p) {
             std::fill(pooled.begin(), pooled.begin() + width, -INFINITY);
             for (int64_t n = 0; n < k; ++n) {
-              const uint16_t* row = values + (p * k + n) * width;
+              const storage_t* row = values + (p * k + n) * width;
               for (int64_t ch = 0; ch < width; ++ch) pooled[ch] = std::max(pooled[ch], widen(row[ch]));
             }
-            const uint16_t* shift = point_row(shift_rows[l], p);
-            uint16_t* target = out_data + (first + p) * out_width;
+            const storage_t* shift = point_row(shift_rows[l], p);
+            storage_t* target = out_data + (first + p) * out_width;
             for (int64_t ch = 0; ch < width; ++ch) {
-              target[ch] = narrow(leaky(pooled[ch] + widen(shift[ch]), negative_slope));
+              target[ch] = stored<storage_t>(leaky(pooled[ch] + widen(shift[ch]), negative_slope));
             }
           }
           break;
@@ -246,12 +271,12 @@ void run_bfloat16(const at::Tensor& per_neighbor, const at::Tensor& per_center,
         input = block(input_buffer, width);
         activations = data(input);
         for (int64_t p = 0; p < count; ++p) {
-          const uint16_t* shift = point_row(shift_rows[l], p);
+          const storage_t* shift = point_row(shift_rows[l], p);
           for (int64_t n = 0; n < k; ++n) {
             const int64_t offset = (p * k + n) * width;
             for (int64_t ch = 0; ch < width; ++ch) {
-              activations[offset + ch] =
-                  narrow(leaky(widen(values[offset + ch]) + widen(shift[ch]), negative_slope));
+              activations[offset + ch] = stored<storage_t>(
+                  leaky(widen(values[offset + ch]) + widen(shift[ch]), negative_slope));
             }
           }
         }
@@ -260,14 +285,27 @@ void run_bfloat16(const at::Tensor& per_neighbor, const at::Tensor& per_center,
       for (int64_t p = 0; p < count; ++p) {
         std::fill(pooled.begin(), pooled.begin() + width, -INFINITY);
         for (int64_t n = 0; n < k; ++n) {
-          const uint16_t* row = activations + (p * k + n) * width;
+          const storage_t* row = activations + (p * k + n) * width;
           for (int64_t ch = 0; ch < width; ++ch) pooled[ch] = std::max(pooled[ch], widen(row[ch]));
         }
-        uint16_t* target = out_data + (first + p) * out_width;
-        for (int64_t ch = 0; ch < width; ++ch) target[ch] = narrow(pooled[ch]);
+        storage_t* target = out_data + (first + p) * out_width;
+        for (int64_t ch = 0; ch < width; ++ch) target[ch] = stored<storage_t>(pooled[ch]);
       }
     }
   });
+}
+
+// float32 runs on at::mm where the CPU has vectors wider than the build's: Eigen's products are
+// compiled for x86-64-v3 (AVX2), the BLAS picks AVX-512 at run time. Measured on the small
+// preset's layers (B = 256, C = 64, 2 threads, AVX-512 with AMX): 29-30 ms a call against 41-43
+// on Eigen. On AVX2 CPUs Eigen's blocks of 16 points stay (tuned there).
+bool use_product_route_for_float32() {
+#if defined(__x86_64__) && !defined(__AVX512F__)
+  static const bool wider = __builtin_cpu_supports("avx512f");
+  return wider;
+#else
+  return false;
+#endif
 }
 
 void check_inputs(const at::Tensor& per_neighbor, const at::Tensor& per_center,
@@ -335,12 +373,17 @@ at::Tensor edge_mlp_max_cpu(const at::Tensor& per_neighbor, const at::Tensor& pe
     shift_list.push_back(with_contiguous_channels(shifts[l]));
   }
   if (per_neighbor.scalar_type() == at::kBFloat16) {
-    run_bfloat16(neighbor, center, neighbors, weight_list, shift_list,
-                 static_cast<float>(negative_slope), out);
+    run_on_products<uint16_t>(neighbor, center, neighbors, weight_list, shift_list,
+                              static_cast<float>(negative_slope), out);
+    return out;
+  }
+  if (per_neighbor.scalar_type() == at::kFloat && use_product_route_for_float32()) {
+    run_on_products<float>(neighbor, center, neighbors, weight_list, shift_list,
+                           static_cast<float>(negative_slope), out);
     return out;
   }
   AT_DISPATCH_FLOATING_TYPES(per_neighbor.scalar_type(), kOp, [&] {
-    run<scalar_t>(neighbor, center, neighbors, weight_list, shift_list,
+    run_on_eigen<scalar_t>(neighbor, center, neighbors, weight_list, shift_list,
                   static_cast<scalar_t>(negative_slope), out);
   });
   return out;
