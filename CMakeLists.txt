@@ -5,7 +5,8 @@ option(GRAPHFIT_DEBUG "Build the operators with -O0 -g" OFF)
 # The instruction set of the operators (gcc's -march): x86-64-v3 (AVX2 and FMA, every x86-64
 # server CPU since 2013-2015) by default, so that a wheel runs on any of them; "native" tunes for
 # the building CPU only; "x86-64" runs on any x86-64 CPU, with edge_mlp_max's float32 products
-# 2.4x slower (README, Build). graphfit._C refuses to load on a CPU without what it was built for.
+# on CPUs without AVX-512 (Eigen's, vectorised at compile time) 2.4x slower (README, Build).
+# graphfit._C refuses to load on a CPU without what it was built for.
 set(GRAPHFIT_ARCH "x86-64-v3" CACHE STRING "gcc -march value of the operators, or native")
 
 set(CMAKE_CXX_STANDARD 20)

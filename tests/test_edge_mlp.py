@@ -86,6 +86,22 @@ def test_independent_of_thread_count(generator):
     assert torch.equal(single, double)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_independent_of_the_batch_around_a_patch(dtype, generator):
+    """A patch's output is bitwise the same alone, in part of the batch or in all of it (blocks of
+    the product route and of Eigen's then hold other points): estimate_normals' float32 results
+    do not depend on how patches are batched."""
+    args = make_inputs(generator, dtype, batch=37, points=50, widths=(32, 32, 32), k=10)
+    full = edge_mlp_max(*args, SLOPE)
+    per_neighbor, per_center, idx, weights, shifts = args
+    for start, stop in ((3, 4), (5, 20), (1, 37)):
+        part = edge_mlp_max(
+            per_neighbor[start:stop], per_center[start:stop], idx[start:stop], weights,
+            [s[start:stop] for s in shifts], SLOPE,
+        )  # fmt: skip
+        assert torch.equal(part, full[start:stop]), (start, stop)
+
+
 @pytest.mark.parametrize("widths", [(12,), (12, 16), (64, 64, 64), (5, 33, 3, 9)])
 @pytest.mark.parametrize("slope", [SLOPE, -0.5])
 def test_bfloat16_matches_reference_within_its_rounding(widths, slope, generator):
