@@ -177,11 +177,97 @@ inline float leaky(float value, float negative_slope) {
 template <typename storage_t>
 constexpr int64_t kPointsPerProductBlock = std::is_same_v<storage_t, float> ? 64 : 256;
 
+// The elementwise loops of the at::mm route are compiled twice, for the build's instruction set
+// and for AVX-512 (x86-64-v4), and the loader picks one per CPU (gcc's function multi-versioning):
+// a wheel for AVX2 CPUs gets 16 lanes and AVX-512's 32-to-16-bit packing where the CPU has them.
+#if defined(__x86_64__) && defined(__GNUC__) && !defined(__AVX512F__)
+#define GRAPHFIT_AVX512_CLONES __attribute__((target_clones("default", "arch=x86-64-v4")))
+#else
+#define GRAPHFIT_AVX512_CLONES
+#endif
+
+// The points of a block: `count` consecutive points of the flattened (B * P) range from `first`,
+// with k edges each, point p's edge n in row p * k + n of the block's buffers.
+struct BlockSpan {
+  int64_t first;
+  int64_t count;
+  int64_t points;
+  int64_t k;
+
+  int64_t batch_of(int64_t p) const { return (first + p) / points; }
+  int64_t point_of(int64_t p) const { return (first + p) % points; }
+};
+
+// The first layer of a block: row p * k + n = act(per_neighbor[b, j] + per_center[b, i]) for
+// point i = point_of(p) and its neighbour j = idx[b, i, n], in `width` channels.
+template <typename storage_t>
+GRAPHFIT_AVX512_CLONES void activate_first_layer(const PointRows<storage_t>& neighbor,
+                                                 const PointRows<storage_t>& center,
+                                                 const int64_t* idx, const BlockSpan& span,
+                                                 int64_t width, float negative_slope,
+                                                 storage_t* rows) {
+  for (int64_t p = 0; p < span.count; ++p) {
+    const int64_t b = span.batch_of(p);
+    const storage_t* c = center.row(b, span.point_of(p));
+    const int64_t* neighbors = idx + (span.first + p) * span.k;
+    for (int64_t n = 0; n < span.k; ++n) {
+      const storage_t* f = neighbor.row(b, neighbors[n]);
+      storage_t* row = rows + (p * span.k + n) * width;
+      for (int64_t ch = 0; ch < width; ++ch) {
+        row[ch] = stored<storage_t>(leaky(widen(f[ch]) + widen(c[ch]), negative_slope));
+      }
+    }
+  }
+}
+
+// A later layer of a block: rows = act(products + the shift of the row's point), `width`
+// channels.
+template <typename storage_t>
+GRAPHFIT_AVX512_CLONES void shift_and_activate(const storage_t* products,
+                                               const PointRows<storage_t>& shift,
+                                               const BlockSpan& span, int64_t width,
+                                               float negative_slope, storage_t* rows) {
+  for (int64_t p = 0; p < span.count; ++p) {
+    const storage_t* s = shift.row(span.batch_of(p), span.point_of(p));
+    for (int64_t n = 0; n < span.k; ++n) {
+      const int64_t offset = (p * span.k + n) * width;
+      for (int64_t ch = 0; ch < width; ++ch) {
+        rows[offset + ch] =
+            stored<storage_t>(leaky(widen(products[offset + ch]) + widen(s[ch]), negative_slope));
+      }
+    }
+  }
+}
+
+// Each point's maximum over its k rows into out's row p (`width` channels); with a shift (the
+// last product pooled before it, see run_on_eigen) act(maximum + shift) instead.
+template <typename storage_t>
+GRAPHFIT_AVX512_CLONES void pool_block(const storage_t* rows, const PointRows<storage_t>* shift,
+                                       const BlockSpan& span, int64_t width,
+                                       float negative_slope, float* pooled, storage_t* out) {
+  for (int64_t p = 0; p < span.count; ++p) {
+    std::fill(pooled, pooled + width, -INFINITY);
+    for (int64_t n = 0; n < span.k; ++n) {
+      const storage_t* row = rows + (p * span.k + n) * width;
+      for (int64_t ch = 0; ch < width; ++ch) pooled[ch] = std::max(pooled[ch], widen(row[ch]));
+    }
+    storage_t* target = out + p * width;
+    if (shift == nullptr) {
+      for (int64_t ch = 0; ch < width; ++ch) target[ch] = stored<storage_t>(pooled[ch]);
+      continue;
+    }
+    const storage_t* s = shift->row(span.batch_of(p), span.point_of(p));
+    for (int64_t ch = 0; ch < width; ++ch) {
+      target[ch] = stored<storage_t>(leaky(pooled[ch] + widen(s[ch]), negative_slope));
+    }
+  }
+}
+
 // The at::mm route, for bfloat16 (storage_t = uint16_t, its bits) and float32 on CPUs with wider
-// vectors than the build's (see use_product_route): the products run in at::mm (oneDNN's AMX or
-// AVX-512 BF16 kernels, the BLAS's AVX-512 ones, chosen at run time) on (block points * k, C)
-// buffers of storage_t; the gathers, sums, activations and maxima run in float32 in vectorised
-// loops between them, each layer's activations stored as storage_t.
+// vectors than the build's (see use_product_route_for_float32): the products run in at::mm
+// (oneDNN's AMX or AVX-512 BF16 kernels, the BLAS's AVX-512 ones, chosen at run time) on
+// (block points * k, C) buffers of storage_t; the gathers, sums, activations and maxima run in
+// float32 in the vectorised loops above, each layer's activations stored as storage_t.
 template <typename storage_t>
 void run_on_products(const at::Tensor& per_neighbor, const at::Tensor& per_center,
                      const at::Tensor& idx, const std::vector<at::Tensor>& weights,
@@ -221,8 +307,8 @@ void run_on_products(const at::Tensor& per_neighbor, const at::Tensor& per_cente
     std::vector<float> pooled(widest);
     for (int64_t first = begin_block * kBlock; first < std::min(end_block * kBlock, total);
          first += kBlock) {
-      const int64_t count = std::min(kBlock, total - first);
-      const int64_t rows = count * k;
+      const BlockSpan span{first, std::min(kBlock, total - first), points, k};
+      const int64_t rows = span.count * k;
       // A (rows, width) contiguous view of a buffer, and its elements.
       const auto block = [rows](const at::Tensor& buffer, int64_t width) {
         return buffer.narrow(0, 0, rows * width).view({rows, width});
@@ -230,66 +316,25 @@ void run_on_products(const at::Tensor& per_neighbor, const at::Tensor& per_cente
       const auto data = [](const at::Tensor& tensor) {
         return reinterpret_cast<storage_t*>(tensor.data_ptr());
       };
-      const auto point_row = [&](const PointRows<storage_t>& tensor, int64_t point) {
-        return tensor.row((first + point) / points, (first + point) % points);
-      };
+      storage_t* target = out_data + first * out_width;
       at::Tensor input = block(input_buffer, widths[0]);
-      storage_t* activations = data(input);
-      for (int64_t p = 0; p < count; ++p) {
-        const storage_t* c = point_row(center, p);
-        const int64_t b = (first + p) / points;
-        const int64_t* neighbors = idx_data + (first + p) * k;
-        for (int64_t n = 0; n < k; ++n) {
-          const storage_t* f = neighbor.row(b, neighbors[n]);
-          storage_t* row = activations + (p * k + n) * widths[0];
-          for (int64_t ch = 0; ch < widths[0]; ++ch) {
-            row[ch] = stored<storage_t>(leaky(widen(f[ch]) + widen(c[ch]), negative_slope));
-          }
-        }
-      }
-      int64_t width = widths[0];
+      activate_first_layer(neighbor, center, idx_data, span, widths[0], negative_slope,
+                           data(input));
       for (int64_t l = 0; l < layers; ++l) {
-        width = widths[l + 1];
-        at::Tensor product = block(product_buffer, width);
+        at::Tensor product = block(product_buffer, widths[l + 1]);
         at::mm_out(product, input, transposed[l]);
-        const storage_t* values = data(product);
-        if (pool_last_product && l == layers - 1) {  // as in run_on_eigen: pool, shift, activate
-          for (int64_t p = 0; p < count; ++p) {
-            std::fill(pooled.begin(), pooled.begin() + width, -INFINITY);
-            for (int64_t n = 0; n < k; ++n) {
-              const storage_t* row = values + (p * k + n) * width;
-              for (int64_t ch = 0; ch < width; ++ch) pooled[ch] = std::max(pooled[ch], widen(row[ch]));
-            }
-            const storage_t* shift = point_row(shift_rows[l], p);
-            storage_t* target = out_data + (first + p) * out_width;
-            for (int64_t ch = 0; ch < width; ++ch) {
-              target[ch] = stored<storage_t>(leaky(pooled[ch] + widen(shift[ch]), negative_slope));
-            }
-          }
+        if (pool_last_product && l == layers - 1) {
+          pool_block(data(product), &shift_rows[l], span, out_width, negative_slope,
+                     pooled.data(), target);
           break;
         }
-        input = block(input_buffer, width);
-        activations = data(input);
-        for (int64_t p = 0; p < count; ++p) {
-          const storage_t* shift = point_row(shift_rows[l], p);
-          for (int64_t n = 0; n < k; ++n) {
-            const int64_t offset = (p * k + n) * width;
-            for (int64_t ch = 0; ch < width; ++ch) {
-              activations[offset + ch] = stored<storage_t>(
-                  leaky(widen(values[offset + ch]) + widen(shift[ch]), negative_slope));
-            }
-          }
-        }
+        input = block(input_buffer, widths[l + 1]);
+        shift_and_activate(data(product), shift_rows[l], span, widths[l + 1], negative_slope,
+                           data(input));
       }
-      if (pool_last_product) continue;
-      for (int64_t p = 0; p < count; ++p) {
-        std::fill(pooled.begin(), pooled.begin() + width, -INFINITY);
-        for (int64_t n = 0; n < k; ++n) {
-          const storage_t* row = activations + (p * k + n) * width;
-          for (int64_t ch = 0; ch < width; ++ch) pooled[ch] = std::max(pooled[ch], widen(row[ch]));
-        }
-        storage_t* target = out_data + (first + p) * out_width;
-        for (int64_t ch = 0; ch < width; ++ch) target[ch] = stored<storage_t>(pooled[ch]);
+      if (!pool_last_product) {
+        pool_block<storage_t>(data(input), nullptr, span, out_width, negative_slope,
+                              pooled.data(), target);
       }
     }
   });
