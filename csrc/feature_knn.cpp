@@ -91,6 +91,36 @@ scalar_t key_bound(const scalar_t* keys, int64_t count, int64_t rank) {
   return *std::max_element(smallest[depth - 1], smallest[depth - 1] + kLanes);
 }
 
+// Up to this many candidates (those under key_bound, about twice the rank), a row's nearest are
+// ranked by counting: a candidate's place in the order (key, index) is the number of candidates
+// with a smaller key plus those with an equal key and a lower index, branch-free comparisons that
+// vectorise, where NearestCandidates' insertions mispredict a branch per shifted key. Beyond it
+// (k > 65, where the bound bounds nothing, or heavy ties) the quadratic count would lose.
+// Measured at 1 thread (AVX-512 CPU, AVX2 build): k = 20 of 128 points, B = 256, C = 32, 42-43 ->
+// 31-35 ms a call; the paper preset's k = 40 of 500, B = 32, C = 64, 85-88 -> 74-75 ms.
+constexpr int64_t kMaxRankedCandidates = 128;
+
+// Writes the `count` nearest of `candidates` (keys and point indices, in increasing index order,
+// at least `count` of them) into out, nearest first, ties by index.
+template <typename scalar_t>
+void rank_candidates(const scalar_t* keys, const int64_t* indices, int64_t candidates,
+                     int64_t count, NearestCandidates<scalar_t>& nearest, int64_t* out) {
+  if (candidates > kMaxRankedCandidates) {
+    nearest.clear();
+    for (int64_t c = 0; c < candidates; ++c) nearest.offer(keys[c], indices[c]);
+    std::copy(nearest.indices().begin(), nearest.indices().end(), out);
+    return;
+  }
+  for (int64_t c = 0; c < candidates; ++c) {
+    const scalar_t key = keys[c];
+    int32_t rank = 0;
+    for (int64_t m = 0; m < candidates; ++m) {
+      rank += static_cast<int32_t>((keys[m] < key) | ((keys[m] == key) & (m < c)));
+    }
+    if (rank < count) out[rank] = indices[c];
+  }
+}
+
 template <typename scalar_t>
 void find_neighbors(const at::Tensor& features, int64_t k, at::Tensor& idx) {
   const int64_t batch = features.size(0);
@@ -106,9 +136,14 @@ void find_neighbors(const at::Tensor& features, int64_t k, at::Tensor& idx) {
   at::parallel_for(0, batch * points, kRowsPerTask, [&](int64_t begin, int64_t end) {
     NearestCandidates<scalar_t> nearest(k - 1);  // the point itself comes first, not kept here
     std::vector<scalar_t> keys((points + kLanes - 1) / kLanes * kLanes, kInfinity<scalar_t>);
+    std::vector<scalar_t> candidate_keys(points);
+    std::vector<int64_t> candidate_indices(points);
     for (int64_t row = begin; row < end; ++row) {
       const int64_t b = row / points;
       const int64_t i = row % points;
+      int64_t* out = idx_data + row * k;
+      out[0] = i;
+      if (k == 1) continue;
       const scalar_t* g = gram_data + row * points;
       const scalar_t* norms = norm_data + b * points;
       for (int64_t j = 0; j < points; ++j) {
@@ -119,13 +154,14 @@ void find_neighbors(const at::Tensor& features, int64_t k, at::Tensor& idx) {
       }
       keys[i] = kInfinity<scalar_t>;  // i is not its own candidate (it goes first)
       const scalar_t bound = key_bound(keys.data(), static_cast<int64_t>(keys.size()), k - 1);
-      nearest.clear();
+      int64_t candidates = 0;  // the keys under the bound, compacted without a branch
       for (int64_t j = 0; j < points; ++j) {
-        if (j != i && keys[j] <= bound) nearest.offer(keys[j], j);
+        candidate_keys[candidates] = keys[j];
+        candidate_indices[candidates] = j;
+        candidates += (keys[j] <= bound) & (j != i);
       }
-      int64_t* out = idx_data + row * k;
-      out[0] = i;
-      std::copy(nearest.indices().begin(), nearest.indices().end(), out + 1);
+      rank_candidates(candidate_keys.data(), candidate_indices.data(), candidates, k - 1, nearest,
+                      out + 1);
     }
   });
 }

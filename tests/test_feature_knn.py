@@ -27,8 +27,12 @@ def sorted_distances(features, idx):
 
 @pytest.mark.parametrize("dtype", DTYPES)
 @pytest.mark.parametrize(
-    "batch,channels,points,k", [(1, 3, 10, 10), (3, 16, 64, 20), (2, 64, 128, 40), (4, 24, 70, 15)]
-)
+    "batch,channels,points,k",
+    # k = 70 ranks its 199 candidates by insertion (k > 65: the bound bounds nothing, more than
+    # 128 candidates); the others by counting, the last at the paper preset's k = 40 of 500.
+    [(1, 3, 10, 10), (3, 16, 64, 20), (2, 64, 128, 40), (4, 24, 70, 15), (2, 8, 200, 70),
+     (1, 4, 500, 40)],
+)  # fmt: skip
 def test_matches_reference(dtype, batch, channels, points, k, generator):
     features = torch.randn(batch, channels, points, generator=generator, dtype=dtype)
     assert torch.equal(feature_knn(features, k), feature_knn_ref(features, k))
