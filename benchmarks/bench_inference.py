@@ -72,6 +72,9 @@ AGREEMENT_DEG = 0.1
 MATMUL_SIZE = 2048
 # Emulated bfloat16 products run at a few GFLOP/s: a smaller size keeps that comparison short.
 PRECISION_MATMUL_SIZE = 512
+# One product of edge_mlp_max's bfloat16 route on the small preset's second graph layer: a
+# block of 256 points x 20 edges, C = 64 in and out (the ceiling of those layers' rate).
+GRAPH_PRODUCT = (256 * 20, 64, 64)
 BATCH_SIZE = DEFAULT_BATCH_SIZE  # patches of the network-alone rows, as estimate_normals runs
 BATCH_SWEEP = (64, 128, 256, 512, 1024)
 QUICK_BATCH_SWEEP = (64, 256)
@@ -164,7 +167,8 @@ def print_batch_sizes(
 
 
 def print_precisions(threads: int, model: GraphFit, patches: torch.Tensor):
-    """float32 against bfloat16: the matrix products alone, then the network under CPU autocast
+    """float32 against bfloat16: the matrix products alone (square, and of the graph layers'
+    thin shape, which bounds what bfloat16 can buy them), then the network under CPU autocast
     (estimate_normals' ``precision="bfloat16"``) on the same patches, with the angle between its
     normals and the float32 ones. Reduced precision only pays where the CPU has native bfloat16
     arithmetic (AVX-512 BF16 / AMX); elsewhere it is emulated."""
@@ -177,6 +181,13 @@ def print_precisions(threads: int, model: GraphFit, patches: torch.Tensor):
         f"\nmatmul {PRECISION_MATMUL_SIZE}x{PRECISION_MATMUL_SIZE}, CPU capability {capability}: "
         + ", ".join(f"{str(d).removeprefix('torch.')} {r:.1f} GFLOP/s" for d, r in rates.items())
         + f" (bfloat16 / float32 = {rates[torch.bfloat16] / rates[torch.float32]:.2f})"
+    )
+    thin = {dtype: matmul_gflops(threads, dtype, *GRAPH_PRODUCT) for dtype in rates}
+    print(
+        f"the graph layers' products, ({GRAPH_PRODUCT[0]}, {GRAPH_PRODUCT[1]}) @ "
+        f"({GRAPH_PRODUCT[1]}, {GRAPH_PRODUCT[2]}): "
+        + ", ".join(f"{str(d).removeprefix('torch.')} {r:.1f} GFLOP/s" for d, r in thin.items())
+        + f" (bfloat16 / float32 = {thin[torch.bfloat16] / thin[torch.float32]:.2f})"
     )
     network = model.for_inference()
     exact_seconds, exact = timed_forward(network, patches)

@@ -69,17 +69,32 @@ def cpu_description() -> str:
     return f"{cpu} ({' '.join(present) or 'no AVX2'})"
 
 
-def matmul_gflops(threads: int, dtype: torch.dtype, size: int) -> float:
-    """This machine's rate of (size, size) matrix products in ``dtype`` at ``threads``
-    threads (which it leaves set), in GFLOP/s: the yardstick of the network's rates."""
+# How long each matmul rate is measured for, at least.
+MATMUL_SECONDS = 0.2
+
+
+def matmul_gflops(
+    threads: int,
+    dtype: torch.dtype,
+    rows: int,
+    inner: int | None = None,
+    columns: int | None = None,
+) -> float:
+    """This machine's rate of (rows, inner) @ (inner, columns) matrix products in ``dtype`` at
+    ``threads`` threads (which it leaves set), in GFLOP/s: the yardstick of the network's rates.
+    ``inner`` and ``columns`` default to ``rows`` (square products)."""
+    inner = rows if inner is None else inner
+    columns = rows if columns is None else columns
     torch.set_num_threads(threads)
-    a = torch.randn(size, size, dtype=dtype)
-    a @ a
-    repeats = 5
+    a = torch.randn(rows, inner, dtype=dtype)
+    b = torch.randn(inner, columns, dtype=dtype)
+    a @ b
+    repeats = 0
     start = time.perf_counter()
-    for _ in range(repeats):
-        a @ a
-    return 2 * size**3 * repeats / (time.perf_counter() - start) / 1e9
+    while (elapsed := time.perf_counter() - start) < MATMUL_SECONDS or repeats < 3:
+        a @ b
+        repeats += 1
+    return 2 * rows * inner * columns * repeats / elapsed / 1e9
 
 
 def print_environment(dtype: torch.dtype) -> None:
