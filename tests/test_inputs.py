@@ -141,8 +141,14 @@ def test_a_dataframe_with_xyz_columns(tiny_model, cloud):
 
 def test_a_double_model_runs_as_float32(tiny_model, cloud):
     double = copy.deepcopy(tiny_model).double()
-    # the same up to rounding: BatchNorm is folded in float64 before the copy turns float32
-    np.testing.assert_allclose(estimate(cloud, double), estimate(cloud, tiny_model), atol=1e-6)
+    # The same up to rounding: BatchNorm is folded in float64 before the copy turns float32. In
+    # float32 (measured: 1.4e-7 apart); bfloat16 products (precision "auto" on some CPUs) round
+    # the two copies' weights apart where a weight lies near a rounding boundary (0.014 deg).
+    np.testing.assert_allclose(
+        estimate(cloud, double, precision="float32"),
+        estimate(cloud, tiny_model, precision="float32"),
+        atol=1e-6,
+    )
     assert next(double.parameters()).dtype == torch.float64  # the caller's model is untouched
 
 
