@@ -73,8 +73,8 @@ def check_jet_fit_inputs(points: Tensor, weights: Tensor, order: int) -> None:
         _fail(op, f"expected order in [{MIN_JET_ORDER}, {MAX_JET_ORDER}], got {order}")
     _check_finite(op, "points", points)
     _check_finite(op, "weights", weights)
-    if _has_values(weights) and float(weights.min()) < 0:
-        _fail(op, f"expected non-negative weights, got {float(weights.min())}")
+    if _has_values(weights) and (smallest := float(weights.detach().min())) < 0:
+        _fail(op, f"expected non-negative weights, got {smallest}")
 
 
 def check_feature_inputs(op: str, features: Tensor, k: int) -> None:
