@@ -171,8 +171,8 @@ inline float leaky(float value, float negative_slope) {
 }
 
 // Points per block of the at::mm route: each product has thousands of rows, enough for oneDNN
-// or the BLAS to run near its peak, while a block's two buffers stay in L2 (2.6 MB at k = 20,
-// C = 64 in bfloat16). Measured on the small preset's layers (2 threads, AVX-512 with AMX): 256
+// or the BLAS to run near its peak, while a block's two buffers stay in L2 (1.3 MB at k = 20,
+// C = 64 in bfloat16, 0.65 MB in float32). Measured on the small preset's layers (2 threads, AVX-512 with AMX): 256
 // points ran fastest in bfloat16; in float32 64 and 128 did, 5-15% faster than 16, 32 or 256.
 template <typename storage_t>
 constexpr int64_t kPointsPerProductBlock = std::is_same_v<storage_t, float> ? 64 : 256;
@@ -180,7 +180,9 @@ constexpr int64_t kPointsPerProductBlock = std::is_same_v<storage_t, float> ? 64
 // The elementwise loops of the at::mm route are compiled twice, for the build's instruction set
 // and for AVX-512 (x86-64-v4), and the loader picks one per CPU (gcc's function multi-versioning):
 // a wheel for AVX2 CPUs gets 16 lanes and AVX-512's 32-to-16-bit packing where the CPU has them.
-#if defined(__x86_64__) && defined(__GNUC__) && !defined(__AVX512F__)
+// gcc >= 12 only (clang takes no target_clones on templates; "arch=x86-64-v4" is gcc 12's).
+#if defined(__x86_64__) && !defined(__clang__) && defined(__GNUC__) && __GNUC__ >= 12 && \
+    !defined(__AVX512F__)
 #define GRAPHFIT_AVX512_CLONES __attribute__((target_clones("default", "arch=x86-64-v4")))
 #else
 #define GRAPHFIT_AVX512_CLONES
@@ -263,8 +265,8 @@ GRAPHFIT_AVX512_CLONES void pool_block(const storage_t* rows, const PointRows<st
   }
 }
 
-// The at::mm route, for bfloat16 (storage_t = uint16_t, its bits) and float32 on CPUs with wider
-// vectors than the build's (see use_product_route_for_float32): the products run in at::mm
+// The at::mm route, for bfloat16 (storage_t = uint16_t, its bits) and float32 on AVX-512 CPUs
+// under a build without AVX-512 (see use_product_route_for_float32): the products run in at::mm
 // (oneDNN's AMX or AVX-512 BF16 kernels, the BLAS's AVX-512 ones, chosen at run time) on
 // (block points * k, C) buffers of storage_t; the gathers, sums, activations and maxima run in
 // float32 in the vectorised loops above, each layer's activations stored as storage_t.
@@ -340,10 +342,12 @@ void run_on_products(const at::Tensor& per_neighbor, const at::Tensor& per_cente
   });
 }
 
-// float32 runs on at::mm where the CPU has vectors wider than the build's: Eigen's products are
-// compiled for x86-64-v3 (AVX2), the BLAS picks AVX-512 at run time. Measured on the small
+// float32 runs on at::mm where the CPU has AVX-512F and the build does not: Eigen's products are
+// compiled for the build's instruction set (x86-64-v3, AVX2, by default), the BLAS picks AVX-512
+// at run time. (An x86-64 build on an AVX2 CPU stays on Eigen: not measured.) Measured on the small
 // preset's layers (B = 256, C = 64, 2 threads, AVX-512 with AMX): 29-30 ms a call against 41-43
-// on Eigen. On AVX2 CPUs Eigen's blocks of 16 points stay (tuned there).
+// on Eigen (an Intel Xeon; AMD's AVX-512 CPUs not measured). On AVX2 CPUs Eigen's blocks of 16
+// points stay (tuned there).
 bool use_product_route_for_float32() {
 #if defined(__x86_64__) && !defined(__AVX512F__)
   static const bool wider = __builtin_cpu_supports("avx512f");
@@ -429,7 +433,7 @@ at::Tensor edge_mlp_max_cpu(const at::Tensor& per_neighbor, const at::Tensor& pe
   }
   AT_DISPATCH_FLOATING_TYPES(per_neighbor.scalar_type(), kOp, [&] {
     run_on_eigen<scalar_t>(neighbor, center, neighbors, weight_list, shift_list,
-                  static_cast<scalar_t>(negative_slope), out);
+                           static_cast<scalar_t>(negative_slope), out);
   });
   return out;
 }

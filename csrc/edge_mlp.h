@@ -21,9 +21,10 @@ namespace graphfit {
 //   per_neighbor: (B, P, C_0) float32/float64/bfloat16, the per-point part gathered along each
 //                 edge. bfloat16 runs the products in at::mm (oneDNN's bfloat16 kernels), the
 //                 rest in float32 arithmetic, each layer's activations rounded to bfloat16;
-//                 float32 does the same in float32 on CPUs with AVX-512 (the BLAS's kernels are
-//                 chosen at run time, Eigen's at compile time) and multiplies with Eigen
-//                 elsewhere, as float64 does.
+//                 float32 does the same in float32 on AVX-512 CPUs under a build without AVX-512
+//                 (the BLAS's kernels are chosen at run time, Eigen's at compile time; its
+//                 products follow torch.set_float32_matmul_precision, "highest" by default) and
+//                 multiplies with Eigen elsewhere, as float64 does.
 //   per_center:   (B, P, C_0), same dtype, the per-point part added to each of i's edges.
 //   idx:          (B, P, k) int64 in [0, P), k >= 1, e.g. from feature_knn (sliced to k2 <= k1
 //                 for a smaller graph).

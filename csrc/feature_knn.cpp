@@ -31,6 +31,7 @@ constexpr scalar_t kInfinity = std::numeric_limits<scalar_t>::infinity();
 template <typename scalar_t>
 class NearestCandidates {
  public:
+  // capacity >= 1.
   explicit NearestCandidates(int64_t capacity) : keys_(capacity), indices_(capacity) {}
 
   void clear() { size_ = 0; }
@@ -38,7 +39,7 @@ class NearestCandidates {
   // `key` must not be NaN.
   void offer(scalar_t key, int64_t index) {
     const int64_t capacity = static_cast<int64_t>(keys_.size());
-    if (size_ == capacity && (capacity == 0 || !(key < keys_[capacity - 1]))) return;
+    if (size_ == capacity && !(key < keys_[capacity - 1])) return;
     int64_t position = size_ < capacity ? size_++ : capacity - 1;
     // Strictly below: a kept equal key has a smaller index and stays first.
     for (; position > 0 && key < keys_[position - 1]; --position) {
@@ -143,7 +144,6 @@ void find_neighbors(const at::Tensor& features, int64_t k, at::Tensor& idx) {
       const int64_t i = row % points;
       int64_t* out = idx_data + row * k;
       out[0] = i;
-      if (k == 1) continue;
       const scalar_t* g = gram_data + row * points;
       const scalar_t* norms = norm_data + b * points;
       for (int64_t j = 0; j < points; ++j) {
@@ -181,6 +181,9 @@ at::Tensor feature_knn_cpu(const at::Tensor& features, int64_t k) {
   // so channels-last callers ((B, P, C) memory seen as (B, C, P)) pay no copy.
   at::Tensor idx = at::empty({features.size(0), points, k}, features.options().dtype(at::kLong));
   if (idx.numel() == 0) return idx;
+  if (k == 1) {  // each point alone
+    return idx.copy_(at::arange(points, idx.options()).view({1, points, 1}).expand_as(idx));
+  }
   AT_DISPATCH_FLOATING_TYPES(features.scalar_type(), "feature_knn_cpu",
                              [&] { find_neighbors<scalar_t>(features, k, idx); });
   return idx;

@@ -87,11 +87,13 @@ def test_independent_of_thread_count(generator):
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_independent_of_the_batch_around_a_patch(dtype, generator):
+# The small preset's two branches: k2 = 10 with two layers, k1 = 20 with one.
+@pytest.mark.parametrize("widths,k", [((32, 32, 32), 10), ((64, 64), 20)])
+def test_independent_of_the_batch_around_a_patch(dtype, widths, k, generator):
     """A patch's output is bitwise the same alone, in part of the batch or in all of it (blocks of
     the product route and of Eigen's then hold other points): estimate_normals' float32 results
     do not depend on how patches are batched."""
-    args = make_inputs(generator, dtype, batch=37, points=50, widths=(32, 32, 32), k=10)
+    args = make_inputs(generator, dtype, batch=37, points=50, widths=widths, k=k)
     full = edge_mlp_max(*args, SLOPE)
     per_neighbor, per_center, idx, weights, shifts = args
     for start, stop in ((3, 4), (5, 20), (1, 37)):

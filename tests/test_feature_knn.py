@@ -67,6 +67,14 @@ def test_ties_across_the_candidate_bound(k):
     assert torch.equal(feature_knn(features, k), feature_knn_ref(features, k))
 
 
+@pytest.mark.parametrize("k", [5, 20])
+def test_ties_beyond_the_counted_candidates(k):
+    """Two clusters of 150 equal points: each point's 149 ties fall under the bound, more than
+    the search ranks by counting (128), so insertion ranks them, ties by index as well."""
+    features = (torch.arange(300) % 2).double().view(1, 1, 300).expand(2, 3, 300).contiguous()
+    assert torch.equal(feature_knn(features, k), feature_knn_ref(features, k))
+
+
 def test_overflowing_distances_rank_last():
     """Finite float32 features whose distances overflow must not break the selection: points 3
     and 4 (at 1e30 and 2e30) have squared norms and a cross product of inf, so each one's key

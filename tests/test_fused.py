@@ -126,8 +126,9 @@ def test_max_over_points_is_the_pooled_layer(negative_slope, generator, monkeypa
 
 def test_max_over_points_under_autocast_pools_in_its_dtype(generator, monkeypatch):
     """Under bfloat16 autocast the chunked pooling runs in bfloat16 (no (B, P, C_out) output, no
-    fallback): it gives bfloat16, within two bfloat16 roundings of the pooled layer's own
-    autocast output (the bias is added after the max, so rounded once more)."""
+    fallback): it gives bfloat16, close to the pooled layer's own autocast output (its folded
+    weights and the bias added after the max round differently: an empirical bound of two
+    bfloat16 roundings of the largest output)."""
     monkeypatch.setattr(fused_module, "POOLING_ROWS", 30)
     layer = PointConv(16, 24).eval()
     with torch.no_grad():

@@ -97,7 +97,9 @@ class FoldedPointConv(nn.Sequential):
         weight, bias = conv.matrix, conv.bias
         if _autocast_enabled(features.device):
             dtype = torch.get_autocast_dtype(features.device.type)
-            features, weight, bias = features.to(dtype), weight.to(dtype), bias.to(dtype)
+            # Autocast's casts: float32 (and its own dtype) to its dtype, float64 left alone.
+            if features.dtype in (torch.float32, dtype):
+                features, weight, bias = features.to(dtype), weight.to(dtype), bias.to(dtype)
         batch, points, channels = features.shape
         per_chunk = max(1, POOLING_ROWS // points)
         products = features.new_empty(min(batch, per_chunk) * points, weight.shape[0])
