@@ -122,8 +122,8 @@ def auto_patch_sampling(
         points_per_patch: P, of the patch sampling the model was trained with.
         small_patches: False keeps clean clouds at P from P. For curvatures: the jets of the
             small patches come out much flatter than the surface (on a clean sphere of radius
-            3, the shipped model's ||k r| - 1| measured 0.37 on average and 0.99 at worst on 64
-            points, 0.08 and 0.16 on 128).
+            3, the shipped model's ||k r| - 1| measured 0.23 on average and 0.49 at worst on 64
+            points, 0.13 and 0.23 on 128).
 
     Returns:
         :class:`PatchSampling`.

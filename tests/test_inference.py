@@ -314,8 +314,8 @@ def test_points_per_pass_is_bounded_by_the_models_k_and_capped_by_the_calls(tiny
     assert angle_errors_deg(capped, one).max() > 1  # the passes were shared
 
 
-# The shipped model on a noisy sphere it never saw: RMSE bound in degrees (measured 1.15 with
-# the automatic patches, 128 points from 128 neighbours; 1.30 on its own 128 from 160).
+# The shipped model on a noisy sphere it never saw: RMSE bound in degrees (measured 1.08 with
+# the automatic patches, 128 points from 128 neighbours; 1.18 on its own 128 from 160).
 PRETRAINED_SPHERE_RMSE_DEG = 6.0
 
 
@@ -329,7 +329,7 @@ def test_pretrained_model_on_a_noisy_sphere(generator):
 
 # The network was trained for normals, not curvature: its jets come out flatter than a sphere
 # (measured with the shipped model on such a cloud, which with return_curvatures keeps 128-point
-# patches: ||k r| - 1| 0.08 on average, 0.16 at worst; 0.37 and 0.99 on the 64-point patches a
+# patches: ||k r| - 1| 0.13 on average, 0.23 at worst; 0.23 and 0.49 on the 64-point patches a
 # clean cloud gets without curvatures).
 CURVATURE_MEAN_TOLERANCE = 0.25
 CURVATURE_MAX_TOLERANCE = 0.35
