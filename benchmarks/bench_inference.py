@@ -166,6 +166,12 @@ def print_batch_sizes(
         )
 
 
+def both_rates(rates: dict[torch.dtype, float]) -> str:
+    """float32 and bfloat16 matmul rates (GFLOP/s) as one line, with their ratio."""
+    listed = ", ".join(f"{str(d).removeprefix('torch.')} {r:.1f} GFLOP/s" for d, r in rates.items())
+    return f"{listed} (bfloat16 / float32 = {rates[torch.bfloat16] / rates[torch.float32]:.2f})"
+
+
 def print_precisions(threads: int, model: GraphFit, patches: torch.Tensor):
     """float32 against bfloat16: the matrix products alone (square, and of the graph layers'
     thin shape, which bounds what bfloat16 can buy them), then the network under CPU autocast
@@ -179,15 +185,12 @@ def print_precisions(threads: int, model: GraphFit, patches: torch.Tensor):
     capability = torch.backends.cpu.get_cpu_capability()
     print(
         f"\nmatmul {PRECISION_MATMUL_SIZE}x{PRECISION_MATMUL_SIZE}, CPU capability {capability}: "
-        + ", ".join(f"{str(d).removeprefix('torch.')} {r:.1f} GFLOP/s" for d, r in rates.items())
-        + f" (bfloat16 / float32 = {rates[torch.bfloat16] / rates[torch.float32]:.2f})"
+        + both_rates(rates)
     )
     thin = {dtype: matmul_gflops(threads, dtype, *GRAPH_PRODUCT) for dtype in rates}
     print(
         f"the graph layers' products, ({GRAPH_PRODUCT[0]}, {GRAPH_PRODUCT[1]}) @ "
-        f"({GRAPH_PRODUCT[1]}, {GRAPH_PRODUCT[2]}): "
-        + ", ".join(f"{str(d).removeprefix('torch.')} {r:.1f} GFLOP/s" for d, r in thin.items())
-        + f" (bfloat16 / float32 = {thin[torch.bfloat16] / thin[torch.float32]:.2f})"
+        f"({GRAPH_PRODUCT[1]}, {GRAPH_PRODUCT[2]}): " + both_rates(thin)
     )
     network = model.for_inference()
     exact_seconds, exact = timed_forward(network, patches)
