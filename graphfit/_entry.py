@@ -8,10 +8,9 @@ arguments are parsed) is caught here rather than shown as a traceback. Once a co
 
 import sys
 
-__all__ = ["INTERRUPTED_EXIT_CODE", "run"]
+from graphfit.exit_codes import INTERRUPTED_EXIT_CODE
 
-#: Exit code of a run stopped by Ctrl-C (128 + SIGINT, as shells report it).
-INTERRUPTED_EXIT_CODE = 130
+__all__ = ["run"]
 
 
 def run() -> int:

@@ -39,7 +39,6 @@ __all__ = [
 DEFAULT_BATCH_SIZE = 256
 # Seed of the fixed random order in which those centres are chosen (results are reproducible).
 _COVER_SEED = 0
-# Arithmetic of the network's matrix products (see estimate_normals).
 # The checkpoint shipped inside the package (see graphfit/pretrained/README.md).
 PRETRAINED_CHECKPOINT = "graphfit_small.pt"
 # The named choices of estimate_normals's patch_neighbors: patches chosen from the cloud's noise

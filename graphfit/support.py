@@ -21,8 +21,8 @@ thin parts and sparse regions from reading as noise.
 import numpy as np
 import torch
 
+from graphfit.data.patches import PatchSampling
 from graphfit.nn import GraphFitConfig
-from graphfit.nn.config import PatchSampling
 from graphfit.ops import KDTree, jet_fit
 from graphfit.synthetic import evaluate_height_field
 from graphfit.validation import check_at_least
@@ -32,7 +32,6 @@ __all__ = [
     "NOISE_PROBE_NEIGHBORS",
     "NOISE_SAMPLES",
     "NOISY_LEVEL",
-    "PatchSampling",
     "auto_patch_sampling",
     "noise_level",
 ]

@@ -1,4 +1,5 @@
-"""Synthetic surfaces with exact normals, shared by the tests, the benchmarks and the demo.
+"""Synthetic surfaces with exact normals, shared by the tests, the benchmarks and the
+noise level of :mod:`graphfit.support` (which evaluates its height fields).
 
 Every generator takes an explicit ``torch.Generator`` so that results are reproducible.
 """

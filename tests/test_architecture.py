@@ -98,14 +98,55 @@ def _targets(module: str, names: list[str]) -> list[str]:
 
 
 def _graph() -> dict[str, set[str]]:
+    """Every module's imports of other modules of graphfit, those inside functions included
+    (they are dependencies all the same), but for the package's own lazy public names."""
     graph = {}
     for name, path in MODULES.items():
         tree = ast.parse(path.read_text(), str(path))
         edges = set()
-        for module, names in _imports(name, tree, top_level=True):
+        for module, names in _imports(name, tree, top_level=name == "graphfit"):
             edges.update(t for t in _targets(module, names) if t in MODULES and t != name)
         graph[name] = edges
     return graph
+
+
+# The layers of the README's architecture, bottom first, by module name or package prefix: a
+# module imports only from its own layer (without a circle) and the layers below.
+LAYERS = (
+    ("graphfit._version", "graphfit.validation", "graphfit.exit_codes"),
+    ("graphfit.ops",),
+    (
+        "graphfit.nn",
+        "graphfit.data",
+        "graphfit.losses",
+        "graphfit.metrics",
+        "graphfit.inputs",
+        "graphfit.synthetic",
+        "graphfit.support",
+        "graphfit.orient",
+        "graphfit.baselines",
+        "graphfit.io",
+        "graphfit.render",
+    ),
+    (
+        "graphfit.training",
+        "graphfit.evaluation",
+        "graphfit.evaluation_report",
+        "graphfit.plots",
+        "graphfit.demo",
+        "graphfit.inference",
+        "graphfit.distributed",
+    ),
+    ("graphfit.cli",),
+    ("graphfit._entry", "graphfit.__main__"),
+)
+
+
+def _layer(module: str) -> int:
+    for rank, members in enumerate(LAYERS):
+        if any(module == m or module.startswith(m + ".") for m in members):
+            return rank
+    raise AssertionError(f"{module} is in no layer of LAYERS: place it there and in the README")
 
 
 def _loaded_by(statement: str) -> list[str]:
@@ -208,6 +249,20 @@ def test_no_import_circle():
         if module not in state:
             visit(module, [module])
     assert cycles == []
+
+
+def test_every_module_imports_only_its_own_layer_and_those_below():
+    graph = _graph()
+    # The package's facade names every public name lazily; every other module has a layer.
+    upward = [
+        f"{module} (layer {_layer(module)}) imports {target} (layer {_layer(target)})"
+        for module, targets in graph.items()
+        if module != "graphfit"
+        for target in targets
+        if target != "graphfit" and _layer(target) > _layer(module)
+    ]
+    assert upward == []
+    assert {_layer(m) for m in graph if m != "graphfit"} == set(range(len(LAYERS)))
 
 
 def test_no_private_name_imported_across_modules():

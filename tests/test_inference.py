@@ -10,10 +10,9 @@ import torch
 from graphfit.demo import load_demo_cloud
 from graphfit.inference import _cover, estimate_normals, load_pretrained, patch_sampling
 from graphfit.metrics import angle_errors_deg, rmse_deg
-from graphfit.nn import GraphFit, GraphFitConfig
+from graphfit.nn import GraphFit, GraphFitConfig, PatchSampling
 from graphfit.nn.precision import native_bfloat16
 from graphfit.ops import KDTree
-from graphfit.support import PatchSampling
 from graphfit.synthetic import sphere_cloud
 
 

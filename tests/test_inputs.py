@@ -13,7 +13,7 @@ import torch
 from graphfit.inference import estimate_normals, patch_sampling
 from graphfit.inputs import as_points, normalise_cloud
 from graphfit.metrics import angle_errors_deg, rmse_deg
-from graphfit.support import PatchSampling
+from graphfit.nn import PatchSampling
 from graphfit.synthetic import sphere_cloud
 
 

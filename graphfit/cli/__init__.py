@@ -22,16 +22,14 @@ from collections.abc import Sequence
 from typing import NoReturn
 
 from graphfit import __version__
-from graphfit._entry import INTERRUPTED_EXIT_CODE
 from graphfit.cli.common import FORMATTER, add_quiet
 from graphfit.cli.estimate import add_estimate_command
 from graphfit.cli.evaluate import add_evaluate_command
 from graphfit.cli.render import add_render_command
+from graphfit.data.pcpnet import DEFAULT_EVAL_POINTS, DEFAULT_SHAPE_POINTS
+from graphfit.exit_codes import ERROR_EXIT_CODE, INTERRUPTED_EXIT_CODE
 
 __all__ = ["ERROR_EXIT_CODE", "INTERRUPTED_EXIT_CODE", "ArgumentParser", "build_parser", "main"]
-
-#: Exit code of every error, usage errors included.
-ERROR_EXIT_CODE = 1
 
 
 class ArgumentParser(argparse.ArgumentParser):
@@ -103,10 +101,16 @@ def build_parser() -> argparse.ArgumentParser:
         "--validation", nargs="+", required=True, help="mesh names held out for validation"
     )
     prepare.add_argument(
-        "--count", type=int, default=100_000, help="points per shape (default: %(default)s)"
+        "--count",
+        type=int,
+        default=DEFAULT_SHAPE_POINTS,
+        help="points per shape (default: %(default)s)",
     )
     prepare.add_argument(
-        "--eval-count", type=int, default=5000, help="evaluation points (default: %(default)s)"
+        "--eval-count",
+        type=int,
+        default=DEFAULT_EVAL_POINTS,
+        help="evaluation points (default: %(default)s)",
     )
     prepare.add_argument("--seed", type=int, default=0, help="(default: %(default)s)")
     add_quiet(prepare)

@@ -21,6 +21,7 @@ from graphfit.cli.common import (
     count_argument,
     load_model,
 )
+from graphfit.data.patches import PatchSampling
 from graphfit.inference import DEFAULT_BATCH_SIZE, estimate_normals, patch_sampling
 from graphfit.io import (
     SUPPORTED_EXTENSIONS,
@@ -34,7 +35,6 @@ from graphfit.io import (
 from graphfit.nn import GraphFit
 from graphfit.nn.precision import PRECISIONS
 from graphfit.orient import ORIENTATIONS
-from graphfit.support import PatchSampling
 
 __all__ = [
     "ESTIMATE_HELP",

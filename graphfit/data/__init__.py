@@ -21,6 +21,7 @@ from graphfit.data.meshes import (
 )
 from graphfit.data.patches import (
     ModelPatches,
+    PatchSampling,
     make_patches,
     subsample_ranks,
     to_patch_frame,
@@ -48,6 +49,7 @@ __all__ = [
     "STRIPE_KEEP",
     "BenchmarkCloud",
     "ModelPatches",
+    "PatchSampling",
     "PointCloudShape",
     "add_gaussian_noise",
     "apply_setting",

@@ -4,14 +4,63 @@ Training, evaluation and inference all make their patches here, so that a model 
 exactly the kind of patch it was trained on.
 """
 
-from typing import NamedTuple
+import operator
+from typing import Any, NamedTuple, Self
 
 import torch
 from torch import Tensor
 
 from graphfit.ops import KDTree
+from graphfit.validation import check_int
 
-__all__ = ["ModelPatches", "make_patches", "subsample_ranks", "to_patch_frame", "to_world_frame"]
+__all__ = [
+    "ModelPatches",
+    "PatchSampling",
+    "make_patches",
+    "subsample_ranks",
+    "to_patch_frame",
+    "to_world_frame",
+]
+
+
+class PatchSampling(NamedTuple):
+    """How patches are drawn: ``points_per_patch`` points P spread over the ``patch_neighbors``
+    nearest neighbours K >= P of each query (distance ranks ``(j * K) // P``, j = 0..P-1, the
+    query first; see :func:`graphfit.data.make_patches`)."""
+
+    points_per_patch: int
+    patch_neighbors: int
+
+    def to_dict(self) -> dict[str, int]:
+        """``{"points": P, "neighbors": K}``, as a checkpoint's ``metadata["patch_sampling"]``."""
+        return {"points": int(self.points_per_patch), "neighbors": int(self.patch_neighbors)}
+
+    @classmethod
+    def from_dict(cls, data: Any, owner: str = "PatchSampling") -> Self:
+        """The sampling of a dict :meth:`to_dict` wrote.
+
+        Raises:
+            TypeError, ValueError: naming ``owner`` and the value, for anything but a dict of
+                the two ints with 1 <= P <= K.
+        """
+        if not isinstance(data, dict) or sorted(data) != ["neighbors", "points"]:
+            raise ValueError(
+                f"{owner}: expected a patch sampling {{'points': P, 'neighbors': K}}, got {data!r}"
+            )
+        return cls.checked(data["points"], data["neighbors"], owner)
+
+    @classmethod
+    def checked(cls, points: Any, neighbors: Any, owner: str) -> Self:
+        """``PatchSampling(points, neighbors)``, checked: ints with 1 <= P <= K (None for K = P).
+
+        Raises:
+            TypeError, ValueError: naming ``owner``, the argument and the value.
+        """
+        check_int(owner, "points_per_patch", points, 1)
+        if neighbors is None:
+            neighbors = points
+        check_int(owner, "patch_neighbors", neighbors, points)
+        return cls(operator.index(points), operator.index(neighbors))
 
 
 class ModelPatches(NamedTuple):
@@ -41,7 +90,7 @@ def make_patches(
     tree: KDTree, center_idx: Tensor, points_per_patch: int, neighbors: int
 ) -> ModelPatches:
     """Patches of ``points_per_patch`` points drawn from the ``neighbors`` nearest neighbours of
-    each centre (see graphfit.nn.PatchSampling), in the PCA frame of those K neighbours.
+    each centre (see :class:`PatchSampling`), in the PCA frame of those K neighbours.
 
     Args:
         tree: kd-tree over the cloud (float32 for the model).

@@ -34,6 +34,8 @@ from graphfit.data.meshes import DENSITY_SETTINGS, SETTINGS, load_mesh, make_ben
 
 __all__ = [
     "ALL_LIST_NAME",
+    "DEFAULT_EVAL_POINTS",
+    "DEFAULT_SHAPE_POINTS",
     "PointCloudShape",
     "generate_dataset",
     "read_shape",
@@ -45,6 +47,10 @@ __all__ = [
 
 #: File name of the list of every shape written by :func:`generate_dataset`.
 ALL_LIST_NAME = "all.txt"
+#: Points sampled per shape by default (PCPNet's shapes have 100,000).
+DEFAULT_SHAPE_POINTS = 100_000
+#: Evaluation points (``.pidx``) per shape by default (PCPNet's 5,000).
+DEFAULT_EVAL_POINTS = 5000
 
 # 9 significant digits round-trip any float32 exactly.
 _FLOAT_FORMAT = "%.9g"
@@ -335,8 +341,8 @@ def _write_mesh_settings(
 def generate_dataset(
     mesh_paths: Iterable[str | Path],
     out_root: str | Path,
-    count: int = 100_000,
-    eval_count: int = 5000,
+    count: int = DEFAULT_SHAPE_POINTS,
+    eval_count: int = DEFAULT_EVAL_POINTS,
     seed: int = 0,
 ) -> list[str]:
     """Write the six PCPNet benchmark settings of each mesh as PCPNet shapes, with list files.

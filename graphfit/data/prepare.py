@@ -14,7 +14,13 @@ from pathlib import Path
 from typing import Any
 
 from graphfit.data.meshes import SETTINGS
-from graphfit.data.pcpnet import generate_dataset, shape_name, write_shape_list
+from graphfit.data.pcpnet import (
+    DEFAULT_EVAL_POINTS,
+    DEFAULT_SHAPE_POINTS,
+    generate_dataset,
+    shape_name,
+    write_shape_list,
+)
 
 __all__ = [
     "MESH_EXTENSIONS",
@@ -42,8 +48,8 @@ def prepare_dataset(
     mesh_dir: str | os.PathLike[str],
     out_root: str | os.PathLike[str],
     validation_meshes: Sequence[str],
-    count: int = 100_000,
-    eval_count: int = 5000,
+    count: int = DEFAULT_SHAPE_POINTS,
+    eval_count: int = DEFAULT_EVAL_POINTS,
     seed: int = 0,
 ) -> dict[str, Any]:
     """Writes a PCPNet-format training dataset from a folder of meshes, with its shape lists.

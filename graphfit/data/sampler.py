@@ -6,23 +6,20 @@
 
 import os
 from collections.abc import Callable, Sequence
-from typing import TYPE_CHECKING, NamedTuple, TypeAlias
+from typing import NamedTuple, TypeAlias
 
 import torch
 from torch import Tensor
 
-from graphfit.data.patches import make_patches, to_patch_frame
+from graphfit.data.patches import PatchSampling, make_patches, to_patch_frame
 from graphfit.data.pcpnet import read_shape
 from graphfit.ops import KDTree
-
-if TYPE_CHECKING:  # the data layer names the sampling only as a type
-    from graphfit.nn.config import PatchSampling
 
 __all__ = ["PatchBatch", "PatchSampler", "SamplingChoice"]
 
 #: The patches of a sampler's shapes: one PatchSampling for all, or a function choosing each
 #: shape's from its kd-tree (e.g. by its noise level, as inference does).
-SamplingChoice: TypeAlias = "PatchSampling | Callable[[KDTree], PatchSampling]"
+SamplingChoice: TypeAlias = PatchSampling | Callable[[KDTree], PatchSampling]
 
 
 class PatchBatch(NamedTuple):
@@ -66,7 +63,7 @@ class PatchSampler:
         names: shape names in ``root`` (at least one); each shape needs normals and at least
             its sampling's ``patch_neighbors`` points.
         sampling: the patches, ``points_per_patch`` (P) points from ``patch_neighbors`` (K)
-            neighbours: a :class:`graphfit.nn.PatchSampling` for every shape (e.g.
+            neighbours: a :class:`PatchSampling` for every shape (e.g.
             ``TrainConfig.sampling``), or a function of a shape's kd-tree returning its own
             (:data:`SamplingChoice`).
         generator: a CPU ``torch.Generator``, the only source of randomness; its state is the
@@ -97,7 +94,7 @@ class PatchSampler:
         self.names = list(names)
         self.generator = generator
         choose = sampling if callable(sampling) else None
-        if choose is None and not _is_sampling(sampling):
+        if choose is None and not isinstance(sampling, PatchSampling):
             raise TypeError(
                 "PatchSampler: expected sampling as a PatchSampling(P, K) or a function of a "
                 f"KDTree returning one, got {type(sampling).__name__}"
@@ -115,7 +112,7 @@ class PatchSampler:
                 )
             tree = KDTree(torch.from_numpy(shape.points))
             chosen = sampling if choose is None else choose(tree)
-            if not _is_sampling(chosen):
+            if not isinstance(chosen, PatchSampling):
                 raise TypeError(
                     "PatchSampler: expected the sampling function to return a "
                     f"PatchSampling(P, K), got {type(chosen).__name__} for shape {name!r}"
@@ -218,7 +215,3 @@ class PatchSampler:
         return PatchBatch(
             points, gt_normal, gt_neighbor_normals, rotation, shape_index, point_index
         )
-
-
-def _is_sampling(value: object) -> bool:
-    return getattr(value, "_fields", None) == ("points_per_patch", "patch_neighbors")

@@ -26,7 +26,12 @@ from pathlib import Path
 import numpy as np
 
 from graphfit.distributed.sources import CHUNK_POINTS, Source, iterate_chunks
-from graphfit.io import LAS_CURVATURE_NAMES, LAS_NORMAL_NAMES
+from graphfit.io import (
+    LAS_CURVATURE_NAMES,
+    LAS_NORMAL_NAMES,
+    read_point_cloud,
+    write_point_cloud,
+)
 
 __all__ = ["write_output"]
 
@@ -80,8 +85,6 @@ def write_output(
             chunks = _npy_chunks(array)
             _write_npy(chunks, len(array), columns, array.dtype, temporary, normals, curvatures)
         else:  # PLY and text: read whole anyway, written back with all they held
-            from graphfit.io import read_point_cloud, write_point_cloud
-
             write_point_cloud(
                 temporary,
                 read_point_cloud(source.path),

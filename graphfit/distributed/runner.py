@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from graphfit._version import __version__
+from graphfit import __version__
 from graphfit.distributed.orientation import tile_signs
 from graphfit.distributed.sources import Source
 from graphfit.distributed.tiles import (

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from graphfit.data.patches import PatchSampling
 from graphfit.distributed.sources import Source, read_box
 from graphfit.distributed.tiling import Grid, Tile
 from graphfit.inference import estimate_normals, load_pretrained, patch_sampling
@@ -25,7 +26,6 @@ from graphfit.nn import GraphFit
 from graphfit.nn.precision import resolve_precision
 from graphfit.ops import KDTree
 from graphfit.orient import DEFAULT_ORIENTATION_NEIGHBORS, orient_normals
-from graphfit.support import PatchSampling
 
 __all__ = [
     "ANCHOR_REACH",

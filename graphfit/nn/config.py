@@ -11,60 +11,20 @@ least :attr:`GraphFitConfig.fewest_patch_points`.
 """
 
 import dataclasses
-import operator
 from dataclasses import dataclass
-from typing import Any, NamedTuple, Self
+from typing import Any, Self
 
+from graphfit.data.patches import PatchSampling
 from graphfit.ops import MAX_JET_ORDER, MIN_JET_ORDER, jet_coefficient_count
 from graphfit.validation import check_bool, check_float, check_int
 
-__all__ = ["LEGACY_MODEL_FIELDS", "GraphFitConfig", "PatchSampling", "SerializableConfig"]
+__all__ = ["LEGACY_MODEL_FIELDS", "GraphFitConfig", "SerializableConfig"]
 
 #: Fields that model config dicts written before the config held the architecture only carry
 #: (every checkpoint and training state until then): the patch sampling (P and K, None for
 #: K = P) and the switch to the reference operators (now ``GraphFit(config,
 #: reference_ops=True)``). :func:`GraphFitConfig.split_legacy` reads them.
 LEGACY_MODEL_FIELDS = ("points_per_patch", "patch_neighbors", "use_reference_ops")
-
-
-class PatchSampling(NamedTuple):
-    """How patches are drawn: ``points_per_patch`` points P spread over the ``patch_neighbors``
-    nearest neighbours K >= P of each query (distance ranks ``(j * K) // P``, j = 0..P-1, the
-    query first; see :func:`graphfit.data.make_patches`)."""
-
-    points_per_patch: int
-    patch_neighbors: int
-
-    def to_dict(self) -> dict[str, int]:
-        """``{"points": P, "neighbors": K}``, as a checkpoint's ``metadata["patch_sampling"]``."""
-        return {"points": int(self.points_per_patch), "neighbors": int(self.patch_neighbors)}
-
-    @classmethod
-    def from_dict(cls, data: Any, owner: str = "PatchSampling") -> Self:
-        """The sampling of a dict :meth:`to_dict` wrote.
-
-        Raises:
-            TypeError, ValueError: naming ``owner`` and the value, for anything but a dict of
-                the two ints with 1 <= P <= K.
-        """
-        if not isinstance(data, dict) or sorted(data) != ["neighbors", "points"]:
-            raise ValueError(
-                f"{owner}: expected a patch sampling {{'points': P, 'neighbors': K}}, got {data!r}"
-            )
-        return cls.checked(data["points"], data["neighbors"], owner)
-
-    @classmethod
-    def checked(cls, points: Any, neighbors: Any, owner: str) -> Self:
-        """``PatchSampling(points, neighbors)``, checked: ints with 1 <= P <= K (None for K = P).
-
-        Raises:
-            TypeError, ValueError: naming ``owner``, the argument and the value.
-        """
-        check_int(owner, "points_per_patch", points, 1)
-        if neighbors is None:
-            neighbors = points
-        check_int(owner, "patch_neighbors", neighbors, points)
-        return cls(operator.index(points), operator.index(neighbors))
 
 
 class SerializableConfig:

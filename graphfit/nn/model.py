@@ -10,7 +10,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from graphfit.nn.config import GraphFitConfig, PatchSampling
+from graphfit.data.patches import PatchSampling
+from graphfit.nn.config import GraphFitConfig
 from graphfit.nn.fused import for_inference
 from graphfit.nn.layers import (
     AdaptiveFusion,

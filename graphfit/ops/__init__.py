@@ -12,20 +12,18 @@ import torch  # noqa: F401  (libtorch must be loaded before the operator library
 
 from graphfit import _C  # noqa: F401  (registers the graphfit:: operators)
 from graphfit.ops._edge_mlp import edge_mlp_max
-from graphfit.ops._edge_mlp_train import EdgeMlpStatistics, edge_mlp_max_train
+from graphfit.ops._edge_mlp_train import edge_mlp_max_train
 from graphfit.ops._feature_knn import feature_knn
-from graphfit.ops._jet import (
+from graphfit.ops._jet import jet_curvatures, jet_fit, jet_normals_at
+from graphfit.ops._jet_orders import (
     MAX_JET_ORDER,
     MIN_JET_ORDER,
-    JetFit,
     jet_coefficient_count,
-    jet_curvatures,
-    jet_fit,
     jet_monomials,
-    jet_normals_at,
     jet_order_of,
 )
-from graphfit.ops._patches import KDTree, Knn, Patches, extract_patches, knn
+from graphfit.ops._patches import KDTree, extract_patches, knn
+from graphfit.ops._results import EdgeMlpStatistics, JetFit, Knn, Patches
 
 __all__ = [
     "MAX_JET_ORDER",

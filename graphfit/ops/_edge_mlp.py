@@ -6,6 +6,7 @@ import torch
 from torch import Tensor
 from torch.utils.flop_counter import register_flop_formula
 
+from graphfit.ops import reference
 from graphfit.ops._device import on_cpu
 
 __all__ = ["edge_mlp_max"]
@@ -58,9 +59,7 @@ def edge_mlp_max(
     """
     args = (per_neighbor, per_center, idx, list(weights), list(shifts), float(negative_slope))
     if not on_cpu(per_neighbor, per_center, idx, *weights, *shifts):
-        from graphfit.ops.reference import edge_mlp_max_ref  # it imports the ops' types
-
-        return edge_mlp_max_ref(*args).contiguous()
+        return reference.edge_mlp_max_ref(*args).contiguous()
     return torch.ops.graphfit.edge_mlp_max(*args)
 
 

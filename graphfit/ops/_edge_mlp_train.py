@@ -1,30 +1,16 @@
 """The training form of the fused edge MLP: ``graphfit::edge_mlp_max_train`` and its backward."""
 
 from collections.abc import Sequence
-from typing import NamedTuple
 
 import torch
 from torch import Tensor
 from torch.utils.flop_counter import register_flop_formula
 
+from graphfit.ops import reference
 from graphfit.ops._device import on_cpu
+from graphfit.ops._results import EdgeMlpStatistics
 
-__all__ = ["EdgeMlpStatistics", "edge_mlp_max_train"]
-
-
-class EdgeMlpStatistics(NamedTuple):
-    """What :func:`edge_mlp_max_train` returns.
-
-    Attributes:
-        out: (B, P, C_L) the max-pooled output.
-        means: L + 1 vectors (C_l), the batch means of the layers' pre-activations z_l.
-        variances: L + 1 vectors (C_l), their biased batch variances (what BatchNorm normalises
-            with in training; its running variance takes the unbiased E / (E - 1) times this).
-    """
-
-    out: Tensor
-    means: list[Tensor]
-    variances: list[Tensor]
+__all__ = ["edge_mlp_max_train"]
 
 
 def edge_mlp_max_train(
@@ -93,9 +79,7 @@ def edge_mlp_max_train(
     )
     present = [s for s in shifts if s is not None]
     if not on_cpu(per_neighbor, per_center, idx, *weights, *present, *gammas, *betas):
-        from graphfit.ops.reference import edge_mlp_max_train_ref  # it imports the ops' types
-
-        return edge_mlp_max_train_ref(*args)
+        return reference.edge_mlp_max_train_ref(*args)
     out, _, _, means, variances = torch.ops.graphfit.edge_mlp_max_train(*args)
     return EdgeMlpStatistics(out, list(means), list(variances))
 

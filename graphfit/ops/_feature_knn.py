@@ -3,6 +3,7 @@
 import torch
 from torch import Tensor
 
+from graphfit.ops import reference
 from graphfit.ops._device import check_feature_inputs, int_argument, on_cpu, tensor_arguments
 
 __all__ = ["feature_knn"]
@@ -36,10 +37,8 @@ def feature_knn(features: Tensor, k: int) -> Tensor:
     tensor_arguments("feature_knn", features=features)
     k = int_argument("feature_knn", "k", k)
     if not on_cpu(features):
-        from graphfit.ops.reference import feature_knn_ref  # it imports this package's types
-
         check_feature_inputs("feature_knn", features, k)
-        return feature_knn_ref(features, k)
+        return reference.feature_knn_ref(features, k)
     return torch.ops.graphfit.feature_knn(features, k)
 
 

@@ -1,60 +1,23 @@
 """Weighted least-squares n-jet fitting: ``graphfit::jet_fit`` and its hand-written backward."""
 
 import math
-from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from graphfit.ops import reference
 from graphfit.ops._autograd import refuse_double_backward
 from graphfit.ops._device import check_jet_fit_inputs, int_argument, on_cpu, tensor_arguments
-from graphfit.ops._jet_orders import MAX_JET_ORDER, MIN_JET_ORDER
+from graphfit.ops._jet_orders import (
+    MAX_JET_ORDER,
+    jet_coefficient_count,
+    jet_monomials,
+    jet_order_of,
+)
+from graphfit.ops._results import JetFit
 
-__all__ = [
-    "MAX_JET_ORDER",
-    "MIN_JET_ORDER",
-    "JetFit",
-    "jet_coefficient_count",
-    "jet_curvatures",
-    "jet_fit",
-    "jet_monomials",
-    "jet_normals_at",
-    "jet_order_of",
-]
-
-
-class JetFit(NamedTuple):
-    """Attributes:
-    beta: (B, (n+1)(n+2)/2) coefficients in the order 1, x, y, x^2, xy, y^2, x^3, ...
-    normal: (B, 3) unit normal of the jet at the origin.
-    neighbor_normals: (B, P, 3) unit normals of the jet at the (x, y) of every patch point.
-    fitted_order: (B,) int64 order actually fitted (lower than requested for degenerate patches).
-    """
-
-    beta: Tensor
-    normal: Tensor
-    neighbor_normals: Tensor
-    fitted_order: Tensor
-
-
-def jet_coefficient_count(order: int) -> int:
-    """Number of coefficients (n + 1)(n + 2) / 2 of a jet of order n."""
-    return (order + 1) * (order + 2) // 2
-
-
-def jet_order_of(coefficient_count: int, max_order: int = MAX_JET_ORDER) -> int | None:
-    """The order n <= ``max_order`` of a jet with ``coefficient_count`` coefficients, or None
-    if that count is no jet's of such an order."""
-    for order in range(max_order + 1):
-        if jet_coefficient_count(order) == coefficient_count:
-            return order
-    return None
-
-
-def jet_monomials(order: int) -> list[tuple[int, int]]:
-    """Powers (a, b) of the monomials x^a y^b of a jet, in coefficient order 1, x, y, x^2, ..."""
-    return [(degree - b, b) for degree in range(order + 1) for b in range(degree + 1)]
+__all__ = ["jet_curvatures", "jet_fit", "jet_normals_at"]
 
 
 def jet_fit(points: Tensor, weights: Tensor, order: int = 3) -> JetFit:
@@ -91,12 +54,10 @@ def jet_fit(points: Tensor, weights: Tensor, order: int = 3) -> JetFit:
     tensor_arguments("jet_fit", points=points, weights=weights)
     order = int_argument("jet_fit", "order", order)
     if not on_cpu(points, weights):
-        from graphfit.ops.reference import jet_fit_ref  # it imports this module's types
-
         check_jet_fit_inputs(points, weights, order)
 
         # In float64, as the C++ kernel solves, so the order rule decides the same way.
-        fit = jet_fit_ref(points.double(), weights.double(), order)
+        fit = reference.jet_fit_ref(points.double(), weights.double(), order)
         return fit._replace(
             beta=fit.beta.to(points.dtype),
             normal=fit.normal.to(points.dtype),

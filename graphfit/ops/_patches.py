@@ -1,28 +1,13 @@
 """kNN queries and patch extraction on a point cloud: ``graphfit::knn``,
 ``graphfit::extract_patches`` and the reusable :class:`KDTree`."""
 
-from typing import NamedTuple
-
 import torch
 from torch import Tensor
 
 from graphfit.ops._device import int_argument, tensor_arguments
+from graphfit.ops._results import Knn, Patches
 
-__all__ = ["KDTree", "Knn", "Patches", "extract_patches", "knn"]
-
-
-class Knn(NamedTuple):
-    """The k nearest neighbours of each centre.
-
-    Attributes:
-        idx: (Q, k) int64 neighbour indices, sorted by increasing distance (ties by index), the
-            centre first: the ``idx`` of :class:`Patches`.
-        sqdist: (Q, k) squared Euclidean distances from the centre to ``idx``, in the dtype of
-            the points, non-decreasing along each row.
-    """
-
-    idx: Tensor
-    sqdist: Tensor
+__all__ = ["KDTree", "extract_patches", "knn"]
 
 
 _KNN_DOC = """
@@ -38,24 +23,6 @@ _KNN_DOC = """
         Results do not depend on the thread count. Outputs are not differentiable (gather
         ``points[idx]`` for differentiable offsets).
 """
-
-
-class Patches(NamedTuple):
-    """k-nearest-neighbour patches in their local frames.
-
-    Attributes:
-        idx: (Q, k) int64 neighbour indices, sorted by increasing distance (ties by index), the
-            centre first.
-        patches: (Q, k, 3) ``rotation^T (points[idx] - center) / scale``: centre at the origin,
-            inside the unit ball, z the direction of least variance.
-        rotation: (Q, 3, 3) orthonormal, det +1, columns = principal axes by decreasing variance.
-        scale: (Q,) largest distance from the centre to its k neighbours (1 if all coincide).
-    """
-
-    idx: Tensor
-    patches: Tensor
-    rotation: Tensor
-    scale: Tensor
 
 
 _PATCH_DOC = """

@@ -13,9 +13,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from graphfit.ops._edge_mlp_train import EdgeMlpStatistics
-from graphfit.ops._jet import JetFit, jet_coefficient_count, jet_monomials
-from graphfit.ops._patches import Knn, Patches
+from graphfit.ops._jet_orders import jet_coefficient_count, jet_monomials
+from graphfit.ops._results import EdgeMlpStatistics, JetFit, Knn, Patches
 
 __all__ = [
     "MIN_JET_PIVOT",

@@ -19,9 +19,10 @@ from typing import Any, NamedTuple, Self
 
 import torch
 
+from graphfit.data.patches import PatchSampling
 from graphfit.data.prepare import TRAIN_LIST, VALIDATION_LIST
 from graphfit.losses import LossConfig
-from graphfit.nn.config import GraphFitConfig, PatchSampling, SerializableConfig
+from graphfit.nn.config import GraphFitConfig, SerializableConfig
 from graphfit.nn.precision import resolve_precision
 from graphfit.validation import check_bool, check_float, check_int
 

@@ -21,7 +21,7 @@ import torch
 from torch import Tensor
 from tqdm import tqdm
 
-from graphfit._version import __version__ as graphfit_version
+from graphfit import __version__ as graphfit_version
 from graphfit.data.pcpnet import read_shape_list
 from graphfit.data.sampler import PatchSampler, SamplingChoice
 from graphfit.nn.model import GraphFit, save_checkpoint
