@@ -138,10 +138,19 @@ def _checked_tree(tree: KDTree | None, cloud: Tensor) -> KDTree:
     if not isinstance(tree, KDTree):
         raise TypeError(f"expected tree to be a graphfit.ops.KDTree, got {type(tree).__name__}")
     # O(N), negligible next to the queries, and it rules out patches from another cloud.
-    if tree.points.dtype != cloud.dtype or not torch.equal(tree.points, cloud):
+    built = tree.points
+    if built.dtype != cloud.dtype or built.shape != cloud.shape:
         raise ValueError(
-            "tree was built over other points (or another dtype): build it with "
-            "build_tree(points) for the same points"
+            f"tree was built over other points: expected a tree over the points, "
+            f"{tuple(cloud.shape)} {cloud.dtype}, got one over {tuple(built.shape)} "
+            f"{built.dtype}; build it with build_tree(points) for the same points"
+        )
+    if not torch.equal(built, cloud):
+        row = int((built != cloud).any(1).nonzero()[0, 0])
+        raise ValueError(
+            f"tree was built over other points: expected a tree over the points, got one with "
+            f"{built[row].tolist()} at row {row} where points has {cloud[row].tolist()}; build "
+            "it with build_tree(points) for the same points"
         )
     return tree
 

@@ -191,8 +191,6 @@ def _evaluate_shape(
         indices = shape.eval_indices
     if max_eval_points is not None:
         indices = indices[:max_eval_points]
-    if len(indices) == 0:
-        raise ValueError(f"shape {shape.name!r} has no evaluation points")
     gt = shape.normals[indices]
     scores: dict[str, Scores] = {}
     seconds: dict[str, float] = {}

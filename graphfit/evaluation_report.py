@@ -67,9 +67,13 @@ class Scores:
 
     @classmethod
     def mean(cls, items: Sequence["Scores"]) -> Self:
-        """Field-wise mean of at least one :class:`Scores`."""
+        """Field-wise mean of at least one :class:`Scores`.
+
+        Raises:
+            ValueError: ``items`` is empty.
+        """
         if not items:
-            raise ValueError("Scores.mean: expected at least one Scores, got none")
+            raise ValueError(f"Scores.mean: expected at least one Scores in items, got {items!r}")
         return cls(*(float(np.mean([getattr(s, name) for s in items])) for name in _SCORE_FIELDS))
 
     def to_dict(self) -> dict[str, float]:
@@ -186,7 +190,10 @@ class EvaluationReport:
                 raise ValueError(f"EvaluationReport: shape {shape.name!r} appears twice")
             names.add(shape.name)
             if shape.setting == AVERAGE:
-                raise ValueError(f"EvaluationReport: a setting may not be named {AVERAGE!r}")
+                raise ValueError(
+                    f"EvaluationReport: expected settings other than {AVERAGE!r} (the column of "
+                    f"the mean over settings), got setting {AVERAGE!r} for shape {shape.name!r}"
+                )
             missing = sorted(expected - set(shape.scores))
             if missing:
                 raise ValueError(
@@ -233,9 +240,16 @@ class EvaluationReport:
         return self._best_per_setting([(method, k) for k in self.ks])
 
     def best_classical(self) -> dict[str, BestChoice]:
-        """``{setting: the (method, k) of least RMSE over every classical method and k}``."""
+        """``{setting: the (method, k) of least RMSE over every classical method and k}``.
+
+        Raises:
+            ValueError: the report has no classical methods.
+        """
         if not self.methods:
-            raise ValueError("the report has no classical methods")
+            raise ValueError(
+                "EvaluationReport.best_classical: expected a report with classical methods, got "
+                f"methods={self.methods}"
+            )
         return self._best_per_setting([(m, k) for m in self.methods for k in self.ks])
 
     def _best_per_setting(self, candidates: list[tuple[str, int]]) -> dict[str, BestChoice]:

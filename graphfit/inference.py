@@ -45,9 +45,8 @@ PRETRAINED_CHECKPOINT = "graphfit_small.pt"
 # level, or the model's own (an int is the third way).
 PATCH_NEIGHBOR_CHOICES = ("auto", "model")
 # A cloud with fewer points than the model's patch gets patches of 1 / this of its points (no
-# fewer than the model runs on): a whole small cloud is rarely one smooth patch. On two draws of
-# 60 points of a sphere the shipped model measured 50 degrees RMSE on patches of all 60, 15-18
-# on 30 to 32 (24: 16, 48: 18); on 100 points, 13-16 on 48 to 50 and 18 on 64.
+# fewer than the model runs on): a whole small cloud is rarely one smooth patch (the README has
+# the measurements).
 _SMALL_CLOUD_DIVISOR = 2
 # The name that starts estimate_normals' error messages.
 _OWNER = "graphfit.estimate_normals"

@@ -26,44 +26,49 @@ _NORMAL_DIM = 3
 ArrayT = TypeVar("ArrayT", np.ndarray, torch.Tensor)
 
 
-def _check_pair(pred: ArrayT, gt: ArrayT) -> None:
+def _check_pair(pred: ArrayT, gt: ArrayT, owner: str) -> None:
     if isinstance(pred, torch.Tensor) != isinstance(gt, torch.Tensor):
         raise TypeError(
-            "pred and gt must both be numpy arrays or both torch tensors, got "
+            f"{owner}: pred and gt must both be numpy arrays or both torch tensors, got "
             f"{type(pred).__name__} and {type(gt).__name__}"
         )
     pred_shape, gt_shape = tuple(pred.shape), tuple(gt.shape)
     if pred_shape != gt_shape or not pred_shape or pred_shape[-1] != _NORMAL_DIM:
         raise ValueError(
-            f"pred and gt must have the same shape (..., 3), got {pred_shape} and {gt_shape}"
+            f"{owner}: pred and gt must have the same shape (..., 3), got {pred_shape} and "
+            f"{gt_shape}"
         )
 
 
-def _check_vectors(norms: np.ndarray, label: str) -> None:
-    """Raise ValueError for zero-length or non-finite vectors, given their (...) norms."""
+def _check_vectors(vectors: ArrayT, norms: np.ndarray, label: str, owner: str) -> None:
+    """Raise ValueError naming the first zero-length or non-finite of the (..., 3) ``vectors``,
+    given their (...) ``norms``."""
     bad = ~np.isfinite(norms) | (norms == 0)
     if bad.any():
         first = tuple(np.argwhere(bad)[0].tolist())
-        raise ValueError(f"{label} has zero-length or non-finite vectors (first at index {first})")
+        raise ValueError(
+            f"{owner}: expected non-zero finite vectors in {label}, got {vectors[first].tolist()} "
+            f"(a zero-length or non-finite vector) at index {first}"
+        )
 
 
-def _angles_numpy(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
+def _angles_numpy(pred: np.ndarray, gt: np.ndarray, owner: str) -> np.ndarray:
     pred, gt = pred.astype(np.float64), gt.astype(np.float64)
     pred_norm, gt_norm = np.linalg.norm(pred, axis=-1), np.linalg.norm(gt, axis=-1)
-    _check_vectors(pred_norm, "pred")
-    _check_vectors(gt_norm, "gt")
+    _check_vectors(pred, pred_norm, "pred", owner)
+    _check_vectors(gt, gt_norm, "gt", owner)
     pred, gt = pred / pred_norm[..., None], gt / gt_norm[..., None]
     sine = np.linalg.norm(np.cross(pred, gt), axis=-1)
     cosine = np.abs(np.sum(pred * gt, axis=-1))
     return np.rad2deg(np.arctan2(sine, cosine))
 
 
-def _angles_torch(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
+def _angles_torch(pred: torch.Tensor, gt: torch.Tensor, owner: str) -> torch.Tensor:
     pred, gt = pred.detach().to(torch.float64), gt.detach().to(torch.float64)
     pred_norm = torch.linalg.vector_norm(pred, dim=-1)
     gt_norm = torch.linalg.vector_norm(gt, dim=-1)
-    _check_vectors(pred_norm.cpu().numpy(), "pred")
-    _check_vectors(gt_norm.cpu().numpy(), "gt")
+    _check_vectors(pred, pred_norm.cpu().numpy(), "pred", owner)
+    _check_vectors(gt, gt_norm.cpu().numpy(), "gt", owner)
     pred, gt = pred / pred_norm[..., None], gt / gt_norm[..., None]
     sine = torch.linalg.vector_norm(torch.linalg.cross(pred, gt, dim=-1), dim=-1)
     cosine = (pred * gt).sum(dim=-1).abs()
@@ -89,20 +94,28 @@ def angle_errors_deg(pred: ArrayT, gt: ArrayT) -> ArrayT:
         TypeError: one input is a tensor and the other is not.
         ValueError: shapes differ or are not (..., 3), or a vector is zero or non-finite.
     """
+    return _angle_errors(pred, gt, "angle_errors_deg")
+
+
+def _angle_errors(pred: ArrayT, gt: ArrayT, owner: str) -> ArrayT:
+    """:func:`angle_errors_deg`, its errors starting with ``owner``."""
     if not isinstance(pred, torch.Tensor):
         pred, gt = np.asarray(pred), np.asarray(gt)
-    _check_pair(pred, gt)
+    _check_pair(pred, gt, owner)
     if isinstance(pred, torch.Tensor):
-        return _angles_torch(pred, gt)
-    return _angles_numpy(pred, gt)
+        return _angles_torch(pred, gt, owner)
+    return _angles_numpy(pred, gt, owner)
 
 
-def _nonempty_angles(pred: ArrayT, gt: ArrayT) -> np.ndarray:
-    angles = angle_errors_deg(pred, gt)
+def _nonempty_angles(pred: ArrayT, gt: ArrayT, owner: str) -> np.ndarray:
+    angles = _angle_errors(pred, gt, owner)
     if isinstance(angles, torch.Tensor):
         angles = angles.cpu().numpy()
     if angles.size == 0:
-        raise ValueError("pred and gt hold no normals")
+        raise ValueError(
+            f"{owner}: expected pred and gt to hold at least one normal, got shapes "
+            f"{tuple(pred.shape)} and {tuple(gt.shape)}"
+        )
     return angles
 
 
@@ -115,8 +128,11 @@ def rmse_deg(pred: ArrayT, gt: ArrayT) -> float:
 
     Returns:
         ``sqrt(mean(angle_errors_deg(pred, gt) ** 2))`` over all normals, in [0, 90].
+
+    Raises:
+        TypeError, ValueError: as for :func:`angle_errors_deg`; ValueError also for no normals.
     """
-    angles = _nonempty_angles(pred, gt)
+    angles = _nonempty_angles(pred, gt, "rmse_deg")
     return float(np.sqrt(np.mean(np.square(angles))))
 
 
@@ -131,8 +147,12 @@ def pgp(pred: ArrayT, gt: ArrayT, threshold_deg: float) -> float:
 
     Returns:
         the share of normals with ``angle < threshold_deg``, in [0, 1].
+
+    Raises:
+        TypeError, ValueError: as for :func:`angle_errors_deg`; ValueError also for no normals
+            or a ``threshold_deg`` that is not finite and > 0.
     """
     if not 0.0 < threshold_deg < float("inf"):
-        raise ValueError(f"threshold_deg must be finite and > 0, got {threshold_deg}")
-    angles = _nonempty_angles(pred, gt)
+        raise ValueError(f"pgp: threshold_deg must be finite and > 0, got {threshold_deg}")
+    angles = _nonempty_angles(pred, gt, "pgp")
     return float(np.mean(angles < threshold_deg))

@@ -27,6 +27,7 @@ from matplotlib.colors import Normalize
 from matplotlib.figure import Figure
 
 from graphfit.io.atomic import atomic_path
+from graphfit.validation import check_finite_rows
 
 __all__ = [
     "DEFAULT_AZIMUTH_DEG",
@@ -132,8 +133,7 @@ def _check_points(points: np.ndarray, owner: str) -> np.ndarray:
     points = np.asarray(points, dtype=np.float64)
     if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
         raise ValueError(f"{owner}: expected points of shape (N, 3), N >= 1, got {points.shape}")
-    if not np.isfinite(points).all():
-        raise ValueError(f"{owner}: expected finite points")
+    check_finite_rows(owner, "points", points)
     return points
 
 
@@ -297,11 +297,11 @@ def render_normals(
     owner = "render_normals"
     points = _check_points(points, owner)
     normals = np.asarray(normals, dtype=np.float64)
-    if normals.shape != points.shape or not np.isfinite(normals).all():
+    if normals.shape != points.shape:
         raise ValueError(
-            f"{owner}: expected finite normals of the points' shape {points.shape}, got "
-            f"{normals.shape}"
+            f"{owner}: expected normals of the points' shape {points.shape}, got {normals.shape}"
         )
+    check_finite_rows(owner, "normals", normals)
     if style not in NORMAL_STYLES:
         raise ValueError(f"{owner}: expected style in {NORMAL_STYLES}, got {style!r}")
     rotation = _check_view(azimuth_deg, elevation_deg, owner)

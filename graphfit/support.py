@@ -51,21 +51,9 @@ _CLEAN_PATCH_DIVISOR = 2
 _WIDE_SUPPORT = 3
 #: The noise levels (:func:`noise_level` at :data:`NOISE_PROBE_NEIGHBORS`) where
 #: :func:`auto_patch_sampling` leaves the small patch (P/2 points from P/2 neighbours) for P from
-#: P, and that for P from 3P. Calibrated with the shipped model (P = 128, trained at K = 160) on 78
-#: clouds of its training meshes (data/meshes100k: 52 clean or noisy, and gradient and striped
-#: density variants of 13 of them), where the levels were: clean and density variants
-#: 0.000-0.038, Gaussian noise of 0.125% of the bounding-box diagonal 0.095-0.157, of 0.6%
-#: 0.279-0.320, of 1.2% 0.313-0.337 (a ball of points without a surface reads about 0.33). The
-#: first group had its lowest error at 64 points from 64 neighbours, the second at 128 from 128,
-#: the two noisiest at 128 from 256 to 512 (384 the best on average). The mean RMSE over the 78
-#: clouds was 11.43 degrees with these bands, 11.29 taking the best of the six samplings tried
-#: per cloud, 12.82 at 128 from 128 everywhere and 12.87 at 128 from 256; over the 52 clean or
-#: noisy ones, 13.51 with the bands against 14.55 at the model's own 128 from 160. The bands sit
-#: in the gaps between the groups: any values in [0.04, 0.09] and [0.17, 0.27] make the same
-#: choices there. CLEAN_LEVEL sits at the low end of its gap: a cloud between the groups gets
-#: the patch size the model was trained at (smooth spheres of 20,000 points with noise of 0.005
-#: of their radius read 0.056 and came out at 2.05 degrees on 64 points, 1.08 on 128). On the
-#: held-out meshes: graphfit/pretrained/README.md.
+#: P, and that for P from 3P: in the gaps between the levels of clean and unevenly sampled
+#: clouds, of mild noise and of stronger noise, on clouds of the training meshes
+#: (graphfit/pretrained/README.md, "The automatic patches", has the calibration).
 CLEAN_LEVEL = 0.045
 NOISY_LEVEL = 0.22
 
@@ -120,9 +108,8 @@ def auto_patch_sampling(
         config: the model's configuration (k1 and the jet order).
         points_per_patch: P, of the patch sampling the model was trained with.
         small_patches: False keeps clean clouds at P from P. For curvatures: the jets of the
-            small patches come out much flatter than the surface (on a clean sphere of radius
-            3, the shipped model's ||k r| - 1| measured 0.23 on average and 0.49 at worst on 64
-            points, 0.13 and 0.23 on 128).
+            small patches come out much flatter than the surface (measured in
+            graphfit/pretrained/README.md).
 
     Returns:
         :class:`PatchSampling`.

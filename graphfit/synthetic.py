@@ -23,16 +23,25 @@ _MAX_ORDER = 7
 
 
 def evaluate_height_field(coefficients: Tensor, x: Tensor, y: Tensor) -> Tensor:
-    """Values of the jets with ``coefficients`` (B, n_coef) at (x, y) of shape (B, P)."""
-    order = _order_of(coefficients.shape[-1])
+    """Values of the jets with ``coefficients`` (B, n_coef) at (x, y) of shape (B, P).
+
+    Raises:
+        ValueError: ``coefficients`` is not (B, n_coef) with n_coef the coefficient count of a
+            jet of order 0 to 7 (1, 3, 6, 10, ...).
+    """
+    order = _order_of(coefficients, "evaluate_height_field")
     return sum(
         coefficients[:, k, None] * x**a * y**b for k, (a, b) in enumerate(jet_monomials(order))
     )
 
 
 def height_field_normals(coefficients: Tensor, x: Tensor, y: Tensor) -> Tensor:
-    """Exact unit normals normalize(-f_x, -f_y, 1) (B, P, 3) of the jets at (x, y)."""
-    order = _order_of(coefficients.shape[-1])
+    """Exact unit normals normalize(-f_x, -f_y, 1) (B, P, 3) of the jets at (x, y).
+
+    Raises:
+        ValueError: as for :func:`evaluate_height_field`.
+    """
+    order = _order_of(coefficients, "height_field_normals")
     slope_x = torch.zeros_like(x)
     slope_y = torch.zeros_like(y)
     for k, (a, b) in enumerate(jet_monomials(order)):
@@ -74,10 +83,13 @@ def sphere_cloud(
     return radius * normals, normals
 
 
-def _order_of(coefficient_count: int) -> int:
-    order = jet_order_of(coefficient_count, _MAX_ORDER)
+def _order_of(coefficients: Tensor, owner: str) -> int:
+    """The order of the jets of ``coefficients`` (B, n_coef), or a ValueError naming ``owner``."""
+    order = jet_order_of(coefficients.shape[-1], _MAX_ORDER) if coefficients.dim() == 2 else None
     if order is None:
+        counts = ", ".join(str(len(jet_monomials(k))) for k in range(_MAX_ORDER + 1))
         raise ValueError(
-            f"expected a jet coefficient count (1, 3, 6, 10, ...), got {coefficient_count}"
+            f"{owner}: expected coefficients of shape (B, n_coef) with n_coef in ({counts}) "
+            f"(a jet of order 0 to {_MAX_ORDER}), got shape {tuple(coefficients.shape)}"
         )
     return order

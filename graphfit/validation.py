@@ -23,6 +23,7 @@ __all__ = [
     "as_int",
     "check_at_least",
     "check_bool",
+    "check_finite_rows",
     "check_float",
     "check_int",
     "check_sweep",
@@ -59,6 +60,21 @@ def check_at_least(owner: str, name: str, value: int, minimum: int) -> None:
     ``minimum``."""
     if value < minimum:
         raise ValueError(f"{owner}: expected {name} >= {minimum}, got {value}")
+
+
+def check_finite_rows(owner: str, name: str, array: np.ndarray) -> None:
+    """Raises ValueError naming the first row of the 2-D numpy ``array`` that holds a NaN or an
+    infinity, e.g. ``"<owner>: expected finite points, got [0.0, nan, 1.0] at row 3"``.
+
+    Args:
+        owner: the public function or class the message starts with.
+        name: what the rows are, as the message names them (``"points"``, ``"vertices"``).
+        array: (N, C) numeric array, its shape already checked.
+    """
+    finite = np.isfinite(array).all(axis=1)
+    if not finite.all():
+        row = int(np.flatnonzero(~finite)[0])
+        raise ValueError(f"{owner}: expected finite {name}, got {array[row].tolist()} at row {row}")
 
 
 def as_int(value: Any, name: str, owner: str) -> int:

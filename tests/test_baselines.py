@@ -1,6 +1,8 @@
 """graphfit.baselines: PCA and jet normals against analytic surfaces, the patch operators, input
 kinds and dtypes, chunking and tree reuse, and every error message."""
 
+import re
+
 import numpy as np
 import pytest
 import torch
@@ -160,10 +162,25 @@ def test_defaults_and_minimum_neighbours():
 def test_tree_over_other_points_is_rejected(sphere, rng):
     points, _, queries = sphere
     other = build_tree(points + 1.0)
-    with pytest.raises(ValueError, match="tree was built over other points"):
+    first, moved = points[0].tolist(), (points[0] + 1.0).tolist()
+    with pytest.raises(
+        ValueError,
+        match=re.escape(
+            f"tree was built over other points: expected a tree over the points, got one with "
+            f"{moved} at row 0 where points has {first}"
+        ),
+    ):
         pca_normals(points, queries, 16, other)
-    with pytest.raises(ValueError, match="tree was built over other points"):
+    with pytest.raises(
+        ValueError,
+        match=re.escape(
+            f"tree was built over other points: expected a tree over the points, "
+            f"({len(points)}, 3) torch.float32, got one over ({len(points)}, 3) torch.float64"
+        ),
+    ):
         pca_normals(points.astype(np.float32), queries, 16, build_tree(points))
+    with pytest.raises(ValueError, match=re.escape("got one over (10, 3) torch.float64")):
+        pca_normals(points, queries, 16, build_tree(points[:10]))
     with pytest.raises(TypeError, match="expected tree to be a graphfit.ops.KDTree"):
         pca_normals(points, queries, 16, tree="tree")
 

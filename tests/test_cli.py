@@ -19,8 +19,9 @@ import graphfit.cli.estimate
 import graphfit.cli.evaluate
 import graphfit.io.npy
 from graphfit.cli import main
-from graphfit.evaluation import PCPNET_SUFFIXES, setting_of_shape
-from graphfit.inference import estimate_normals
+from graphfit.evaluation import PCPNET_SUFFIXES, evaluate, setting_of_shape
+from graphfit.evaluation_report import EvaluationReport
+from graphfit.inference import DEFAULT_BATCH_SIZE, estimate_normals
 from graphfit.io import read_point_cloud, write_point_cloud
 from graphfit.nn import GraphFit
 from graphfit.synthetic import sphere_cloud
@@ -46,13 +47,21 @@ def run_estimate(source, output, checkpoint, *options) -> int:
     return main([*arguments, "--checkpoint", str(checkpoint), *options, "-q"])
 
 
-def test_estimate_writes_unit_normals(tmp_path, tiny_checkpoint, sphere_file):
+def library_normals(points, checkpoint, **options):
+    """What the file should hold: estimate_normals with the model of ``checkpoint``."""
+    model = GraphFit.from_checkpoint(checkpoint)
+    return estimate_normals(points, model=model, progress=False, **options)
+
+
+def test_estimate_writes_the_library_normals(tmp_path, tiny_checkpoint, sphere_file):
     output = tmp_path / "sphere.ply"
     code = run_estimate(sphere_file, output, tiny_checkpoint, "--threads", "1")
     assert code == 0
     cloud = read_point_cloud(output)
     assert cloud.points.shape == (POINTS, 3)
     np.testing.assert_allclose(np.linalg.norm(cloud.normals, axis=1), 1, atol=1e-5)
+    expected = library_normals(read_point_cloud(sphere_file).points, tiny_checkpoint)
+    np.testing.assert_allclose(cloud.normals, expected, atol=1e-5)
 
 
 @pytest.fixture
@@ -224,7 +233,7 @@ def test_version_and_plain_help(capsys):
     assert main(["estimate", "--help"]) == 0
     help_text = capsys.readouterr().out
     assert "Examples:" in help_text and "graphfit estimate scans/*.laz -o out/" in help_text
-    assert "(default: 256)" in help_text  # the real default batch size
+    assert f"(default: {DEFAULT_BATCH_SIZE})" in help_text  # the real default batch size
     assert "``" not in help_text and ":func:" not in help_text
     assert main(["--help"]) == 0
     assert "``" not in capsys.readouterr().out
@@ -250,7 +259,9 @@ def test_many_inputs_and_folders(tmp_path, tiny_checkpoint, sphere_points, capsy
     for name, count in (("a_normals.xyz", POINTS), ("b_normals.laz", POINTS)):
         cloud = read_point_cloud(out / name)
         assert len(cloud) == count
-        np.testing.assert_allclose(np.linalg.norm(cloud.normals, axis=1), 1, atol=1e-5)
+        # On the coordinates as the file stores them (LAZ rounds them to its scale).
+        expected = library_normals(cloud.points, tiny_checkpoint)
+        np.testing.assert_allclose(cloud.normals, expected, atol=1e-5)
     assert len(read_point_cloud(out / "ball_normals.ply").faces) == len(mesh.faces)
     lines = captured.out.splitlines()
     assert len(lines) == 3
@@ -271,6 +282,10 @@ def test_curvatures_and_columns(tmp_path, tiny_checkpoint, sphere_points):
     cloud = read_point_cloud(output, columns=["x", "y", "z", "intensity", *NORMALS[3:], "k1", "k2"])
     np.testing.assert_array_equal(cloud.points, sphere_points)
     assert (cloud.attributes["k1"] >= cloud.attributes["k2"]).all()
+    normals, curvatures = library_normals(sphere_points, tiny_checkpoint, return_curvatures=True)
+    np.testing.assert_allclose(cloud.normals, normals, atol=1e-5)
+    written = np.column_stack([cloud.attributes["k1"], cloud.attributes["k2"]])
+    np.testing.assert_allclose(written, curvatures, rtol=1e-5, atol=1e-5)
 
 
 def test_overwrite(tmp_path, tiny_checkpoint, sphere_file):
@@ -624,6 +639,7 @@ def test_estimate_in_bfloat16_is_close_to_float32(tmp_path, tiny_checkpoint, sph
         normals.append(read_point_cloud(output).normals)
     alignment = np.abs(np.einsum("ij,ij->i", *normals))
     assert alignment.min() > np.cos(np.radians(1.0))  # within a degree
+    assert not np.array_equal(*normals)  # and --precision was heard: bfloat16 rounds them
 
 
 def test_module_entry_point():
@@ -654,6 +670,12 @@ def test_evaluate_classical_only(tmp_path, generator, capsys):
     assert code == 0 and report.is_file()
     table = capsys.readouterr().out
     assert "best classical" in table and "noise_low" in table
+    written = EvaluationReport.from_json(report)
+    assert not written.has_model  # no --checkpoint: the classical estimators only
+    expected = evaluate(tmp_path, tmp_path / "list.txt", max_eval_points=40, progress=False)
+    assert written.keys == expected.keys
+    for key in expected.keys:
+        assert written.average(key).rmse == pytest.approx(expected.average(key).rmse)
 
 
 @pytest.mark.parametrize(

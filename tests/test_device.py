@@ -78,6 +78,7 @@ def test_the_reference_route_is_differentiable(generator, routed_off_the_cpu):
     points = torch.randn(2, 32, 3, generator=generator, dtype=torch.float64, requires_grad=True)
     weights = torch.rand(2, 32, generator=generator, dtype=torch.float64, requires_grad=True)
     torch.autograd.gradcheck(lambda p, w: jet_fit(p, w, 2).normal, (points, weights))
+    assert routed_off_the_cpu["jet_fit_ref"] >= 1  # the twin ran, not the C++ backward
 
 
 def test_model_runs_on_another_device():
@@ -122,6 +123,22 @@ def _bad_jet_inputs():
         "negative weights": (lambda: jet_fit(points, -weights, 2), "expected non-negative"),
         "order 5": (lambda: jet_fit(points, weights, 5), r"expected order in \[1, 4\], got 5"),
         "order 0": (lambda: jet_fit(points, weights, 0), r"expected order in \[1, 4\], got 0"),
+        "points not (B, P, 3)": (
+            lambda: jet_fit(points[..., :2], weights, 2),
+            r"expected points of shape \(B, P, 3\), got \[2, 16, 2\]",
+        ),
+        "integer points": (
+            lambda: jet_fit(points.long(), weights.long(), 2),
+            "expected points of dtype float32 or float64, got Long",
+        ),
+        "weights not (B, P)": (
+            lambda: jet_fit(points, weights[:, :8], 2),
+            r"expected weights of shape \(B, P\), got \[2, 8\]",
+        ),
+        "float64 weights": (
+            lambda: jet_fit(points, weights.double(), 2),
+            r"expected weights of the same dtype as points \(Float\), got Double",
+        ),
     }
 
 
@@ -135,7 +152,7 @@ def _bad_feature_inputs():
         "not (B, C, P)": (lambda: feature_knn(features[0], 3), "expected features of shape"),
         "integer features": (
             lambda: feature_knn(features.long(), 3),
-            "expected features of dtype float32 or float64",
+            "expected features of dtype float32 or float64, got Long",
         ),
     }
 
@@ -150,7 +167,8 @@ def test_bad_inputs_fail_alike_on_every_device(case, request):
     request.getfixturevalue("routed_off_the_cpu")
     with pytest.raises(RuntimeError, match=message) as routed:
         call()
-    assert str(routed.value).split(": ", 1)[0] == str(on_cpu.value).split(": ", 1)[0]
+    # The same message: the kernel's first line (TORCH_CHECK adds its C++ frames below it).
+    assert str(routed.value) == str(on_cpu.value).splitlines()[0]
 
 
 @pytest.mark.parametrize(

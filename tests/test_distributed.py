@@ -481,7 +481,7 @@ def test_a_las_header_whose_bounds_hide_points_is_an_error(client, checkpoint, t
                           tile_points=TILE_POINTS, model=checkpoint, progress=False)  # fmt: skip
 
 
-def test_npy_outputs_keep_every_column(client, checkpoint, tmp_path):
+def test_npy_outputs_keep_every_column(client, checkpoint, model, tmp_path):
     table = np.column_stack([ellipsoid(1000, seed=9), np.arange(1000.0)])  # x y z + a column
     np.save(tmp_path / "wide.npy", table)
     gd.estimate_files([tmp_path / "wide.npy"], tmp_path / "out", client=client,
@@ -490,6 +490,8 @@ def test_npy_outputs_keep_every_column(client, checkpoint, tmp_path):
     assert written.shape == (1000, 7)
     np.testing.assert_array_equal(written[:, :4], table)
     np.testing.assert_allclose(np.linalg.norm(written[:, 4:], axis=1), 1, atol=1e-6)
+    reference = single_call(table[:, :3], model)  # the normals of one call, in the new columns
+    assert angle_errors_deg(written[:, 4:], reference).max() <= SAME_NORMAL_DEG
 
 
 def test_one_cloud_from_several_files_equals_one_call_on_their_concatenation(
@@ -659,12 +661,16 @@ def test_cli_estimate_in_tiles_on_a_scheduler(client, checkpoint, model, tmp_pat
     )
 
 
-@pytest.mark.parametrize("noise", [0.0, 0.004, 0.02])
+@pytest.mark.parametrize(
+    ("noise", "expected"),
+    [(0.0, PatchSampling(16, 16)), (0.004, PatchSampling(32, 32)), (0.02, PatchSampling(32, 96))],
+)
 def test_the_automatic_patches_of_a_big_cloud_are_chosen_from_whole_tiles(
-    checkpoint, model, tmp_path, noise
+    checkpoint, model, tmp_path, noise, expected
 ):
     """A cloud above SAMPLE_POINTS: the choice made on whole tiles (at the cloud's density) is
-    the single call's, clean, mildly and strongly noisy."""
+    the single call's, clean, mildly and strongly noisy (the model's P = 32: P/2 from P/2, P
+    from P, P from 3P)."""
     from graphfit.distributed.tiles import SAMPLE_POINTS, choose_sampling
     from graphfit.distributed.tiling import cell_counts, make_grid, plan_tiles
 
@@ -677,5 +683,5 @@ def test_the_automatic_patches_of_a_big_cloud_are_chosen_from_whole_tiles(
     sampling, halo, _ = choose_sampling(
         (source,), grid, tiles, str(checkpoint), "auto", False, "float32"
     )
-    assert sampling == graphfit.patch_sampling(points, model=model)
+    assert sampling == graphfit.patch_sampling(points, model=model) == expected
     assert halo > 0

@@ -2,6 +2,7 @@
 selection on constructed numbers, the JSON round trip, the table, and every error message."""
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -126,10 +127,13 @@ def test_untrained_tiny_model_runs_end_to_end(tmp_path, rng, capsys):
     assert "evaluate" in capsys.readouterr().err  # the progress bar
     assert model.training  # the model's mode is left as it was
     for shape in report.shapes:
-        scores = shape.scores[MODEL_KEY]
-        assert np.isfinite(scores.rmse) and 0.0 <= scores.rmse <= 90.0
-        assert 0.0 <= scores.pgp5 <= scores.pgp10 <= 1.0
-        assert shape.seconds[MODEL_KEY] > 0
+        # The model's scores are those of its normals, as estimate_normals gives them.
+        stored = read_shape(tmp_path, shape.name)
+        estimate = estimate_normals(stored.points, indices, model, batch_size=24, progress=False)
+        expected = Scores.of(estimate, stored.normals[indices])
+        assert shape.scores[MODEL_KEY].rmse == pytest.approx(expected.rmse)
+        assert shape.scores[MODEL_KEY].pgp10 == pytest.approx(expected.pgp10)
+        assert MODEL_KEY in shape.seconds
     improvement = report.model_improvement()
     assert set(improvement) == {"clean", "noise_med", AVERAGE}
     assert all(np.isfinite(value) for value in improvement.values())
@@ -139,15 +143,13 @@ def test_untrained_tiny_model_runs_end_to_end(tmp_path, rng, capsys):
 def test_model_only_evaluation(tmp_path, rng):
     points, normals = sphere_and_ellipsoid(rng)["sphere"]
     write_shape(tmp_path, "ball_clean", points, normals, eval_indices=np.arange(16))
-    report = evaluate(
-        tmp_path,
-        ["ball_clean"],
-        model=GraphFit(GraphFitConfig.tiny(), patch_sampling=TINY_SAMPLING),
-        classical=False,
-        progress=False,
-    )
+    model = GraphFit(GraphFitConfig.tiny(), patch_sampling=TINY_SAMPLING)
+    report = evaluate(tmp_path, ["ball_clean"], model=model, classical=False, progress=False)
     assert report.keys == (MODEL_KEY, PATCH_JET_KEY) and report.ks == () and report.methods == ()
-    assert 0.0 <= report.average(MODEL_KEY).rmse <= 90.0
+    shape = read_shape(tmp_path, "ball_clean")
+    estimate = estimate_normals(shape.points, np.arange(16), model, progress=False)
+    expected = Scores.of(estimate, shape.normals[:16]).rmse
+    assert report.average(MODEL_KEY).rmse == pytest.approx(expected)
     assert "best classical" not in report.format_table()
 
 
@@ -264,6 +266,23 @@ def test_best_selection_is_the_argmin_with_documented_ties():
         report.best_k("jet3")
     with pytest.raises(KeyError, match="no scores for 'jet3@16'"):
         report.setting_scores("jet3@16")
+
+
+def test_mean_of_no_scores_and_best_classical_of_no_methods_are_errors():
+    with pytest.raises(
+        ValueError, match=re.escape("Scores.mean: expected at least one Scores in items, got []")
+    ):
+        Scores.mean([])
+    model_only = EvaluationReport((shape("a_clean", "clean", {}, 2.0),), (), (), True)
+    assert model_only.average(MODEL_KEY).rmse == 2.0
+    with pytest.raises(
+        ValueError,
+        match=re.escape(
+            "EvaluationReport.best_classical: expected a report with classical methods, got "
+            "methods=()"
+        ),
+    ):
+        model_only.best_classical()
 
 
 def test_zero_best_classical_rmse_has_no_improvement():
@@ -398,6 +417,13 @@ def test_missing_ground_truth_is_reported_before_any_work(tmp_path, rng):
         evaluate(tmp_path, ["good_clean", "bare_clean"], progress=False)
 
 
+def test_a_shape_with_an_empty_evaluation_list_is_refused(tmp_path, rng):
+    points, normals = sphere_and_ellipsoid(rng)["sphere"]
+    write_shape(tmp_path, "void_clean", points[:100], normals[:100], eval_indices=np.arange(0))
+    with pytest.raises(ValueError, match=r"void_clean\.pidx holds no data"):
+        evaluate(tmp_path, ["void_clean"], ks=(16,), methods=("pca",), progress=False)
+
+
 def test_model_patches_larger_than_the_shape_are_rejected(tmp_path, rng):
     points, normals = sphere_and_ellipsoid(rng)["sphere"]
     write_shape(tmp_path, "dot_clean", points[:11], normals[:11])
@@ -426,6 +452,23 @@ def test_report_validation_messages(tmp_path):
         EvaluationReport((), (16,), ("pca",), False)
     with pytest.raises(ValueError, match="expected a model or classical methods"):
         EvaluationReport((incomplete,), (), (), False)
+    with pytest.raises(
+        ValueError,
+        match=re.escape(
+            "EvaluationReport: expected ks and methods both empty or both given, got ks=(16,), "
+            "methods=()"
+        ),
+    ):
+        EvaluationReport((incomplete,), (16,), (), True)
+    averaged = shape("a_average", AVERAGE, {"pca@16": 1.0})
+    with pytest.raises(
+        ValueError,
+        match=re.escape(
+            "EvaluationReport: expected settings other than 'average' (the column of the mean "
+            "over settings), got setting 'average' for shape 'a_average'"
+        ),
+    ):
+        EvaluationReport((incomplete, averaged), (16,), ("pca",), False)
     path = tmp_path / "other.json"
     path.write_text(json.dumps({"format": "something", "version": 1}))
     with pytest.raises(ValueError, match="expected a 'graphfit-evaluation' version 1 dict"):

@@ -59,10 +59,12 @@ def test_inference_copy_is_the_model_in_eval_mode(generator):
     assert not results[-1].normal.requires_grad
     # The copy is the model (the same C++ jet fit): to rounding. As written (the reference
     # operators, the jet solved by torch.linalg), within 1e-6 (measured: 2e-7 on beta).
+    in_eval_mode = results[1]
     for actual in results:
         for name in ("normal", "weights", "offsets", "beta"):
-            tight = (getattr(actual, name), getattr(results[1], name))
-            torch.testing.assert_close(*tight, rtol=1e-10, atol=1e-10, msg=name)
+            if actual is not in_eval_mode:
+                tight = (getattr(actual, name), getattr(in_eval_mode, name))
+                torch.testing.assert_close(*tight, rtol=1e-10, atol=1e-10, msg=name)
             torch.testing.assert_close(
                 getattr(actual, name), getattr(expected, name), rtol=1e-6, atol=1e-6, msg=name
             )

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+from graphfit import inference
 from graphfit.demo import load_demo_cloud
 from graphfit.inference import _cover, estimate_normals, load_pretrained, patch_sampling
 from graphfit.metrics import angle_errors_deg, rmse_deg
@@ -416,7 +417,8 @@ def test_cover_serves_every_query_once_from_a_near_centre(cloud, indices):
 
 def test_points_per_pass_keeps_the_centres_and_batch_independence(tiny_model, cloud):
     """The centres' normals are those of one pass per point; the others come from their
-    centre's jet (unit vectors, close to the sphere's); the batch size changes nothing."""
+    centre's jet (unit vectors; their accuracy is bounded with the shipped model below); the
+    batch size changes nothing."""
     single = estimate_normals(cloud, model=tiny_model, progress=False)
     shared = estimate_normals(cloud, model=tiny_model, progress=False, points_per_pass=4)
     in_batches = estimate_normals(
@@ -469,3 +471,19 @@ def test_a_model_without_its_sampling_needs_an_explicit_one(cloud):
             cloud, model=bare, progress=False, patch_neighbors=PatchSampling(32, 32),
             points_per_pass=33,
         )  # fmt: skip
+
+
+def test_a_missing_shipped_checkpoint_is_named(tmp_path, monkeypatch):
+    """An installation without the package's weights (a broken copy, a stripped wheel)."""
+    missing = tmp_path / "graphfit_small.pt"
+    monkeypatch.setattr(inference, "pretrained_path", lambda: missing)
+    inference._cached_pretrained.cache_clear()
+    try:
+        with pytest.raises(
+            FileNotFoundError,
+            match=r"graphfit.load_pretrained: the shipped checkpoint .*graphfit_small\.pt is "
+            "missing from this installation",
+        ):
+            load_pretrained()
+    finally:
+        inference._cached_pretrained.cache_clear()  # the real weights again for later tests

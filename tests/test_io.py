@@ -64,6 +64,7 @@ def test_round_trip_from_arrays(extension, tmp_path, rng, estimates):
         np.testing.assert_array_equal(cloud.points, points)
         np.testing.assert_array_equal(cloud.normals, normals)
         np.testing.assert_array_equal(cloud.attributes["k1"], curvatures[:, 0])
+        np.testing.assert_array_equal(cloud.attributes["k2"], curvatures[:, 1])
 
 
 def test_named_normals_are_read_back_without_columns(tmp_path, rng, estimates):
@@ -383,9 +384,14 @@ def test_atomic_path_gives_a_readable_file(tmp_path):
     assert target.read_text() == "complete" and target.stat().st_mode & 0o044  # readable
 
 
-def _truncated(path, extension, rng):
+def _truncated(path, extension, rng, fraction=None):
+    """A LAS/LAZ file cut short: at a fixed length inside its header, or at ``fraction`` of it."""
     _las_with_every_dimension(rng).write(str(path))
-    path.write_bytes(path.read_bytes()[: 400 if extension == ".las" else 700])
+    data = path.read_bytes()
+    length = (
+        (400 if extension == ".las" else 700) if fraction is None else int(fraction * len(data))
+    )
+    path.write_bytes(data[:length])
 
 
 @pytest.mark.parametrize(
@@ -475,7 +481,7 @@ def _truncated(path, extension, rng):
             lambda p: PlyData([PlyElement.describe(np.zeros(1, [("v", "f4")]), "face")]).write(
                 str(p)
             ),
-            r"expected a 'vertex' element in .*faces\.ply",
+            r"expected a 'vertex' element in .*faces\.ply, got elements \['face'\]",
         ),
         (
             "badnames.csv",
@@ -492,9 +498,11 @@ def test_bad_files_name_the_file(tmp_path, name, make, message):
 
 
 @pytest.mark.parametrize("extension", [".las", ".laz"])
-def test_truncated_las_is_not_a_valid_file(extension, tmp_path, rng):
+@pytest.mark.parametrize("fraction", [None, 0.5, 0.8, 0.95, 0.99])
+def test_truncated_las_is_not_a_valid_file(extension, fraction, tmp_path, rng):
+    """Cut in the header or in the points (where the LAZ backend raises its own error)."""
     path = tmp_path / f"cut{extension}"
-    _truncated(path, extension, rng)
+    _truncated(path, extension, rng, fraction)
     with pytest.raises(ValueError, match=rf"not a valid LAS/LAZ file: .*cut\{extension} \("):
         read_point_cloud(path)
 
@@ -602,6 +610,19 @@ def test_pcd_through_pypcd4(tmp_path, rng, estimates):
     output = tmp_path / "scan.ply"
     write_point_cloud(output, cloud, estimates[0])
     assert "curvature" in PlyData.read(str(output))["vertex"].data.dtype.names
+
+
+def test_e57_whose_scans_hold_no_points(tmp_path, monkeypatch):
+    """Other tools write scans without points (pye57 cannot): read as pye57 returns them."""
+    pye57 = pytest.importorskip("pye57")
+    path = tmp_path / "hollow.e57"
+    writer = pye57.E57(str(path), mode="w")
+    writer.write_scan_raw({f"cartesian{axis}": np.zeros(1) for axis in "XYZ"})
+    writer.close()
+    empty = {f"cartesian{axis}": np.zeros(0) for axis in "XYZ"}
+    monkeypatch.setattr(pye57.E57, "read_scan", lambda *args, **kwargs: dict(empty))
+    with pytest.raises(ValueError, match=r"no points in .*hollow\.e57: expected at least one$"):
+        read_point_cloud(path)
 
 
 def _pcd(path, names, rows):

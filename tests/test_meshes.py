@@ -15,6 +15,7 @@ from graphfit.data.meshes import (
     STRIPE_COUNT,
     STRIPE_KEEP,
     add_gaussian_noise,
+    apply_setting,
     bounding_box_diagonal,
     density_gradient,
     density_striped,
@@ -23,6 +24,7 @@ from graphfit.data.meshes import (
     make_benchmark_clouds,
     sample_surface,
 )
+from graphfit.validation import check_finite_rows
 
 SEED = 0
 OTHER_SEED = 1
@@ -135,20 +137,67 @@ def test_degenerate_faces_are_never_chosen():
     assert np.abs(np.linalg.norm(normals, axis=1) - 1).max() < SURFACE_TOL
 
 
+def test_check_finite_rows_names_the_first_bad_row():
+    check_finite_rows("f", "points", np.zeros((3, 3)))
+    check_finite_rows("f", "points", np.zeros((0, 3)))
+    values = np.zeros((4, 2))
+    values[2, 1], values[3, 0] = np.inf, np.nan
+    with pytest.raises(
+        ValueError, match=re.escape("owner: expected finite values, got [0.0, inf] at row 2")
+    ):
+        check_finite_rows("owner", "values", values)
+
+
 @pytest.mark.parametrize(
     ("vertices", "faces", "count", "message"),
     [
-        (np.zeros((4, 2)), np.array([[0, 1, 2]]), 10, "expected vertices of shape"),
-        (np.full((3, 3), np.nan), np.array([[0, 1, 2]]), 10, "vertices must be finite"),
-        (np.eye(3), np.array([[0.0, 1.0, 2.0]]), 10, "expected integer faces"),
-        (np.eye(3), np.array([[0, 1, 3]]), 10, re.escape("face indices must be in [0, 3)")),
-        (np.eye(3), np.array([[0, 1, 2]]), 0, "count must be >= 1, got 0"),
-        (np.eye(3), np.array([[0, 1, 1]]), 10, "no face with a non-zero area"),
+        (
+            np.zeros((4, 2)),
+            np.array([[0, 1, 2]]),
+            10,
+            "expected vertices of shape (V, 3), got (4, 2)",
+        ),
+        (
+            np.array([[0.0, 0, 0], [1, 0, 0], [0, np.nan, 0]]),
+            np.array([[0, 1, 2]]),
+            10,
+            "expected finite vertices, got [0.0, nan, 0.0] at row 2",
+        ),
+        (
+            np.eye(3),
+            np.array([[0.0, 1.0, 2.0]]),
+            10,
+            "expected integer faces of shape (F, 3), got float64 (1, 3)",
+        ),
+        (
+            np.eye(3),
+            np.array([[0, 1, 2], [2, 3, 0]]),
+            10,
+            "expected face indices in [0, 3) (the vertices), got 3 in face [2, 3, 0] at row 1 of "
+            "faces",
+        ),
+        (
+            np.eye(3),
+            np.array([[-1, 1, 2]]),
+            10,
+            "expected face indices in [0, 3) (the vertices), got -1 in face [-1, 1, 2] at row 0",
+        ),
+        (np.eye(3), np.array([[0, 1, 2]]), 0, "expected count >= 1, got 0"),
+        (
+            np.eye(3),
+            np.array([[0, 1, 1], [2, 2, 2]]),
+            10,
+            "expected faces with a non-zero area, got 2 faces, every one degenerate",
+        ),
     ],
 )
 def test_sample_surface_rejects_bad_input(vertices, faces, count, message):
-    with pytest.raises(ValueError, match=message):
+    with pytest.raises(ValueError, match=re.escape(f"sample_surface: {message}")):
         sample_surface(vertices, faces, count, np.random.default_rng(SEED))
+    with pytest.raises(ValueError, match=re.escape(f"make_benchmark_clouds: {message}")):
+        make_benchmark_clouds(vertices, faces, count, SEED)
+    with pytest.raises(ValueError, match=re.escape(f"make_benchmark_cloud: {message}")):
+        make_benchmark_cloud(vertices, faces, "clean", count, SEED)
 
 
 @pytest.mark.parametrize("level", ["low", "med", "high"])
@@ -166,8 +215,25 @@ def test_zero_noise_keeps_points_and_negative_noise_is_rejected():
     points = uniform_cube_points(100)
     rng = np.random.default_rng(SEED)
     assert np.array_equal(add_gaussian_noise(points, NOISE_LEVELS["none"], rng), points)
-    with pytest.raises(ValueError, match="sigma_fraction must be >= 0, got -0.1"):
+    with pytest.raises(
+        ValueError, match="add_gaussian_noise: expected sigma_fraction >= 0, got -0.1"
+    ):
         add_gaussian_noise(points, -0.1, rng)
+    points[7, 2] = np.inf
+    with pytest.raises(
+        ValueError,
+        match=re.escape(
+            f"add_gaussian_noise: expected finite points, got {points[7].tolist()} at row 7"
+        ),
+    ):
+        add_gaussian_noise(points, 0.1, rng)
+    with pytest.raises(
+        ValueError,
+        match=re.escape(
+            "bounding_box_diagonal: expected points of shape (N, 3) with N >= 1, got (0, 3)"
+        ),
+    ):
+        bounding_box_diagonal(np.zeros((0, 3)))
 
 
 def test_gradient_keep_probability_falls_linearly():
@@ -207,12 +273,35 @@ def test_density_masks_are_seeded(density):
 @pytest.mark.parametrize("density", [density_gradient, density_striped])
 def test_density_rejects_bad_input(density):
     rng = np.random.default_rng(SEED)
-    with pytest.raises(ValueError, match="zero extent along the axis"):
+    owner = density.__name__
+    with pytest.raises(
+        ValueError,
+        match=re.escape(
+            f"{owner}: expected points with a non-zero extent along the axis [0.0, 0.0, 1.0], "
+            "got all 10 at position 2.0 along it"
+        ),
+    ):
+        density(np.full((10, 3), 2.0), rng, axis=np.array([0.0, 0.0, 3.0]))
+    with pytest.raises(ValueError, match=f"{owner}: expected points with a non-zero extent"):
         density(np.ones((10, 3)), rng)
-    with pytest.raises(ValueError, match=re.escape("axis must be a finite non-zero vector")):
+    with pytest.raises(
+        ValueError,
+        match=re.escape(
+            f"{owner}: expected axis to be a finite non-zero vector of shape (3,), got [0.0, 0.0, 0.0]"
+        ),
+    ):
         density(uniform_cube_points(10), rng, axis=np.zeros(3))
-    with pytest.raises(ValueError, match=re.escape("expected points of shape (N, 3)")):
+    with pytest.raises(
+        ValueError, match=re.escape(f"{owner}: expected points of shape (N, 3) with N >= 1, got")
+    ):
         density(np.ones((10, 2)), rng)
+    points = uniform_cube_points(10)
+    points[4] = np.nan
+    with pytest.raises(
+        ValueError,
+        match=re.escape(f"{owner}: expected finite points, got [nan, nan, nan] at row 4"),
+    ):
+        density(points, rng)
 
 
 def test_benchmark_settings_derive_from_one_clean_sample():
@@ -251,8 +340,45 @@ def test_benchmark_cloud_is_reproducible(setting):
 
 def test_benchmark_cloud_rejects_unknown_setting():
     vertices, faces, _, _ = box_mesh()
-    with pytest.raises(ValueError, match="unknown setting 'noisy'"):
+    with pytest.raises(
+        ValueError,
+        match=re.escape(f"make_benchmark_cloud: expected setting in {SETTINGS}, got 'noisy'"),
+    ):
         make_benchmark_cloud(vertices, faces, "noisy", 100, SEED)
+
+
+def test_apply_setting_rejects_bad_input():
+    points = uniform_cube_points(20)
+    rng = np.random.default_rng(SEED)
+    with pytest.raises(
+        ValueError,
+        match=re.escape(
+            "apply_setting: expected normals of the points' shape (20, 3), got (19, 3)"
+        ),
+    ):
+        apply_setting(points, points[:19], "clean", rng)
+    normals = points.copy()
+    normals[3] = [0.0, np.nan, 1.0]
+    with pytest.raises(
+        ValueError,
+        match=re.escape("apply_setting: expected finite normals, got [0.0, nan, 1.0] at row 3"),
+    ):
+        apply_setting(points, normals, "clean", rng)
+    with pytest.raises(
+        ValueError,
+        match=re.escape(f"apply_setting: expected setting in {SETTINGS}, got 'noisy'"),
+    ):
+        apply_setting(points, points, "noisy", rng)
+    with pytest.raises(
+        ValueError,
+        match=re.escape("apply_setting: expected points of shape (N, 3) with N >= 1, got (0, 3)"),
+    ):
+        apply_setting(np.zeros((0, 3)), np.zeros((0, 3)), "clean", rng)
+    for setting in ("gradient", "striped"):
+        with pytest.raises(
+            ValueError, match="apply_setting: expected points with a non-zero extent along the axis"
+        ):
+            apply_setting(np.ones((5, 3)), np.ones((5, 3)), setting, rng)
 
 
 def write_off(path: Path, vertices: np.ndarray, faces: np.ndarray) -> Path:

@@ -108,12 +108,32 @@ def test_shape_mismatch_names_both_shapes(backend):
     [
         (np.ones((4, 2)), np.ones((4, 2)), re.escape("got (4, 2) and (4, 2)")),
         (np.ones(()), np.ones(()), re.escape("got () and ()")),
-        (np.array([X, [0.0, 0.0, 0.0]]), np.array([X, X]), re.escape("pred has zero-length")),
-        (np.array([X, X]), np.array([X, [0.0, 0.0, 0.0]]), re.escape("gt has zero-length")),
+        (
+            np.array([X, [0.0, 0.0, 0.0]]),
+            np.array([X, X]),
+            re.escape(
+                "angle_errors_deg: expected non-zero finite vectors in pred, got [0.0, 0.0, 0.0]"
+            ),
+        ),
+        (
+            np.array([X, X]),
+            np.array([X, [0.0, 0.0, 0.0]]),
+            re.escape(
+                "angle_errors_deg: expected non-zero finite vectors in gt, got [0.0, 0.0, 0.0]"
+            ),
+        ),
         (
             np.array([X, [np.nan, 0, 1]]),
             np.array([X, X]),
-            re.escape("non-finite vectors (first at index (1,))"),
+            re.escape(
+                "angle_errors_deg: expected non-zero finite vectors in pred, got [nan, 0.0, 1.0] "
+                "(a zero-length or non-finite vector) at index (1,)"
+            ),
+        ),
+        (
+            np.array([[X, X], [X, [0.0, np.inf, 0.0]]]),
+            np.array([[X, X], [X, X]]),
+            re.escape("got [0.0, inf, 0.0] (a zero-length or non-finite vector) at index (1, 1)"),
         ),
     ],
 )
@@ -130,10 +150,23 @@ def test_other_errors():
         TypeError, match="both be numpy arrays or both torch tensors, got Tensor and ndarray"
     ):
         angle_errors_deg(torch.ones(2, 3), np.ones((2, 3)))
-    with pytest.raises(ValueError, match="pred and gt hold no normals"):
+    with pytest.raises(
+        ValueError,
+        match=re.escape(
+            "rmse_deg: expected pred and gt to hold at least one normal, got shapes (0, 3) and "
+            "(0, 3)"
+        ),
+    ):
         rmse_deg(np.ones((0, 3)), np.ones((0, 3)))
-    with pytest.raises(ValueError, match="pred and gt hold no normals"):
-        pgp(torch.ones(0, 3), torch.ones(0, 3), 5.0)
+    with pytest.raises(
+        ValueError,
+        match=re.escape(
+            "pgp: expected pred and gt to hold at least one normal, got shapes (2, 0, 3)"
+        ),
+    ):
+        pgp(torch.ones(2, 0, 3), torch.ones(2, 0, 3), 5.0)
+    with pytest.raises(ValueError, match=re.escape("rmse_deg: pred and gt must have the same")):
+        rmse_deg(np.ones((2, 3)), np.ones((3, 3)))
     for threshold in (0.0, -1.0, float("nan"), float("inf")):
-        with pytest.raises(ValueError, match="threshold_deg must be finite and > 0"):
+        with pytest.raises(ValueError, match="pgp: threshold_deg must be finite and > 0"):
             pgp(np.ones((2, 3)), np.ones((2, 3)), threshold)

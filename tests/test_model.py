@@ -259,8 +259,9 @@ def test_runs_on_any_patch_size_it_can(generator):
             output = model(patches)
             assert output.weights.shape == (3, points)
             torch.testing.assert_close(model(patches[1:2]).normal, output.normal[1:2])
-            assert sine_loss(output.normal, height_field_normals(
-                coefficients, patches[..., 0], patches[..., 1])[:, 0]).mean() < 1  # fmt: skip
+            # Untrained weights: no accuracy to bound, but unit normals (no NaN from the fit).
+            lengths = torch.linalg.vector_norm(output.normal, dim=-1)
+            torch.testing.assert_close(lengths, torch.ones_like(lengths))
     with pytest.raises(
         ValueError,
         match=r"GraphFit: expected patches of at least 12 points \(k1 = 12 and the 10 "
@@ -353,6 +354,11 @@ def test_checkpoint_errors(tmp_path):
         save_checkpoint(tmp_path / "bad.pt", model, {"run": {"path": tmp_path}})
     with pytest.raises(TypeError, match=r"in extra\['torch'\], got TorchVersion"):
         save_checkpoint(tmp_path / "bad.pt", model, {"torch": torch.__version__})
+    with pytest.raises(
+        TypeError, match=r"save_checkpoint: expected str keys in extra\['steps'\], got 3"
+    ):
+        save_checkpoint(tmp_path / "bad.pt", model, {"steps": {3: 0.5}})
+    assert not (tmp_path / "bad.pt").exists()
     checkpoint = save_checkpoint(tmp_path / "model.pt", model)
     with pytest.raises(ValueError, match=r"expected the keys \['config', 'format_version'"):
         GraphFit.from_checkpoint({"state_dict": checkpoint["state_dict"]})

@@ -95,8 +95,11 @@ def test_read_shape_list_errors(tmp_path, text, message):
 def test_shape_list_errors(tmp_path):
     with pytest.raises(FileNotFoundError, match="shape list not found: .*missing.txt"):
         read_shape_list(tmp_path / "missing.txt")
-    with pytest.raises(ValueError, match="no shape names"):
-        write_shape_list(tmp_path / "empty.txt", [])
+    with pytest.raises(
+        ValueError,
+        match=re.escape("write_shape_list: expected names to hold at least one shape name, got []"),
+    ):
+        write_shape_list(tmp_path / "empty.txt", iter([]))
     with pytest.raises(ValueError, match="invalid shape name 'sub/dir'"):
         write_shape_list(tmp_path / "bad.txt", ["ok", "sub/dir"])
     assert not (tmp_path / "empty.txt").exists() and not (tmp_path / "bad.txt").exists()
@@ -132,7 +135,10 @@ def test_read_shape_missing_points_file(tmp_path):
     ("kwargs", "message"),
     [
         ({"points": np.zeros((4, 2))}, re.escape("expected points of shape (N, 3)")),
-        ({"points": np.full((4, 3), np.inf)}, "points must be finite"),
+        (
+            {"points": np.array([[0, 0, 0], [1, 2, 3], [1, np.inf, 0], [0, 0, np.nan]])},
+            re.escape("PointCloudShape 's': expected finite points, got [1.0, inf, 0.0] at row 2"),
+        ),
         ({"normals": np.zeros((3, 3))}, re.escape("expected normals of shape (4, 3), got (3, 3)")),
         ({"curvatures": np.zeros((4, 3))}, re.escape("expected curvatures of shape (4, 2)")),
         ({"eval_indices": np.array([0, 4])}, re.escape("eval_indices must be in [0, 4)")),
@@ -145,6 +151,14 @@ def test_point_cloud_shape_validation(kwargs, message):
     fields = {"name": "s", "points": np.zeros((4, 3))} | kwargs
     with pytest.raises(ValueError, match=message):
         PointCloudShape(**fields)
+
+
+def test_shape_name_rejects_unknown_setting():
+    assert shape_name("bunny", "noise_med") == "bunny_noise_med"
+    with pytest.raises(
+        ValueError, match=re.escape(f"shape_name: expected setting in {SETTINGS}, got 'noisy'")
+    ):
+        shape_name("bunny", "noisy")
 
 
 def write_box_off(path: Path, sizes: tuple[float, float, float]) -> Path:

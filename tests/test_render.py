@@ -99,12 +99,26 @@ def test_a_failed_write_leaves_the_older_picture(tmp_path, rng, monkeypatch):
         (
             lambda p, t: render_normals(t / "n.png", np.full((5, 3), np.nan), p[:5]),
             ValueError,
-            "render_normals: expected finite points",
+            r"render_normals: expected finite points, got \[nan, nan, nan\] at row 0",
         ),
         (
             lambda p, t: render_normals(t / "n.png", p, p[:7]),
             ValueError,
-            r"render_normals: expected finite normals of the points' shape \(50, 3\), got \(7, 3\)",
+            r"render_normals: expected normals of the points' shape \(50, 3\), got \(7, 3\)",
+        ),
+        (
+            lambda p, t: render_normals(
+                t / "n.png", p, np.where(np.arange(50)[:, None] == 4, [0.0, np.inf, 1.0], p)
+            ),
+            ValueError,
+            r"render_normals: expected finite normals, got \[0\.0, inf, 1\.0\] at row 4",
+        ),
+        (
+            lambda p, t: render_error_panels(
+                t / "e.png", np.where(np.arange(50)[:, None] == 2, np.nan, p), [], 30.0, title="t"
+            ),
+            ValueError,
+            r"render_error_panels: expected finite points, got \[nan, nan, nan\] at row 2",
         ),
         (
             lambda p, t: render_normals(t / "n.png", p, p, style="arrows"),

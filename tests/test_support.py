@@ -1,6 +1,7 @@
 """graphfit.support: the noise level of a cloud and the patch sampling chosen from it."""
 
 import dataclasses
+import re
 
 import numpy as np
 import pytest
@@ -16,7 +17,7 @@ from graphfit.support import (
     auto_patch_sampling,
     noise_level,
 )
-from graphfit.synthetic import sphere_cloud
+from graphfit.synthetic import evaluate_height_field, height_field_normals, sphere_cloud
 
 # The shipped model's architecture; its patches have P = 128 points (from K = 160 neighbours).
 SHIPPED = GraphFitConfig.small()
@@ -99,6 +100,20 @@ def test_noise_level_with_fewer_points_than_samples_uses_them_all(rng):
 def test_noise_level_errors(rng, neighbors, samples, message):
     with pytest.raises(ValueError, match="noise_level: " + message):
         noise_level(tree_of(plane_cloud(rng, 300, 0.01)), neighbors, samples)
+
+
+@pytest.mark.parametrize("function", [evaluate_height_field, height_field_normals])
+@pytest.mark.parametrize("shape", [(2, 4), (6,), (2, 1, 6)])
+def test_height_fields_reject_coefficients_of_no_jet(function, shape):
+    """The height fields evaluated by noise_level name the function and the coefficients."""
+    x = torch.zeros(2, 5, dtype=torch.float64)
+    message = (
+        rf"{function.__name__}: expected coefficients of shape \(B, n_coef\) with n_coef in "
+        rf"\(1, 3, 6, 10, 15, 21, 28, 36\) \(a jet of order 0 to 7\), got shape "
+        + re.escape(str(shape))
+    )
+    with pytest.raises(ValueError, match=message):
+        function(torch.zeros(shape, dtype=torch.float64), x, x)
 
 
 @pytest.mark.parametrize(

@@ -200,6 +200,11 @@ TINY_SAMPLING = PatchSampling(32, 32)
             ValueError,
             "expected checkpoint_every as an int .*, got checkpoint_every='x steps'",
         ),
+        (  # matches the pattern's number but is none (float() refuses it)
+            {"checkpoint_every": "1e steps"},
+            ValueError,
+            "expected checkpoint_every as an int .*, got checkpoint_every='1e steps'",
+        ),
         (
             {"validate_every": "1.5 epochs"},
             ValueError,
@@ -417,6 +422,15 @@ def test_sampler_ground_truth_is_in_the_patch_frame(dataset, generator):
     assert batch.points[:, 0].abs().max() == 0
 
 
+def test_sampler_refuses_an_empty_selection(dataset, generator):
+    sampler = PatchSampler(dataset, ["sphere_clean"], TINY_SAMPLING, generator)
+    none = torch.zeros(0, dtype=torch.int64)
+    with pytest.raises(
+        ValueError, match=r"PatchSampler: expected at least one \(shape, point\) pair, got none"
+    ):
+        sampler.patches(none, none)
+
+
 def test_sampler_is_driven_by_its_generator(dataset):
     names = read_shape_list(dataset / "train.txt")
     first = PatchSampler(dataset, names, TINY_SAMPLING, torch.Generator().manual_seed(3))
@@ -575,6 +589,19 @@ def test_validate_is_the_mean_of_per_shape_rmse(dataset, generator):
 # ---------------------------------------------------------------------------------------------
 
 
+def _validation_rmse(checkpoint: Path, config: TrainConfig, sampling) -> float:
+    """The validation RMSE of a checkpoint's weights, recomputed as a run validates: on the
+    fixed patches of its validation shapes (``validation_seed``), the model's inference copy."""
+    root = Path(config.data_root)
+    names = read_shape_list(root / config.validation_list)
+    generator = torch.Generator().manual_seed(config.validation_seed)
+    batches = PatchSampler(root, names, sampling, generator).fixed_patches(
+        config.validation_patches
+    )
+    model = GraphFit.from_checkpoint(checkpoint)
+    return validate(model, batches, config.batch_size)["rmse_deg"]
+
+
 def test_train_writes_checkpoints_that_load(dataset, tmp_path):
     config = _config(dataset, tmp_path / "run")
     path = train(config, progress=False)
@@ -587,14 +614,16 @@ def test_train_writes_checkpoints_that_load(dataset, tmp_path):
     assert (meta["step"], meta["epoch"], meta["total_steps"]) == (6, 2, 6)
     assert meta["patches_seen"] == 6 * config.batch_size
     assert meta["device"] == "cpu" and meta["torch_version"] == str(torch.__version__)
-    assert meta["graphfit_version"] and meta["elapsed_hours"] > 0
+    assert meta["graphfit_version"] and math.isfinite(meta["elapsed_hours"])
     assert meta["git_hash"] is None or len(meta["git_hash"]) >= 40
     history = meta["validation_history"]
     assert [entry["step"] for entry in history] == [3, 6]  # every epoch of 3 steps
     assert meta["best_validation_rmse_deg"] == min(entry["rmse_deg"] for entry in history)
-    assert all(0 <= entry["rmse_deg"] <= 90 for entry in history)
     best = torch.load(tmp_path / "run" / BEST_CHECKPOINT, weights_only=True)
     assert best["metadata"]["step"] == meta["best_step"]
+    # The record is the weights' own: recomputed from best.pt on the run's validation patches.
+    recomputed = _validation_rmse(tmp_path / "run" / BEST_CHECKPOINT, config, config.sampling)
+    assert recomputed == pytest.approx(meta["best_validation_rmse_deg"], rel=1e-6)
 
     state = torch.load(tmp_path / "run" / STATE_FILE, weights_only=True)
     for loaded in (GraphFit.from_checkpoint(path), GraphFit.from_checkpoint(best)):
@@ -629,7 +658,13 @@ def test_train_with_automatic_patch_support(dataset, tmp_path, monkeypatch):
     assert set(sizes) == {16, 32} and len(sizes) == 12
     meta = torch.load(tmp_path / "run" / LAST_CHECKPOINT, weights_only=True)["metadata"]
     assert meta["train_config"]["patch_support"] == "auto"
-    assert all(0 <= entry["rmse_deg"] <= 90 for entry in meta["validation_history"])
+    # Validated on the automatic patches too: recomputed from best.pt with them.
+    recomputed = _validation_rmse(
+        tmp_path / "run" / BEST_CHECKPOINT,
+        config,
+        lambda tree: auto_patch_sampling(tree, config.model, config.points_per_patch),
+    )
+    assert recomputed == pytest.approx(meta["best_validation_rmse_deg"], rel=1e-6)
 
 
 def test_train_is_deterministic(dataset, tmp_path):
@@ -734,6 +769,13 @@ def test_resume_rejects_another_config(dataset, tmp_path):
         train(other, resume=tmp_path / "run", progress=False)
     with pytest.raises(FileNotFoundError, match="resume state not found"):
         train(other, resume=tmp_path / "nowhere.pt", progress=False)
+    state = torch.load(tmp_path / "run" / STATE_FILE, weights_only=True)
+    state["format_version"] = 0
+    torch.save(state, tmp_path / "old.pt")
+    with pytest.raises(
+        ValueError, match=r"train: expected a last_state.pt of format_version \d+, got 0 in .*old"
+    ):
+        train(other, resume=tmp_path / "old.pt", progress=False)
 
 
 def test_init_checkpoint_starts_from_its_weights(dataset, tmp_path):
@@ -825,11 +867,13 @@ def test_cuda_unavailable_is_an_error(dataset, tmp_path):
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_train_on_cuda(dataset, tmp_path):
-    path = train(_config(dataset, tmp_path / "run", device="cuda"), progress=False)
+    config = _config(dataset, tmp_path / "run", device="cuda")
+    path = train(config, progress=False)
     meta = torch.load(path, weights_only=True, map_location="cpu")["metadata"]
-    assert meta["device"] == "cuda" and meta["step"] == 4
-    train(_config(dataset, tmp_path / "run", device="cuda"), resume=tmp_path / "run")
-    GraphFit.from_checkpoint(path)
+    assert meta["device"] == "cuda"
+    assert (meta["step"], meta["epoch"], meta["total_steps"]) == (6, 2, 6)  # as on the CPU
+    train(config, resume=tmp_path / "run")
+    assert GraphFit.from_checkpoint(path).config == config.model  # loads on a CPU-only host
 
 
 def test_train_rejects_other_configs():

@@ -187,4 +187,3 @@ def test_engine_config_errors(overrides, error, match):
 def test_engine_defaults():
     config = TrainConfig(**BASE)
     assert (config.precision, config.compile, config.lr_schedule) == ("auto", True, "step")
-    assert native_bfloat16() in (True, False)

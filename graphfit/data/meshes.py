@@ -29,6 +29,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from graphfit.validation import check_at_least, check_finite_rows
+
 __all__ = [
     "DENSITY_SETTINGS",
     "GRADIENT_MIN_KEEP",
@@ -133,27 +135,43 @@ def load_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     return vertices, faces
 
 
-def _check_mesh(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _check_mesh(
+    vertices: np.ndarray, faces: np.ndarray, owner: str
+) -> tuple[np.ndarray, np.ndarray]:
+    """(V, 3) float64 vertices and (F, 3) int64 faces, or a ValueError starting with ``owner``."""
     vertices = np.asarray(vertices, dtype=np.float64)
     faces = np.asarray(faces)
     if vertices.ndim != 2 or vertices.shape[1] != 3:
-        raise ValueError(f"expected vertices of shape (V, 3), got {vertices.shape}")
-    if not np.all(np.isfinite(vertices)):
-        raise ValueError("vertices must be finite")
+        raise ValueError(f"{owner}: expected vertices of shape (V, 3), got {vertices.shape}")
+    check_finite_rows(owner, "vertices", vertices)
     if faces.ndim != 2 or faces.shape[1] != 3 or not np.issubdtype(faces.dtype, np.integer):
-        raise ValueError(f"expected integer faces of shape (F, 3), got {faces.dtype} {faces.shape}")
-    if faces.size and (faces.min() < 0 or faces.max() >= len(vertices)):
-        raise ValueError(f"face indices must be in [0, {len(vertices)})")
+        raise ValueError(
+            f"{owner}: expected integer faces of shape (F, 3), got {faces.dtype} {faces.shape}"
+        )
+    outside = (faces < 0) | (faces >= len(vertices))
+    if outside.any():
+        row, column = (int(i) for i in np.argwhere(outside)[0])
+        raise ValueError(
+            f"{owner}: expected face indices in [0, {len(vertices)}) (the vertices), got "
+            f"{faces[row, column]} in face {faces[row].tolist()} at row {row} of faces"
+        )
     return vertices, faces.astype(np.int64)
 
 
-def _check_points(points: np.ndarray) -> np.ndarray:
+def _check_points(points: np.ndarray, owner: str) -> np.ndarray:
+    """(N, 3) float64 finite points, N >= 1, or a ValueError starting with ``owner``."""
     points = np.asarray(points, dtype=np.float64)
     if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
-        raise ValueError(f"expected points of shape (N, 3) with N >= 1, got {points.shape}")
-    if not np.all(np.isfinite(points)):
-        raise ValueError("points must be finite")
+        raise ValueError(
+            f"{owner}: expected points of shape (N, 3) with N >= 1, got {points.shape}"
+        )
+    check_finite_rows(owner, "points", points)
     return points
+
+
+def _check_setting(setting: str, owner: str) -> None:
+    if setting not in SETTINGS:
+        raise ValueError(f"{owner}: expected setting in {SETTINGS}, got {setting!r}")
 
 
 def _face_geometry(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -193,15 +211,26 @@ def sample_surface(
         face_index: (count,) int64 index into ``faces`` of each point's face.
 
     Raises:
-        ValueError: malformed mesh, ``count < 1``, or no face with a non-zero area.
+        ValueError: naming the argument and its value, for a malformed mesh (vertices not
+            (V, 3) and finite, faces not (F, 3) integers in [0, V)), ``count < 1``, or no face
+            with a non-zero area.
     """
-    vertices, faces = _check_mesh(vertices, faces)
-    if count < 1:
-        raise ValueError(f"count must be >= 1, got {count}")
+    return _sample_surface(vertices, faces, count, rng, "sample_surface")
+
+
+def _sample_surface(
+    vertices: np.ndarray, faces: np.ndarray, count: int, rng: np.random.Generator, owner: str
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`sample_surface`, its errors starting with ``owner``."""
+    vertices, faces = _check_mesh(vertices, faces, owner)
+    check_at_least(owner, "count", count, 1)
     areas, face_normals = _face_geometry(vertices, faces)
     total_area = areas.sum()
     if total_area <= 0.0:
-        raise ValueError("mesh has no face with a non-zero area")
+        raise ValueError(
+            f"{owner}: expected faces with a non-zero area, got {len(faces)} faces, every one "
+            "degenerate (zero area or a needle)"
+        )
     face_index = rng.choice(len(faces), size=count, p=areas / total_area)
     sqrt_r1 = np.sqrt(rng.random(count))[:, None]
     r2 = rng.random(count)[:, None]
@@ -215,8 +244,12 @@ def sample_surface(
 
 
 def bounding_box_diagonal(points: np.ndarray) -> float:
-    """Length of the diagonal of the axis-aligned bounding box of (N, 3) ``points``."""
-    points = _check_points(points)
+    """Length of the diagonal of the axis-aligned bounding box of (N, 3) ``points``.
+
+    Raises:
+        ValueError: ``points`` not (N, 3) with N >= 1, or not finite.
+    """
+    points = _check_points(points, "bounding_box_diagonal")
     return float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
 
 
@@ -233,29 +266,57 @@ def add_gaussian_noise(
 
     Returns:
         (N, 3) float64 noisy points (a new array; normals are meant to stay the clean ones).
+
+    Raises:
+        ValueError: ``points`` not (N, 3) with N >= 1, or not finite; ``sigma_fraction`` < 0
+            or NaN.
     """
-    points = _check_points(points)
+    points = _check_points(points, "add_gaussian_noise")
     if not sigma_fraction >= 0.0:
-        raise ValueError(f"sigma_fraction must be >= 0, got {sigma_fraction}")
+        raise ValueError(f"add_gaussian_noise: expected sigma_fraction >= 0, got {sigma_fraction}")
     sigma = sigma_fraction * bounding_box_diagonal(points)
     return points + rng.normal(0.0, sigma, size=points.shape)
 
 
 def _axis_position(
-    points: np.ndarray, rng: np.random.Generator, axis: np.ndarray | None
+    points: np.ndarray, rng: np.random.Generator, axis: np.ndarray | None, owner: str
 ) -> np.ndarray:
     """Position t in [0, 1] of each point along ``axis`` (random unit direction if None)."""
-    points = _check_points(points)
+    points = _check_points(points, owner)
     if axis is None:
         axis = rng.normal(size=3)
     axis = np.asarray(axis, dtype=np.float64)
     if axis.shape != (3,) or not np.all(np.isfinite(axis)) or not np.any(axis):
-        raise ValueError(f"axis must be a finite non-zero vector of shape (3,), got {axis}")
-    height = points @ (axis / np.linalg.norm(axis))
+        raise ValueError(
+            f"{owner}: expected axis to be a finite non-zero vector of shape (3,), got "
+            f"{axis.tolist()}"
+        )
+    unit = axis / np.linalg.norm(axis)
+    height = points @ unit
     extent = height.max() - height.min()
     if extent <= 0.0:
-        raise ValueError("points have zero extent along the axis")
+        raise ValueError(
+            f"{owner}: expected points with a non-zero extent along the axis {unit.tolist()}, "
+            f"got all {len(points)} at position {float(height[0])} along it"
+        )
     return (height - height.min()) / extent
+
+
+def _keep_mask(
+    setting: str,
+    points: np.ndarray,
+    rng: np.random.Generator,
+    axis: np.ndarray | None,
+    owner: str,
+) -> np.ndarray:
+    """The keep mask of the density ``setting`` ("gradient" or "striped")."""
+    t = _axis_position(points, rng, axis, owner)
+    if setting == "gradient":
+        keep_probability = 1.0 - (1.0 - GRADIENT_MIN_KEEP) * t
+    else:
+        in_band = np.modf(t * STRIPE_COUNT)[0] < STRIPE_BAND_FRACTION
+        keep_probability = np.where(in_band, STRIPE_KEEP, 1.0)
+    return rng.random(len(t)) < keep_probability
 
 
 def density_gradient(
@@ -273,10 +334,12 @@ def density_gradient(
 
     Returns:
         (N,) bool mask, True for the points that are kept.
+
+    Raises:
+        ValueError: naming the argument and its value, for ``points`` not (N, 3) and finite,
+            an ``axis`` not a finite non-zero (3,) vector, or points with no extent along it.
     """
-    t = _axis_position(points, rng, axis)
-    keep_probability = 1.0 - (1.0 - GRADIENT_MIN_KEEP) * t
-    return rng.random(len(t)) < keep_probability
+    return _keep_mask("gradient", points, rng, axis, "density_gradient")
 
 
 def density_striped(
@@ -296,11 +359,12 @@ def density_striped(
 
     Returns:
         (N,) bool mask, True for the points that are kept.
+
+    Raises:
+        ValueError: naming the argument and its value, for ``points`` not (N, 3) and finite,
+            an ``axis`` not a finite non-zero (3,) vector, or points with no extent along it.
     """
-    t = _axis_position(points, rng, axis)
-    in_band = np.modf(t * STRIPE_COUNT)[0] < STRIPE_BAND_FRACTION
-    keep_probability = np.where(in_band, STRIPE_KEEP, 1.0)
-    return rng.random(len(t)) < keep_probability
+    return _keep_mask("striped", points, rng, axis, "density_striped")
 
 
 def apply_setting(
@@ -316,30 +380,37 @@ def apply_setting(
 
     Returns:
         :class:`BenchmarkCloud`: noisy points with the clean normals, or the kept subset.
+
+    Raises:
+        ValueError: naming the argument and its value, for ``points`` not (N, 3) and finite,
+            ``normals`` of another shape or not finite, an unknown ``setting``, or (density
+            settings) points with no extent along the drawn axis.
     """
-    points = _check_points(points)
+    owner = "apply_setting"
+    points = _check_points(points, owner)
     normals = np.asarray(normals, dtype=np.float64)
     if normals.shape != points.shape:
-        raise ValueError(f"expected normals of shape {points.shape}, got {normals.shape}")
-    if setting not in SETTINGS:
-        raise ValueError(f"unknown setting {setting!r}; expected one of {SETTINGS}")
+        raise ValueError(
+            f"{owner}: expected normals of the points' shape {points.shape}, got {normals.shape}"
+        )
+    check_finite_rows(owner, "normals", normals)
+    _check_setting(setting, owner)
     all_index = np.arange(len(points), dtype=np.int64)
     if setting == "clean":
         return BenchmarkCloud(points, normals, all_index)
     if setting in _NOISE_SETTINGS:
         noisy = add_gaussian_noise(points, NOISE_LEVELS[_NOISE_SETTINGS[setting]], rng)
         return BenchmarkCloud(noisy, normals, all_index)
-    density = {"gradient": density_gradient, "striped": density_striped}[setting]
-    kept = np.flatnonzero(density(points, rng))
+    kept = np.flatnonzero(_keep_mask(setting, points, rng, None, owner))
     return BenchmarkCloud(points[kept], normals[kept], kept)
 
 
 def _clean_sample(
-    vertices: np.ndarray, faces: np.ndarray, count: int, seed: int | Sequence[int]
+    vertices: np.ndarray, faces: np.ndarray, count: int, seed: int | Sequence[int], owner: str
 ) -> tuple[np.ndarray, np.ndarray, list[np.random.Generator]]:
     """The clean sample of a shape and one independent generator per setting."""
     rng = np.random.default_rng(seed)
-    points, normals, _ = sample_surface(vertices, faces, count, rng)
+    points, normals, _ = _sample_surface(vertices, faces, count, rng, owner)
     return points, normals, rng.spawn(len(SETTINGS))
 
 
@@ -365,10 +436,14 @@ def make_benchmark_cloud(
 
     Returns:
         :class:`BenchmarkCloud` with ``count`` points (fewer for ``gradient`` and ``striped``).
+
+    Raises:
+        ValueError: an unknown ``setting``, or bad input as for :func:`sample_surface`; the
+            message starts with ``make_benchmark_cloud``.
     """
-    if setting not in SETTINGS:
-        raise ValueError(f"unknown setting {setting!r}; expected one of {SETTINGS}")
-    points, normals, streams = _clean_sample(vertices, faces, count, seed)
+    owner = "make_benchmark_cloud"
+    _check_setting(setting, owner)
+    points, normals, streams = _clean_sample(vertices, faces, count, seed, owner)
     return apply_setting(points, normals, setting, streams[SETTINGS.index(setting)])
 
 
@@ -385,8 +460,12 @@ def make_benchmark_clouds(
 
     Returns:
         dict from each name of :data:`SETTINGS` (in that order) to its :class:`BenchmarkCloud`.
+
+    Raises:
+        ValueError: bad input as for :func:`sample_surface`; the message starts with
+            ``make_benchmark_clouds``.
     """
-    points, normals, streams = _clean_sample(vertices, faces, count, seed)
+    points, normals, streams = _clean_sample(vertices, faces, count, seed, "make_benchmark_clouds")
     return {
         setting: apply_setting(points, normals, setting, stream)
         for setting, stream in zip(SETTINGS, streams, strict=True)

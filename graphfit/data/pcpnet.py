@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from graphfit.data.meshes import DENSITY_SETTINGS, SETTINGS, load_mesh, make_benchmark_clouds
+from graphfit.validation import check_finite_rows
 
 __all__ = [
     "ALL_LIST_NAME",
@@ -77,9 +78,11 @@ def _check_name(name: str) -> str:
     return name
 
 
-def _check_rows(array: np.ndarray | None, field: str, count: int, columns: int) -> None:
+def _check_rows(array: np.ndarray | None, field: str, count: int, columns: int, owner: str) -> None:
     if array is not None and array.shape != (count, columns):
-        raise ValueError(f"expected {field} of shape ({count}, {columns}), got {array.shape}")
+        raise ValueError(
+            f"{owner}: expected {field} of shape ({count}, {columns}), got {array.shape}"
+        )
 
 
 def _as_float32(array: np.ndarray | None) -> np.ndarray | None:
@@ -106,32 +109,35 @@ class PointCloudShape:
 
     def __post_init__(self) -> None:
         _check_name(self.name)
+        owner = f"PointCloudShape {self.name!r}"
         points = np.asarray(self.points, dtype=np.float32)
         if points.ndim != 2 or points.shape[1] != _POINT_COLUMNS or len(points) == 0:
-            raise ValueError(f"expected points of shape (N, 3) with N >= 1, got {points.shape}")
-        if not np.all(np.isfinite(points)):
-            raise ValueError("points must be finite")
+            raise ValueError(
+                f"{owner}: expected points of shape (N, 3) with N >= 1, got {points.shape}"
+            )
+        check_finite_rows(owner, "points", points)
         normals, curvatures = _as_float32(self.normals), _as_float32(self.curvatures)
-        _check_rows(normals, "normals", len(points), _POINT_COLUMNS)
-        _check_rows(curvatures, "curvatures", len(points), _CURVATURE_COLUMNS)
+        _check_rows(normals, "normals", len(points), _POINT_COLUMNS, owner)
+        _check_rows(curvatures, "curvatures", len(points), _CURVATURE_COLUMNS, owner)
+        indices = _checked_indices(self.eval_indices, len(points), owner)
         object.__setattr__(self, "points", points)
         object.__setattr__(self, "normals", normals)
         object.__setattr__(self, "curvatures", curvatures)
-        object.__setattr__(self, "eval_indices", _checked_indices(self.eval_indices, len(points)))
+        object.__setattr__(self, "eval_indices", indices)
 
 
-def _checked_indices(indices: np.ndarray | None, count: int) -> np.ndarray | None:
+def _checked_indices(indices: np.ndarray | None, count: int, owner: str) -> np.ndarray | None:
     if indices is None:
         return None
     indices = np.asarray(indices)
     if indices.ndim != 1 or not (np.issubdtype(indices.dtype, np.integer) or indices.size == 0):
         raise ValueError(
-            f"expected eval_indices of shape (E,) and integer dtype, got {indices.dtype} "
+            f"{owner}: expected eval_indices of shape (E,) and integer dtype, got {indices.dtype} "
             f"{indices.shape}"
         )
     if indices.size and (indices.min() < 0 or indices.max() >= count):
         raise ValueError(
-            f"eval_indices must be in [0, {count}), got [{indices.min()}, {indices.max()}]"
+            f"{owner}: eval_indices must be in [0, {count}), got [{indices.min()}, {indices.max()}]"
         )
     return indices.astype(np.int64)
 
@@ -281,17 +287,30 @@ def write_shape_list(path: str | Path, names: Iterable[str]) -> None:
     Args:
         path: the list file.
         names: at least one shape name; no duplicates, no white space or path separators.
+
+    Raises:
+        ValueError: ``names`` is empty, holds an invalid name or a name twice.
     """
-    names = _check_names(list(names))
+    names = list(names)
+    if not names:
+        raise ValueError(
+            f"write_shape_list: expected names to hold at least one shape name, got {names}"
+        )
+    names = _check_names(names)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("".join(f"{name}\n" for name in names))
 
 
 def shape_name(mesh_stem: str, setting: str) -> str:
-    """Name of the shape of ``setting`` generated from the mesh file ``<mesh_stem>.<ext>``."""
+    """Name of the shape of ``setting`` generated from the mesh file ``<mesh_stem>.<ext>``.
+
+    Raises:
+        ValueError: ``setting`` is not one of :data:`~graphfit.data.meshes.SETTINGS`, or the
+            name is not a valid shape name.
+    """
     if setting not in SETTINGS:
-        raise ValueError(f"unknown setting {setting!r}; expected one of {SETTINGS}")
+        raise ValueError(f"shape_name: expected setting in {SETTINGS}, got {setting!r}")
     return _check_name(f"{mesh_stem}_{setting}")
 
 

@@ -45,7 +45,8 @@ def read_las(path: Path) -> PointCloud:
     logger.setLevel(logging.CRITICAL)  # a short file is reported below, not logged by laspy
     try:
         las = laspy.read(str(path))
-    except (laspy.errors.LaspyException, ValueError, OSError, EOFError) as error:
+    # RuntimeError: the LAZ backend's decompression errors (lazrs.LazrsError, on a cut file).
+    except (laspy.errors.LaspyException, ValueError, OSError, EOFError, RuntimeError) as error:
         raise ValueError(f"not a valid LAS/LAZ file: {path} ({error_reason(error)})") from None
     finally:
         logger.setLevel(level)

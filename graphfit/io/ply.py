@@ -42,7 +42,8 @@ def read_ply(path: Path) -> PointCloud:
     except Exception as error:  # noqa: BLE001  (plyfile raises many kinds on a bad file)
         raise ValueError(f"not a valid PLY file: {path} ({error_reason(error)})") from None
     if "vertex" not in data:
-        raise ValueError(f"expected a 'vertex' element in {path}")
+        found = [element.name for element in data.elements]
+        raise ValueError(f"expected a 'vertex' element in {path}, got elements {found}")
     vertex = data["vertex"].data
     names = list(vertex.dtype.names)
     if not set(_COORDINATES) <= set(names):

@@ -217,8 +217,8 @@ class GraphFit(nn.Module):
         # Under autocast (reduced precision) only the network's products after the point convs
         # run in bfloat16. The geometry (the frame A1, the jet, the normals' way back) stays in
         # the patches' dtype, and so does the front end on the raw points (A1's transformer and
-        # the point convs, 7% of the FLOPs): in bfloat16 its gradients turned by up to 70
-        # degrees from float32's on the shipped weights (cosine 0.34; 0.96 kept in float32).
+        # the point convs, 7% of the FLOPs): in bfloat16 its gradients turned away from
+        # float32's (the README's training section has the numbers).
         rotation = None
         rotated = points  # (B, P, 3), in the jet's frame below
         with _without_autocast(points.device):

@@ -14,6 +14,21 @@ from graphfit.ops._jet_orders import MAX_JET_ORDER, MIN_JET_ORDER
 from graphfit.validation import as_int
 
 _FLOATING = (torch.float32, torch.float64)
+# How the kernels' messages name dtypes (c10::ScalarType's names), for the twins to say the same.
+_SCALAR_TYPE_NAMES = {
+    torch.float32: "Float",
+    torch.float64: "Double",
+    torch.float16: "Half",
+    torch.bfloat16: "BFloat16",
+    torch.int64: "Long",
+    torch.int32: "Int",
+    torch.int16: "Short",
+    torch.int8: "Char",
+    torch.uint8: "Byte",
+    torch.bool: "Bool",
+    torch.complex64: "ComplexFloat",
+    torch.complex128: "ComplexDouble",
+}
 
 
 def on_cpu(*tensors: Tensor) -> bool:
@@ -42,9 +57,14 @@ def _fail(op: str, message: str) -> None:
     raise RuntimeError(f"graphfit::{op}: {message}")
 
 
+def _dtype_name(dtype: torch.dtype) -> str:
+    """A dtype as the kernels' messages name it."""
+    return _SCALAR_TYPE_NAMES.get(dtype, str(dtype))
+
+
 def _check_floating(op: str, name: str, tensor: Tensor) -> None:
     if tensor.dtype not in _FLOATING:
-        _fail(op, f"expected {name} of dtype float32 or float64, got {tensor.dtype}")
+        _fail(op, f"expected {name} of dtype float32 or float64, got {_dtype_name(tensor.dtype)}")
 
 
 def _has_values(tensor: Tensor) -> bool:
@@ -56,7 +76,8 @@ def _check_finite(op: str, name: str, tensor: Tensor) -> None:
     if _has_values(tensor) and not bool(torch.isfinite(tensor).all()):
         position = tuple(torch.nonzero(~torch.isfinite(tensor))[0].tolist())
         value = tensor[position].item()
-        _fail(op, f"expected finite {name}, got {value} at {list(position)}")
+        # Numbers as the kernels print them (C++ streams: 6 significant digits, as ":g").
+        _fail(op, f"expected finite {name}, got {value:g} at {list(position)}")
 
 
 def check_jet_fit_inputs(points: Tensor, weights: Tensor, order: int) -> None:
@@ -68,13 +89,17 @@ def check_jet_fit_inputs(points: Tensor, weights: Tensor, order: int) -> None:
     if tuple(weights.shape) != tuple(points.shape[:2]):
         _fail(op, f"expected weights of shape (B, P), got {list(weights.shape)}")
     if weights.dtype != points.dtype:
-        _fail(op, f"expected weights of the same dtype as points, got {weights.dtype}")
+        _fail(
+            op,
+            f"expected weights of the same dtype as points ({_dtype_name(points.dtype)}), got "
+            f"{_dtype_name(weights.dtype)}",
+        )
     if not MIN_JET_ORDER <= order <= MAX_JET_ORDER:
         _fail(op, f"expected order in [{MIN_JET_ORDER}, {MAX_JET_ORDER}], got {order}")
     _check_finite(op, "points", points)
     _check_finite(op, "weights", weights)
     if _has_values(weights) and (smallest := float(weights.detach().min())) < 0:
-        _fail(op, f"expected non-negative weights, got {smallest}")
+        _fail(op, f"expected non-negative weights, got {smallest:g}")
 
 
 def check_feature_inputs(op: str, features: Tensor, k: int) -> None:
