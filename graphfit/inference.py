@@ -190,9 +190,10 @@ def estimate_normals(
             from P/2 neighbours on clean clouds (P from P with ``return_curvatures``), P from P
             under mild noise, P from 3P under stronger noise (calibrated on training meshes,
             measured on held-out ones in graphfit/pretrained/README.md), never more than the
-            cloud's N points: a cloud smaller than the model's patch gets patches of all its
-            points. "model": the model's own P and K. An int K (or numpy integer): the model's
-            P from K neighbours, or all K if K < P. A :class:`graphfit.support.PatchSampling`
+            cloud's N points: a cloud smaller than the model's P gets patches of half its
+            points (no fewer than the model runs on). "model": the model's own P and K. An int
+            K (or numpy integer): the model's P from K neighbours, or all K if K < P. A
+            :class:`graphfit.nn.PatchSampling`
             (what :func:`patch_sampling` returns): those P points from K neighbours, k1 <= P <=
             K (to give every part of a cloud the choice made once for the whole). The network
             runs on any patch of at least ``model.config.fewest_patch_points`` points (20 for
@@ -433,8 +434,8 @@ def patch_sampling(
         points, model, patch_neighbors, return_curvatures: as in :func:`estimate_normals`.
 
     Returns:
-        :class:`graphfit.support.PatchSampling`: points per patch and the nearest neighbours
-        they are drawn from (for a cloud smaller than the model's patch, all its points).
+        :class:`graphfit.nn.PatchSampling`: points per patch and the nearest neighbours they
+        are drawn from (for a cloud smaller than the model's P, half its points).
 
     Raises:
         TypeError, ValueError: those of :func:`estimate_normals` for the same arguments.

@@ -53,7 +53,7 @@ _WIDE_SUPPORT = 3
 #: :func:`auto_patch_sampling` leaves the small patch (P/2 points from P/2 neighbours) for P from
 #: P, and that for P from 3P: in the gaps between the levels of clean and unevenly sampled
 #: clouds, of mild noise and of stronger noise, on clouds of the training meshes
-#: (graphfit/pretrained/README.md, "The automatic patches", has the calibration).
+#: (graphfit/pretrained/README.md, "Calibration", has the measurements).
 CLEAN_LEVEL = 0.045
 NOISY_LEVEL = 0.22
 

@@ -214,7 +214,7 @@ class TrainConfig(SerializableConfig):
             and P: P/2 points from P/2 neighbours on clean and unevenly sampled shapes, P from
             P under mild noise, P from 3P under more), so that the model trains on what it
             runs on; ``patch_neighbors`` is then only the checkpoint's record. A batch holds
-            one patch size (see :class:`graphfit.data.PatchSampler`). Measured worse for the
+            one patch size (see :class:`graphfit.data.sampler.PatchSampler`). Measured worse for the
             shipped model (``configs/campaign_auto.toml``, graphfit/pretrained/README.md).
         loss: the loss weights (:class:`LossConfig`, or a dict of its fields).
         train_list: file name, inside ``data_root``, of the list of training shapes (an
