@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from graphfit.inference import load_pretrained, pretrained_path
+from graphfit.metrics import rmse_deg
 from graphfit.nn import GraphFit, GraphFitConfig, PatchSampling, save_checkpoint
 
 DATA = Path(__file__).resolve().parent / "data"
@@ -21,6 +22,9 @@ SHIPPED_SAMPLING = PatchSampling(128, 160)
 # 200 whose patch a rounding changed. A change of behaviour moves many normals by degrees.
 SAME_NORMALS_MEAN_DEG = 1e-3
 SAME_NORMALS_MAX_DEG = 0.1
+# RMSE of the stored normals against the spheres' exact ones, by cloud (measured with the
+# weights of step 31,590: clean 3.36 automatic / 4.64 the model's patches, noisy 14.98 / 16.94).
+STORED_RMSE_DEG = {"sphere": 5.0, "noisy": 18.0}
 
 
 def _reference_script():
@@ -59,6 +63,17 @@ def test_the_shipped_model_gives_the_normals_it_gave_before():
     for name, normals in now.items():
         angles = _angles_deg(normals, stored[name])
         assert angles.mean() <= SAME_NORMALS_MEAN_DEG and angles.max() <= SAME_NORMALS_MAX_DEG, name
+
+
+def test_the_stored_normals_are_good_normals():
+    """The pin above is worth keeping: the stored normals are close to the exact ones of the unit
+    sphere both clouds were drawn from (the noisy one's truth is its clean sphere's)."""
+    stored = np.load(DATA / "pretrained_normals.npz")
+    sphere = _reference_script().clouds()["sphere"]
+    truth = sphere / np.linalg.norm(sphere, axis=1, keepdims=True)
+    for name in stored.files:
+        bound = STORED_RMSE_DEG[name.split("_")[0]]
+        assert rmse_deg(stored[name], truth) <= bound, name
 
 
 @pytest.mark.parametrize("neighbors", [None, 48])
