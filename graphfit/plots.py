@@ -21,6 +21,10 @@ _MODEL_COLOR = "#d62728"
 _METHOD_COLORS = ("#1f77b4", "#2ca02c", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f")
 # Headroom above the tallest bar of a panel, for its value label.
 _HEADROOM = 1.18
+# Height (inches) added to the panels for the picture's title.
+_TITLE_INCHES = 0.6
+# Font sizes (points) of the picture's title, of each panel's title and of the bars' labels.
+_TITLE_FONT_SIZE, _PANEL_TITLE_FONT_SIZE, _LABEL_FONT_SIZE = 11, 10, 8
 
 
 def _bars(report: EvaluationReport) -> dict[str, list[tuple[str, float, str]]]:
@@ -72,25 +76,28 @@ def plot_evaluation(
     rows = -(-len(bars) // _PANELS_PER_ROW)
     columns = min(len(bars), _PANELS_PER_ROW)
     figure = Figure(
-        figsize=(_PANEL_SIZE[0] * columns, _PANEL_SIZE[1] * rows + 0.6), layout="constrained"
+        figsize=(_PANEL_SIZE[0] * columns, _PANEL_SIZE[1] * rows + _TITLE_INCHES),
+        layout="constrained",
     )
     for index, (setting, entries) in enumerate(bars.items()):
         axes = figure.add_subplot(rows, columns, index + 1)
         labels, values, colors = zip(*entries, strict=True)
         positions = np.arange(len(entries))
         drawn = axes.bar(positions, values, color=colors)
-        axes.bar_label(drawn, fmt="%.2f", fontsize=8)
-        axes.set_xticks(positions, labels, fontsize=8)
+        axes.bar_label(drawn, fmt="%.2f", fontsize=_LABEL_FONT_SIZE)
+        axes.set_xticks(positions, labels, fontsize=_LABEL_FONT_SIZE)
         axes.set_ylim(0, max(values) * _HEADROOM)
         shapes = sum(report.shape_count(s) for s in report.settings)
         count = shapes if setting == AVERAGE else report.shape_count(setting)
         name = "average over settings" if setting == AVERAGE else setting
-        axes.set_title(f"{name} ({count} shape{'s' * (count != 1)})", fontsize=10)
+        axes.set_title(
+            f"{name} ({count} shape{'s' * (count != 1)})", fontsize=_PANEL_TITLE_FONT_SIZE
+        )
         if index % columns == 0:
             axes.set_ylabel("angle RMSE (degrees)")
     shown = title or (
         "Normal angle RMSE per setting, lower is better (classical k: the best per setting, "
         "chosen with the ground truth)"
     )
-    figure.suptitle(shown, fontsize=11)
+    figure.suptitle(shown, fontsize=_TITLE_FONT_SIZE)
     return save_figure(figure, path, "plot_evaluation")

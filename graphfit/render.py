@@ -62,6 +62,12 @@ _CLIPPED_COLOR = "#e8175d"
 # Ticks of the error colour bar, and its length as a fraction of the picture's width.
 _COLORBAR_TICKS = 7
 _COLORBAR_SHRINK = 0.7
+# The colour bar's length over its thickness: a thin strip under the panels.
+_COLORBAR_ASPECT = 40
+# Font sizes (points) of the picture's title, of each panel's title and of the glyphs' legend.
+_TITLE_FONT_SIZE, _PANEL_TITLE_FONT_SIZE, _LEGEND_FONT_SIZE = 12, 10, 8
+# Line width (points) of a normal's glyph.
+_GLYPH_LINE_WIDTH = 0.8
 # Glyphs: at most this many (a fixed sample), each this fraction of the cloud's extent long.
 _MAX_GLYPHS = 700
 _FACING_COLOR, _AWAY_COLOR = "#1f77b4", "#d62728"
@@ -252,14 +258,22 @@ def render_error_panels(
             *screen[order].T, c=values[order], s=area, cmap=colormap, norm=scale, linewidths=0
         )
         clipped = float(np.mean(values > maximum) * 100)
-        axes.set_title(f"{label}\n{clipped:.1f}% of points above {maximum:g} {unit}", fontsize=10)
+        axes.set_title(
+            f"{label}\n{clipped:.1f}% of points above {maximum:g} {unit}",
+            fontsize=_PANEL_TITLE_FONT_SIZE,
+        )
         _blank_axes(axes)
     bar = figure.colorbar(
-        drawn, ax=all_axes, location="bottom", shrink=_COLORBAR_SHRINK, aspect=40, extend="max"
+        drawn,
+        ax=all_axes,
+        location="bottom",
+        shrink=_COLORBAR_SHRINK,
+        aspect=_COLORBAR_ASPECT,
+        extend="max",
     )
     bar.set_ticks(np.linspace(0.0, maximum, _COLORBAR_TICKS))
     bar.set_label(f"{unit} (arrow: above {maximum:g}, drawn in pink)")
-    figure.suptitle(title, fontsize=12)
+    figure.suptitle(title, fontsize=_TITLE_FONT_SIZE)
     return save_figure(figure, path, owner)
 
 
@@ -330,13 +344,15 @@ def render_normals(
         ):
             chosen = facing == side
             segments = np.stack([screen[sample][chosen], tips[chosen]], axis=1)
-            axes.add_collection(LineCollection(segments, colors=color, linewidths=0.8, label=label))
-        axes.legend(loc="lower right", fontsize=8, frameon=False)
+            axes.add_collection(
+                LineCollection(segments, colors=color, linewidths=_GLYPH_LINE_WIDTH, label=label)
+            )
+        axes.legend(loc="lower right", fontsize=_LEGEND_FONT_SIZE, frameon=False)
     _blank_axes(axes)
     axes.autoscale_view()
     shown = title or (
         f"normals of {len(points):,} points ({style}), view azimuth {azimuth_deg:g} deg, "
         f"elevation {elevation_deg:g} deg"
     )
-    axes.set_title(shown, fontsize=10)
+    axes.set_title(shown, fontsize=_PANEL_TITLE_FONT_SIZE)
     return save_figure(figure, path, owner)
