@@ -27,7 +27,7 @@ from matplotlib.colors import Normalize
 from matplotlib.figure import Figure
 
 from graphfit.io.atomic import atomic_path
-from graphfit.validation import check_finite_rows
+from graphfit.validation import check_finite_rows, checked_points
 
 __all__ = [
     "DEFAULT_AZIMUTH_DEG",
@@ -135,14 +135,6 @@ def _marker_area(count: int) -> float:
     return float(np.clip(_COVERED_AREA_PT2 / max(count, 1), *_MARKER_AREA_BOUNDS))
 
 
-def _check_points(points: np.ndarray, owner: str) -> np.ndarray:
-    points = np.asarray(points, dtype=np.float64)
-    if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
-        raise ValueError(f"{owner}: expected points of shape (N, 3), N >= 1, got {points.shape}")
-    check_finite_rows(owner, "points", points)
-    return points
-
-
 def _check_view(azimuth_deg: float, elevation_deg: float, owner: str) -> np.ndarray:
     """The view's rotation; a ValueError for angles that are not finite numbers."""
     for name, value in (("azimuth_deg", azimuth_deg), ("elevation_deg", elevation_deg)):
@@ -234,7 +226,7 @@ def render_error_panels(
             values of another length, or a maximum that is not positive.
     """
     owner = "render_error_panels"
-    points = _check_points(points, owner)
+    points = checked_points(owner, points)
     if not panels:
         raise ValueError(f"{owner}: expected at least one (label, values) panel, got none")
     if not maximum > 0:
@@ -309,7 +301,7 @@ def render_normals(
             of another shape or not finite, or an unknown style.
     """
     owner = "render_normals"
-    points = _check_points(points, owner)
+    points = checked_points(owner, points)
     normals = np.asarray(normals, dtype=np.float64)
     if normals.shape != points.shape:
         raise ValueError(

@@ -24,6 +24,7 @@ __all__ = [
     "check_at_least",
     "check_bool",
     "check_finite_rows",
+    "checked_points",
     "check_float",
     "check_int",
     "check_sweep",
@@ -75,6 +76,18 @@ def check_finite_rows(owner: str, name: str, array: np.ndarray) -> None:
     if not finite.all():
         row = int(np.flatnonzero(~finite)[0])
         raise ValueError(f"{owner}: expected finite {name}, got {array[row].tolist()} at row {row}")
+
+
+def checked_points(owner: str, points: Any, dtype: type = np.float64) -> np.ndarray:
+    """``points`` as an (N, 3) array of ``dtype`` with N >= 1 and finite rows, or a ValueError
+    starting with ``owner`` that gives the shape or the first non-finite row."""
+    points = np.asarray(points, dtype=dtype)
+    if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
+        raise ValueError(
+            f"{owner}: expected points of shape (N, 3) with N >= 1, got {points.shape}"
+        )
+    check_finite_rows(owner, "points", points)
+    return points
 
 
 def as_int(value: Any, name: str, owner: str) -> int:

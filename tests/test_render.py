@@ -94,7 +94,7 @@ def test_a_failed_write_leaves_the_older_picture(tmp_path, rng, monkeypatch):
         (
             lambda p, t: render_normals(t / "n.png", p[:, :2], p),
             ValueError,
-            r"render_normals: expected points of shape \(N, 3\), N >= 1, got \(50, 2\)",
+            r"render_normals: expected points of shape \(N, 3\) with N >= 1, got \(50, 2\)",
         ),
         (
             lambda p, t: render_normals(t / "n.png", np.full((5, 3), np.nan), p[:5]),

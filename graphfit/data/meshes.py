@@ -29,7 +29,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from graphfit.validation import check_at_least, check_finite_rows
+from graphfit.validation import check_at_least, check_finite_rows, checked_points
 
 __all__ = [
     "DENSITY_SETTINGS",
@@ -158,17 +158,6 @@ def _check_mesh(
     return vertices, faces.astype(np.int64)
 
 
-def _check_points(points: np.ndarray, owner: str) -> np.ndarray:
-    """(N, 3) float64 finite points, N >= 1, or a ValueError starting with ``owner``."""
-    points = np.asarray(points, dtype=np.float64)
-    if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
-        raise ValueError(
-            f"{owner}: expected points of shape (N, 3) with N >= 1, got {points.shape}"
-        )
-    check_finite_rows(owner, "points", points)
-    return points
-
-
 def _check_setting(setting: str, owner: str) -> None:
     if setting not in SETTINGS:
         raise ValueError(f"{owner}: expected setting in {SETTINGS}, got {setting!r}")
@@ -249,7 +238,7 @@ def bounding_box_diagonal(points: np.ndarray) -> float:
     Raises:
         ValueError: ``points`` not (N, 3) with N >= 1, or not finite.
     """
-    points = _check_points(points, "bounding_box_diagonal")
+    points = checked_points("bounding_box_diagonal", points)
     return float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
 
 
@@ -271,7 +260,7 @@ def add_gaussian_noise(
         ValueError: ``points`` not (N, 3) with N >= 1, or not finite; ``sigma_fraction`` < 0
             or NaN.
     """
-    points = _check_points(points, "add_gaussian_noise")
+    points = checked_points("add_gaussian_noise", points)
     if not sigma_fraction >= 0.0:
         raise ValueError(f"add_gaussian_noise: expected sigma_fraction >= 0, got {sigma_fraction}")
     sigma = sigma_fraction * bounding_box_diagonal(points)
@@ -282,7 +271,7 @@ def _axis_position(
     points: np.ndarray, rng: np.random.Generator, axis: np.ndarray | None, owner: str
 ) -> np.ndarray:
     """Position t in [0, 1] of each point along ``axis`` (random unit direction if None)."""
-    points = _check_points(points, owner)
+    points = checked_points(owner, points)
     if axis is None:
         axis = rng.normal(size=3)
     axis = np.asarray(axis, dtype=np.float64)
@@ -387,7 +376,7 @@ def apply_setting(
             settings) points with no extent along the drawn axis.
     """
     owner = "apply_setting"
-    points = _check_points(points, owner)
+    points = checked_points(owner, points)
     normals = np.asarray(normals, dtype=np.float64)
     if normals.shape != points.shape:
         raise ValueError(

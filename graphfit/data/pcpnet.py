@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from graphfit.data.meshes import DENSITY_SETTINGS, SETTINGS, load_mesh, make_benchmark_clouds
-from graphfit.validation import check_finite_rows
+from graphfit.validation import checked_points
 
 __all__ = [
     "ALL_LIST_NAME",
@@ -110,12 +110,7 @@ class PointCloudShape:
     def __post_init__(self) -> None:
         _check_name(self.name)
         owner = f"PointCloudShape {self.name!r}"
-        points = np.asarray(self.points, dtype=np.float32)
-        if points.ndim != 2 or points.shape[1] != _POINT_COLUMNS or len(points) == 0:
-            raise ValueError(
-                f"{owner}: expected points of shape (N, 3) with N >= 1, got {points.shape}"
-            )
-        check_finite_rows(owner, "points", points)
+        points = checked_points(owner, self.points, np.float32)
         normals, curvatures = _as_float32(self.normals), _as_float32(self.curvatures)
         _check_rows(normals, "normals", len(points), _POINT_COLUMNS, owner)
         _check_rows(curvatures, "curvatures", len(points), _CURVATURE_COLUMNS, owner)
