@@ -6,6 +6,7 @@ import dataclasses
 import itertools
 import json
 import math
+import shutil
 import signal
 from pathlib import Path
 from typing import NamedTuple
@@ -16,7 +17,7 @@ import torch
 
 import graphfit.training.loop as train_module
 from graphfit.data.meshes import SETTINGS
-from graphfit.data.pcpnet import read_shape, read_shape_list, write_shape
+from graphfit.data.pcpnet import read_shape, read_shape_list, write_shape, write_shape_list
 from graphfit.losses import LossConfig
 from graphfit.metrics import angle_errors_deg
 from graphfit.nn import GraphFit, GraphFitConfig, PatchSampling
@@ -169,7 +170,11 @@ TINY_SAMPLING = PatchSampling(32, 32)
         ({"model": {"bogus": 1}}, ValueError, r"invalid model: .*unknown keys \['bogus'\]"),
         ({"loss": {"lambda_consistency": -1.0}}, ValueError, "invalid loss: .*lambda_consistency"),
         ({"loss": 0.1}, TypeError, "expected loss to be a LossConfig or a dict, got 0.1"),
-        ({"patch_support": "wide"}, ValueError, r"expected patch_support in \('fixed', 'auto'\)"),
+        (
+            {"patch_support": "wide"},
+            ValueError,
+            r"expected patch_support in \('fixed', 'auto', 'wide_when_noisy'\), got 'wide'",
+        ),
         ({"batch_size": 1}, ValueError, "expected batch_size >= 2, got batch_size=1"),
         ({"batch_size": 8.0}, TypeError, "expected batch_size to be an int, got 8.0"),
         ({"patches_per_shape": 0}, ValueError, "expected patches_per_shape >= 1, got .*=0"),
@@ -332,6 +337,19 @@ def test_shipped_configs_load():
     assert (second.precision, campaign.precision) == ("auto", "float32")
     fixed = dataclasses.replace(second, patch_support="fixed", out_dir=campaign.out_dir)
     assert dataclasses.replace(fixed, precision=campaign.precision) == campaign
+    # The equal-compute experiment on the noisy shapes' patches, and its control
+    finetune = load_train_config(CONFIGS / "finetune_wide_when_noisy.toml")
+    control = load_train_config(
+        CONFIGS / "finetune_wide_when_noisy.toml",
+        parse_overrides(["patch_support=fixed", "out_dir=runs/finetune_fixed"]),
+    )
+    assert (finetune.patch_support, control.patch_support) == ("wide_when_noisy", "fixed")
+    assert finetune.sampling == control.sampling == campaign.sampling
+    assert (
+        dataclasses.replace(control, patch_support="wide_when_noisy", out_dir=finetune.out_dir)
+        == finetune
+    )
+    assert run_length(finetune, 39 * len(TRAINING_SETTINGS)).total_steps == 2340
     paper = load_train_config(CONFIGS / "paper.toml")
     assert paper.model == GraphFitConfig.paper() and paper.device == "cuda"
     assert run_length(paper, 32) == (125, 75_000, (25_000, 62_500))
@@ -636,8 +654,8 @@ def test_train_writes_checkpoints_that_load(dataset, tmp_path):
 
 def test_train_with_automatic_patch_support(dataset, tmp_path, monkeypatch):
     """patch_support="auto": each shape trains and validates on the patches that
-    inference chooses for it: 16 points from 16 neighbours on the clean and unevenly sampled
-    spheres, 32 from 32 or 32 from 96 under noise."""
+    inference chooses for it: 16 points from 16 neighbours where a shape reads clean, 32 from 32
+    elsewhere (none of these shapes is noisy enough for 32 from 96)."""
     sizes = []
 
     def recording_step(model, optimizer, batch, *args):
@@ -664,6 +682,46 @@ def test_train_with_automatic_patch_support(dataset, tmp_path, monkeypatch):
         config,
         lambda tree: auto_patch_sampling(tree, config.model, config.points_per_patch),
     )
+    assert recomputed == pytest.approx(meta["best_validation_rmse_deg"], rel=1e-6)
+
+
+# Noise (in units of the sphere's radius) that lifts a sphere's noise level above NOISY_LEVEL,
+# where inference widens the support (the dataset's noise_high reads 0.17).
+NOISIER_THAN_NOISY = 0.1
+
+
+def test_train_with_wide_support_when_noisy(dataset, tmp_path, monkeypatch):
+    """patch_support="wide_when_noisy": the noisy shapes train and validate on inference's wide
+    patches (32 points from 96 neighbours), every other shape on the config's 32 from 32."""
+    root = tmp_path / "data"
+    shutil.copytree(dataset, root)
+    sphere = read_shape(root, "sphere_clean")
+    noise = np.random.default_rng(0).normal(0.0, NOISIER_THAN_NOISY, sphere.points.shape)
+    write_shape(root, "sphere_noisier", sphere.points + noise, sphere.normals)
+    for listing in ("train.txt", "validation.txt"):
+        write_shape_list(root / listing, [*read_shape_list(root / listing), "sphere_noisier"])
+    samplings = {}
+
+    class RecordingSampler(train_module.PatchSampler):
+        def __init__(self, root, names, sampling, generator):
+            super().__init__(root, names, sampling, generator)
+            samplings.update(zip(self.names, self.samplings, strict=True))
+
+    monkeypatch.setattr(train_module, "PatchSampler", RecordingSampler)
+    config = _config(root, tmp_path / "run", patch_support="wide_when_noisy", epochs=2)
+
+    def expected(tree: KDTree) -> PatchSampling:
+        inference = auto_patch_sampling(tree, config.model, config.points_per_patch)
+        return inference if inference.patch_neighbors > config.points_per_patch else TINY_SAMPLING
+
+    train(config, progress=False)
+    for name, chosen in samplings.items():
+        assert chosen == expected(KDTree(torch.from_numpy(read_shape(root, name).points))), name
+    assert samplings["sphere_noisier"] == PatchSampling(32, 96)
+    assert set(samplings.values()) == {PatchSampling(32, 96), TINY_SAMPLING}
+    meta = torch.load(tmp_path / "run" / LAST_CHECKPOINT, weights_only=True)["metadata"]
+    assert meta["train_config"]["patch_support"] == "wide_when_noisy"
+    recomputed = _validation_rmse(tmp_path / "run" / BEST_CHECKPOINT, config, expected)
     assert recomputed == pytest.approx(meta["best_validation_rmse_deg"], rel=1e-6)
 
 

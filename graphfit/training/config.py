@@ -39,7 +39,7 @@ __all__ = [
 ]
 
 #: How a run chooses each shape's patches (``TrainConfig.patch_support``).
-PATCH_SUPPORTS = ("fixed", "auto")
+PATCH_SUPPORTS = ("fixed", "auto", "wide_when_noisy")
 
 #: Model presets that a config may name (``model = "small"`` or ``[model] preset = "small"``).
 MODEL_PRESETS = {
@@ -216,6 +216,9 @@ class TrainConfig(SerializableConfig):
             runs on; ``patch_neighbors`` is then only the checkpoint's record. A batch holds
             one patch size (see :class:`graphfit.data.sampler.PatchSampler`). Measured worse for the
             shipped model (``configs/campaign_auto.toml``, graphfit/pretrained/README.md).
+            "wide_when_noisy": inference's choice only where it widens the support, P from 3P
+            on the noisy shapes, and the patches above on all others: the noisy shapes train
+            on what they run on while every patch keeps P points.
         loss: the loss weights (:class:`LossConfig`, or a dict of its fields).
         train_list: file name, inside ``data_root``, of the list of training shapes (an
             absolute path is used as it is).

@@ -22,10 +22,12 @@ from torch import Tensor
 from tqdm import tqdm
 
 from graphfit import __version__ as graphfit_version
+from graphfit.data.patches import PatchSampling
 from graphfit.data.pcpnet import read_shape_list
 from graphfit.data.sampler import PatchSampler, SamplingChoice
 from graphfit.nn.model import GraphFit, save_checkpoint
 from graphfit.nn.precision import resolve_precision
+from graphfit.ops import KDTree
 from graphfit.support import auto_patch_sampling
 from graphfit.training.config import RUN_CONTROL_FIELDS, Interval, TrainConfig
 from graphfit.training.step import training_step, validate
@@ -223,11 +225,21 @@ def _load_state(path: Path, config: TrainConfig) -> dict[str, Any]:
 
 
 def _shape_sampling(config: TrainConfig) -> SamplingChoice:
-    """The patches of the run's shapes: the config's for all ("fixed"), or each shape's choice
-    at inference ("auto")."""
+    """The patches of the run's shapes: the config's for all ("fixed"), each shape's choice at
+    inference ("auto"), or that choice on the shapes where it widens the support (the noisy
+    ones) and the config's elsewhere ("wide_when_noisy")."""
     if config.patch_support == "fixed":
         return config.sampling
-    return lambda tree: auto_patch_sampling(tree, config.model, config.points_per_patch)
+    if config.patch_support == "auto":
+        return lambda tree: auto_patch_sampling(tree, config.model, config.points_per_patch)
+
+    def wide_when_noisy(tree: KDTree) -> PatchSampling:
+        chosen = auto_patch_sampling(
+            tree, config.model, config.points_per_patch, small_patches=False
+        )
+        return chosen if chosen.patch_neighbors > config.points_per_patch else config.sampling
+
+    return wide_when_noisy
 
 
 def _initial_weights(config: TrainConfig) -> dict[str, Tensor]:
