@@ -266,13 +266,13 @@ def test_pretrained_mst_on_a_terrain_and_a_plane_is_upward(rng):
 
 # --- small clouds and small supports -----------------------------------------------------------
 
-# The shipped model on 60 points of a sphere, patches of 30: measured 12.7 degrees RMSE (24.4 on
+# The shipped model on 60 points of a sphere, patches of 30: measured 13.9 degrees RMSE (25.0 on
 # patches of all 60 points).
 SMALL_SPHERE_RMSE_DEG = 25.0
 # 2,000 points with patches of 32 from 32 neighbours, far below the 128 from 160 the model
-# trained on: measured 7.0 with the weights of campaign step 31,590 (1.2 on 64 from 64); the
-# step-13,338 weights had 3.7 (1.4 on 64 from 64). The bound was 6.0 before those were replaced.
-SMALL_SUPPORT_RMSE_DEG = 8.0
+# trained on: measured 4.69 with the weights of campaign step 73,710 (0.93 on 64 from 64); those
+# of step 31,590 had 7.0 (1.2 on 64 from 64) and of step 13,338 3.7 (1.4).
+SMALL_SUPPORT_RMSE_DEG = 6.0
 
 
 def test_small_clouds_get_patches_of_half_their_points(generator):

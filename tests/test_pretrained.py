@@ -23,7 +23,7 @@ SHIPPED_SAMPLING = PatchSampling(128, 160)
 SAME_NORMALS_MEAN_DEG = 1e-3
 SAME_NORMALS_MAX_DEG = 0.1
 # RMSE of the stored normals against the spheres' exact ones, by cloud (measured with the
-# weights of step 31,590: clean 3.36 automatic / 4.64 the model's patches, noisy 14.98 / 16.94).
+# weights of step 73,710: clean 2.63 automatic / 3.36 the model's patches, noisy 13.89 / 17.23).
 STORED_RMSE_DEG = {"sphere": 5.0, "noisy": 18.0}
 
 

@@ -349,7 +349,7 @@ def test_shipped_configs_load():
         dataclasses.replace(control, patch_support="wide_when_noisy", out_dir=finetune.out_dir)
         == finetune
     )
-    assert run_length(finetune, 39 * len(TRAINING_SETTINGS)).total_steps == 2340
+    assert run_length(finetune, 39 * len(TRAINING_SETTINGS)).total_steps == 1170
     paper = load_train_config(CONFIGS / "paper.toml")
     assert paper.model == GraphFitConfig.paper() and paper.device == "cuda"
     assert run_length(paper, 32) == (125, 75_000, (25_000, 62_500))
