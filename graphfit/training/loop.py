@@ -234,9 +234,7 @@ def _shape_sampling(config: TrainConfig) -> SamplingChoice:
         return lambda tree: auto_patch_sampling(tree, config.model, config.points_per_patch)
 
     def wide_when_noisy(tree: KDTree) -> PatchSampling:
-        chosen = auto_patch_sampling(
-            tree, config.model, config.points_per_patch, small_patches=False
-        )
+        chosen = auto_patch_sampling(tree, config.model, config.points_per_patch)
         return chosen if chosen.patch_neighbors > config.points_per_patch else config.sampling
 
     return wide_when_noisy
