@@ -1,6 +1,7 @@
 """The graphfit command line: subcommands end to end, checks before any work, one-line errors
 with exit code 1, Ctrl-C with exit code 130, and outputs that never lose data."""
 
+import os
 import re
 import shutil
 import signal
@@ -330,6 +331,35 @@ def test_module_entry_point_interrupt(tmp_path, sphere_file):
         [sys.executable, "-P", "-c", script], capture_output=True, text=True, check=False
     )
     assert completed.returncode == 130 and completed.stderr == "graphfit estimate: interrupted\n"
+    assert not (tmp_path / "o.ply").exists()
+
+
+@pytest.mark.parametrize(
+    ("patched", "message"),
+    [
+        ("graphfit.cli.main", "graphfit: interrupted\n"),  # while the command line imports
+        ("graphfit.cli.estimate.estimate_normals", "graphfit estimate: interrupted\n"),
+    ],
+)
+def test_module_entry_point_interrupt_inside_eval(tmp_path, sphere_file, patched, message):
+    """A KeyboardInterrupt that escapes an ``eval`` of a string (as a Ctrl-C during a
+    ``collections.namedtuple`` does) is remembered by CPython even once caught, and at the end
+    of ``python -m`` ends the process by SIGINT (exit status -2): still 130. ``sitecustomize``
+    patches the command line before ``-m`` runs it, as no argument of ``-m`` could."""
+    module, name = patched.rsplit(".", 1)
+    (tmp_path / "sitecustomize.py").write_text(
+        f"import {module}\n"
+        f"{module}.{name} = lambda *_, **__: eval('(_ for _ in ()).throw(KeyboardInterrupt)')\n"
+    )
+    arguments = ["estimate", str(sphere_file), "-o", str(tmp_path / "o.ply"), "-q"]
+    completed = subprocess.run(
+        [sys.executable, "-P", "-m", "graphfit", *arguments],
+        capture_output=True,
+        text=True,
+        check=False,
+        env={**os.environ, "PYTHONPATH": str(tmp_path)},
+    )
+    assert (completed.returncode, completed.stderr) == (130, message)
     assert not (tmp_path / "o.ply").exists()
 
 
