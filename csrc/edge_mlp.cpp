@@ -23,8 +23,8 @@ constexpr const char* kOp = "edge_mlp_max";
 // k = 20, C = 64) stay in L2. Measured on the small preset's layers (2 threads): 16 points ran
 // 5-30% faster than 8 and 30% faster than 32.
 constexpr int64_t kPointsPerBlock = 16;
-// Points per parallel task: a few blocks, so tasks are tens of microseconds of work.
-constexpr int64_t kPointsPerTask = 4 * kPointsPerBlock;
+// Blocks per parallel task: a few, so tasks are tens of microseconds of work.
+constexpr int64_t kBlocksPerTask = 4;
 
 template <typename scalar_t>
 using RowMatrix = Eigen::Matrix<scalar_t, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
@@ -84,12 +84,18 @@ void run_on_eigen(const at::Tensor& per_neighbor, const at::Tensor& per_center,
   scalar_t* out_data = out.data_ptr<scalar_t>();
   const int64_t out_width = widths.back();
 
-  at::parallel_for(0, batch * points, kPointsPerTask, [&](int64_t begin, int64_t end) {
+  // A block never spans two patches and starts at a multiple of kPointsPerBlock in its patch, so
+  // that a point's rows sit at the same place of a product of the same shape however the patches
+  // are batched: Eigen rounds a row by its place (its kernel's remainder rows differ).
+  const int64_t blocks_per_patch = (points + kPointsPerBlock - 1) / kPointsPerBlock;
+  at::parallel_for(0, batch * blocks_per_patch, kBlocksPerTask, [&](int64_t begin, int64_t end) {
     // Two (block points * k, widest) activation buffers, swapped layer by layer.
     RowMatrix<scalar_t> current(kPointsPerBlock * k, widest);
     RowMatrix<scalar_t> next(kPointsPerBlock * k, widest);
-    for (int64_t first = begin; first < end; first += kPointsPerBlock) {
-      const int64_t count = std::min(kPointsPerBlock, end - first);
+    for (int64_t block = begin; block < end; ++block) {
+      const int64_t in_patch = block % blocks_per_patch * kPointsPerBlock;
+      const int64_t first = block / blocks_per_patch * points + in_patch;
+      const int64_t count = std::min(kPointsPerBlock, points - in_patch);
       const int64_t rows = count * k;
       const auto activations = [&](RowMatrix<scalar_t>& buffer, int64_t width) {
         return Eigen::Map<RowMatrix<scalar_t>, 0, Eigen::OuterStride<>>(
