@@ -350,6 +350,12 @@ def test_shipped_configs_load():
         == finetune
     )
     assert run_length(finetune, 39 * len(TRAINING_SETTINGS)).total_steps == 1170
+    # One warm restart from the shipped weights, sized to a session by --set epochs=N
+    session = load_train_config(CONFIGS / "session_cycle.toml", parse_overrides(["epochs=24"]))
+    assert session.init_checkpoint == campaign.init_checkpoint
+    assert (session.sampling, session.precision) == (campaign.sampling, campaign.precision)
+    assert (session.lr_schedule, session.lr_cycle_epochs) == ("cosine", None)
+    assert run_length(session, 39 * len(TRAINING_SETTINGS)).total_steps == 5616
     paper = load_train_config(CONFIGS / "paper.toml")
     assert paper.model == GraphFitConfig.paper() and paper.device == "cuda"
     assert run_length(paper, 32) == (125, 75_000, (25_000, 62_500))
