@@ -186,8 +186,8 @@ def estimate_normals(
             (the network's parameters depend neither on it nor on the number of points P; the
             model's own P and K are ``model.patch_sampling``, those it was trained with, which
             its checkpoint holds). "auto" (default): the patches chosen for the cloud
-            from its noise level by :func:`graphfit.support.auto_patch_sampling`: P/2 points
-            from P/2 neighbours on clean clouds (P from P with ``return_curvatures``), P from P
+            from its noise level by :func:`graphfit.support.auto_patch_sampling`: 3P/4 points
+            from 3P/4 neighbours on clean clouds (P from P with ``return_curvatures``), P from P
             under mild noise, P from 3P under stronger noise (calibrated on training meshes,
             measured on held-out ones in graphfit/pretrained/README.md), never more than the
             cloud's N points: a cloud smaller than the model's P gets patches of half its

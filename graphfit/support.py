@@ -7,7 +7,7 @@ fixed by the network: its parameters do not depend on them (it runs on any P of 
 resolves detail on clean and unevenly sampled clouds, a wide one averages out noise; the same
 holds for the classical estimators, whose best k falls from 256 to 16 between the noisiest and the
 cleanest settings of the benchmark. :func:`auto_patch_sampling` makes that choice per cloud from
-its noise level: P/2 points from P/2 neighbours on clean clouds, P from P under mild noise, P
+its noise level: 3P/4 points from 3P/4 neighbours on clean clouds, P from P under mild noise, P
 from 3P under stronger noise.
 
 The noise level is scale-free: the median, over a fixed sample of points, of the RMS residual of
@@ -45,15 +45,16 @@ NOISE_PROBE_NEIGHBORS = 32
 _NOISE_SEED = 0
 # Order of the jet whose residual measures the noise: a quadric takes up the curvature.
 _NOISE_JET_ORDER = 2
-# The clean band's patches: P / this many points, from as many neighbours.
-_CLEAN_PATCH_DIVISOR = 2
+# The clean band's patches: this many quarters of P points, from as many neighbours.
+_CLEAN_PATCH_QUARTERS = 3
 # The support of the noisiest band, in units of P.
 _WIDE_SUPPORT = 3
 #: The noise levels (:func:`noise_level` at :data:`NOISE_PROBE_NEIGHBORS`) where
-#: :func:`auto_patch_sampling` leaves the small patch (P/2 points from P/2 neighbours) for P from
+#: :func:`auto_patch_sampling` leaves the small patch (3P/4 points from 3P/4 neighbours) for P from
 #: P, and that for P from 3P: in the gaps between the levels of clean and unevenly sampled
 #: clouds, of mild noise and of stronger noise, on clouds of the training meshes
-#: (graphfit/pretrained/README.md, "Calibration", has the measurements).
+#: (graphfit/pretrained/README.md, "Recalibrated for this file" and "Calibration", has the
+#: measurements; the clean band's 3P/4 is from the first).
 CLEAN_LEVEL = 0.045
 NOISY_LEVEL = 0.22
 
@@ -99,7 +100,7 @@ def auto_patch_sampling(
     """The patch sampling for a model of ``config`` trained on ``points_per_patch`` (P) points
     per patch, on the cloud in ``tree``, from its noise level
     at :data:`NOISE_PROBE_NEIGHBORS` neighbours (:func:`noise_level`): below
-    :data:`CLEAN_LEVEL`, P/2 points from P/2 neighbours (no fewer than k1, the model's largest
+    :data:`CLEAN_LEVEL`, 3P/4 points from 3P/4 neighbours (no fewer than k1, the model's largest
     feature-space graph, nor than the jet's coefficients); below :data:`NOISY_LEVEL`, P from P;
     from there, P from 3P. Never more neighbours than the cloud's N points.
 
@@ -118,7 +119,7 @@ def auto_patch_sampling(
     count = len(tree)
     level = noise_level(tree, min(NOISE_PROBE_NEIGHBORS, count))
     if small_patches and level < CLEAN_LEVEL:
-        small = max(patch_points // _CLEAN_PATCH_DIVISOR, config.fewest_patch_points)
+        small = max(patch_points * _CLEAN_PATCH_QUARTERS // 4, config.fewest_patch_points)
         return PatchSampling(small, small)
     if level < NOISY_LEVEL:
         return PatchSampling(patch_points, patch_points)

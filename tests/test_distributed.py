@@ -663,13 +663,13 @@ def test_cli_estimate_in_tiles_on_a_scheduler(client, checkpoint, model, tmp_pat
 
 @pytest.mark.parametrize(
     ("noise", "expected"),
-    [(0.0, PatchSampling(16, 16)), (0.004, PatchSampling(32, 32)), (0.02, PatchSampling(32, 96))],
+    [(0.0, PatchSampling(24, 24)), (0.004, PatchSampling(32, 32)), (0.02, PatchSampling(32, 96))],
 )
 def test_the_automatic_patches_of_a_big_cloud_are_chosen_from_whole_tiles(
     checkpoint, model, tmp_path, noise, expected
 ):
     """A cloud above SAMPLE_POINTS: the choice made on whole tiles (at the cloud's density) is
-    the single call's, clean, mildly and strongly noisy (the model's P = 32: P/2 from P/2, P
+    the single call's, clean, mildly and strongly noisy (the model's P = 32: 3P/4 from 3P/4, P
     from P, P from 3P)."""
     from graphfit.distributed.tiles import SAMPLE_POINTS, choose_sampling
     from graphfit.distributed.tiling import cell_counts, make_grid, plan_tiles

@@ -251,10 +251,10 @@ def test_patch_neighbors_is_the_support_of_the_patches(tiny_model, cloud):
 
 
 def test_auto_sampling_on_a_clean_cloud_is_the_small_patch(tiny_model, cloud):
-    """A clean sphere: "auto" runs the weights on P/2 = 16 points from 16 neighbours, whatever
+    """A clean sphere: "auto" runs the weights on 3P/4 = 24 points from 24 neighbours, whatever
     K the model was trained with, and so needs only P points."""
     widened = with_sampling(tiny_model, 32, 48)
-    small = with_sampling(tiny_model, 16, 16)
+    small = with_sampling(tiny_model, 24, 24)
     expected = estimate_normals(cloud, model=small, progress=False, patch_neighbors="model")
     automatic = estimate_normals(cloud, model=widened, progress=False)
     assert angle_errors_deg(automatic, expected).max() < 1e-3
@@ -267,7 +267,7 @@ def test_auto_sampling_on_a_clean_cloud_is_the_small_patch(tiny_model, cloud):
 def test_patch_sampling_tells_the_patches_of_a_call(tiny_model, cloud):
     """What estimate_normals would use, with its errors."""
     widened = with_sampling(tiny_model, 32, 48)
-    assert patch_sampling(cloud, model=widened) == (16, 16)
+    assert patch_sampling(cloud, model=widened) == (24, 24)
     assert patch_sampling(cloud, model=widened, patch_neighbors="model") == (32, 48)
     assert patch_sampling(cloud, model=widened, patch_neighbors=np.int64(100)) == (32, 100)
     with pytest.raises(
@@ -303,13 +303,13 @@ def test_an_explicit_patch_sampling_is_the_automatic_choice_made_elsewhere(tiny_
 
 def test_points_per_pass_is_bounded_by_the_models_k_and_capped_by_the_calls(tiny_model, cloud):
     """A model of P = 32 from K = 48: up to 48 points per pass are accepted; on a clean cloud
-    "auto" makes 16-neighbour patches, so 40 per pass serve as 16 do."""
+    "auto" makes 24-neighbour patches, so 40 per pass serve as 24 do."""
     widened = with_sampling(tiny_model, 32, 48)
     with pytest.raises(ValueError, match=r"expected points_per_pass in \[1, 48\] .*, got 49"):
         estimate_normals(cloud, model=widened, progress=False, points_per_pass=49)
     capped = estimate_normals(cloud, model=widened, progress=False, points_per_pass=40)
-    sixteen = estimate_normals(cloud, model=widened, progress=False, points_per_pass=16)
-    np.testing.assert_array_equal(capped, sixteen)
+    twenty_four = estimate_normals(cloud, model=widened, progress=False, points_per_pass=24)
+    np.testing.assert_array_equal(capped, twenty_four)
     one = estimate_normals(cloud, model=widened, progress=False)
     assert angle_errors_deg(capped, one).max() > 1  # the passes were shared
 
@@ -432,18 +432,23 @@ def test_points_per_pass_keeps_the_centres_and_batch_independence(tiny_model, cl
     assert alignment.min() > np.cos(np.radians(0.01))
 
 
-# One pass per 8 points on the shipped model: measured 3.04 deg RMSE against 2.52 for one pass
-# per point on such a sphere, which reads as clean and so gets 64-point patches (the model
-# shipped before had 1.98 and 1.55: run 8 trained on 128-point patches only and lost on this
-# smooth shape what it gained on the held-out meshes).
-SHARED_PASS_RMSE_DEG = 3.5
+# One pass per 8 points on the shipped model, on a sparse sphere with a little noise, which reads
+# as clean (0.015) and so gets the clean band's 96-point patches: measured 5.01 deg RMSE against
+# 4.99 for one pass per point. This sparse, strongly curved cloud is where the clean band's 96
+# points (calibrated on the training meshes' 100,000-point clouds) do worse than the 64 of before
+# 2026-12-25 (2.96 for one pass per point, 3.45 for one per 8; graphfit/pretrained/README.md).
+SHARED_PASS_RMSE_DEG = 6.0
+# What sharing a pass may cost over one pass per point, in degrees RMSE.
+SHARED_PASS_COST_DEG = 0.5
 
 
 def test_pretrained_points_per_pass_on_a_noisy_sphere(generator):
     points, truth = sphere_cloud(4000, generator)
     noisy = points + 0.003 * torch.randn(points.shape, generator=generator, dtype=points.dtype)
-    normals = estimate_normals(noisy, progress=False, points_per_pass=8)
-    assert rmse_deg(normals, truth) < SHARED_PASS_RMSE_DEG
+    shared = rmse_deg(estimate_normals(noisy, progress=False, points_per_pass=8), truth)
+    single = rmse_deg(estimate_normals(noisy, progress=False), truth)
+    assert shared < SHARED_PASS_RMSE_DEG
+    assert shared < single + SHARED_PASS_COST_DEG
 
 
 def test_a_model_without_its_sampling_needs_an_explicit_one(cloud):

@@ -23,7 +23,8 @@ SHIPPED_SAMPLING = PatchSampling(128, 160)
 SAME_NORMALS_MEAN_DEG = 1e-3
 SAME_NORMALS_MAX_DEG = 0.1
 # RMSE of the stored normals against the spheres' exact ones, by cloud (measured with the
-# weights of step 73,710: clean 2.63 automatic / 3.36 the model's patches, noisy 13.89 / 17.23).
+# weights of step 73,710: clean 2.90 automatic (96 from 96; 2.63 on the 64 from 64 of before
+# 2026-12-25) / 3.36 the model's patches, noisy 13.89 / 17.23).
 STORED_RMSE_DEG = {"sphere": 5.0, "noisy": 18.0}
 
 

@@ -119,15 +119,15 @@ def test_height_fields_reject_coefficients_of_no_jet(function, shape):
 @pytest.mark.parametrize(
     ("relative_sigma", "expected"),
     [
-        (0.0, PatchSampling(64, 64)),
-        (0.5 * CLEAN_LEVEL, PatchSampling(64, 64)),
+        (0.0, PatchSampling(96, 96)),
+        (0.5 * CLEAN_LEVEL, PatchSampling(96, 96)),
         (2 * CLEAN_LEVEL, PatchSampling(128, 128)),
         (0.8 * NOISY_LEVEL, PatchSampling(128, 128)),
         (1.0, PatchSampling(128, 384)),  # reads about 0.33
     ],
 )
 def test_auto_sampling_follows_the_noise_bands(rng, relative_sigma, expected):
-    """Never the model's own K (160 here): P/2 from P/2, P from P or P from 3P."""
+    """Never the model's own K (160 here): 3P/4 from 3P/4, P from P or P from 3P."""
     cloud = noisy_plane(rng, relative_sigma)
     assert auto_patch_sampling(tree_of(cloud), SHIPPED, SHIPPED_POINTS) == expected
 
@@ -140,15 +140,15 @@ def test_auto_sampling_never_exceeds_the_cloud(rng):
 
 
 def test_small_patches_keep_the_graph_and_the_jet():
-    """P/2 is raised to k1 (the feature-space graph needs k1 points) and to the jet's
-    coefficients: P = 32 with k1 = 20 gives 20, with k1 = 4 and an order-4 jet 16 (of 15
-    coefficients: P // 2 wins), with P = 24, k1 = 4 and order 4, 15."""
+    """3P/4 is raised to k1 (the feature-space graph needs k1 points) and to the jet's
+    coefficients: P = 24 with k1 = 20 gives 20, P = 32 with k1 = 4 and an order-4 jet 24 (of 15
+    coefficients: 3P/4 wins), P = 16 with k1 = 4 and order 4, 15."""
     clean = tree_of(plane_cloud(np.random.default_rng(2), 2000, 0.0))
     base = GraphFitConfig.tiny()
     cases = [
-        (dataclasses.replace(base, k1=20, k2=6), 32, 20),
-        (dataclasses.replace(base, k1=4, k2=2, jet_order=4), 32, 16),
-        (dataclasses.replace(base, k1=4, k2=2, jet_order=4), 24, 15),
+        (dataclasses.replace(base, k1=20, k2=6), 24, 20),
+        (dataclasses.replace(base, k1=4, k2=2, jet_order=4), 32, 24),
+        (dataclasses.replace(base, k1=4, k2=2, jet_order=4), 16, 15),
     ]
     for config, points, small in cases:
         assert auto_patch_sampling(clean, config, points) == PatchSampling(small, small)
@@ -156,7 +156,7 @@ def test_small_patches_keep_the_graph_and_the_jet():
 
 def test_curvatures_keep_clean_clouds_at_p_from_p(rng):
     clean = tree_of(plane_cloud(rng, 5000, 0.0))
-    assert auto_patch_sampling(clean, SHIPPED, SHIPPED_POINTS) == PatchSampling(64, 64)
+    assert auto_patch_sampling(clean, SHIPPED, SHIPPED_POINTS) == PatchSampling(96, 96)
     assert auto_patch_sampling(
         clean, SHIPPED, SHIPPED_POINTS, small_patches=False
     ) == PatchSampling(128, 128)

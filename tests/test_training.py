@@ -660,7 +660,7 @@ def test_train_writes_checkpoints_that_load(dataset, tmp_path):
 
 def test_train_with_automatic_patch_support(dataset, tmp_path, monkeypatch):
     """patch_support="auto": each shape trains and validates on the patches that
-    inference chooses for it: 16 points from 16 neighbours where a shape reads clean, 32 from 32
+    inference chooses for it: 24 points from 24 neighbours where a shape reads clean, 32 from 32
     elsewhere (none of these shapes is noisy enough for 32 from 96)."""
     sizes = []
 
@@ -678,8 +678,8 @@ def test_train_with_automatic_patch_support(dataset, tmp_path, monkeypatch):
         )
         for n in names
     ]
-    assert {s.points_per_patch for s in chosen} == {16, 32}
-    assert set(sizes) == {16, 32} and len(sizes) == 12
+    assert {s.points_per_patch for s in chosen} == {24, 32}
+    assert set(sizes) == {24, 32} and len(sizes) == 12
     meta = torch.load(tmp_path / "run" / LAST_CHECKPOINT, weights_only=True)["metadata"]
     assert meta["train_config"]["patch_support"] == "auto"
     # Validated on the automatic patches too: recomputed from best.pt with them.

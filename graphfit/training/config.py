@@ -211,7 +211,7 @@ class TrainConfig(SerializableConfig):
         patch_support: "fixed" (the default): every training and validation shape has the
             patches above. "auto": each shape has the patches that inference chooses for it by
             default (:func:`graphfit.support.auto_patch_sampling` from the shape's noise level
-            and P: P/2 points from P/2 neighbours on clean and unevenly sampled shapes, P from
+            and P: 3P/4 points from 3P/4 neighbours on clean and unevenly sampled shapes, P from
             P under mild noise, P from 3P under more), so that the model trains on what it
             runs on; ``patch_neighbors`` is then only the checkpoint's record. A batch holds
             one patch size (see :class:`graphfit.data.sampler.PatchSampler`). Measured worse for the

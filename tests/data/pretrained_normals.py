@@ -7,7 +7,8 @@ model's own. Run it whenever the shipped weights change, with the code that ship
 tests/test_pretrained.py compares today's normals with it: any later change of the code that
 moves the shipped model's normals beyond float32 rounding fails there. The file in the
 repository holds the normals of the weights of 2026-12-15 (campaign step 73,710; see
-graphfit/pretrained/README.md), written on an Intel Xeon with AVX-512, x86-64-v3 build.
+graphfit/pretrained/README.md) with the automatic patches of 2026-12-25 (3P/4 on clean clouds),
+written on an AMD EPYC with AVX2, x86-64-v3 build.
 """
 
 import sys
