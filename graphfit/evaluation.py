@@ -41,7 +41,7 @@ from graphfit.baselines import (
     min_neighbors,
 )
 from graphfit.data.meshes import SETTINGS
-from graphfit.data.patches import make_patches, to_world_frame
+from graphfit.data.patches import interleaved_patches, to_world_frame
 from graphfit.data.pcpnet import PointCloudShape, read_shape, read_shape_list
 from graphfit.evaluation_report import (
     AVERAGE,
@@ -55,6 +55,7 @@ from graphfit.evaluation_report import (
 )
 from graphfit.inference import estimate_normals, patch_sampling, required_points
 from graphfit.inputs import normalise_cloud
+from graphfit.network_passes import ALL_SUPPORT_PASSES, check_support_passes, passes_per_centre
 from graphfit.nn import GraphFit
 from graphfit.ops import KDTree, jet_fit
 from graphfit.validation import check_sweep
@@ -162,17 +163,26 @@ def _check_shape_size(shape: PointCloudShape, needed: int, what: str) -> None:
 
 
 def _patch_jet_normals(
-    points: np.ndarray, indices: np.ndarray, model: GraphFit, patch_neighbors: int | str
+    points: np.ndarray,
+    indices: np.ndarray,
+    model: GraphFit,
+    patch_neighbors: int | str,
+    support_passes: int | str,
 ) -> np.ndarray:
-    """(Q, 3) normals of the unweighted jet of the model's order on the patches the model gets
-    at ``indices`` (the same sampling, cloud normalisation and PCA frames), in world axes."""
+    """(Q, 3) normals of the unweighted jet of the model's order on the points the model weights
+    at ``indices`` (the same sampling, cloud normalisation and PCA frames; every pass's patch,
+    the centre once), in world axes."""
     sampling = patch_sampling(points, model=model, patch_neighbors=patch_neighbors)
+    passes = passes_per_centre(sampling, support_passes)
     normalised, _ = normalise_cloud(np.asarray(points, dtype=np.float64))
     tree = KDTree(torch.from_numpy(normalised).float())
-    patches = make_patches(tree, torch.from_numpy(indices), *sampling)
-    weights = patches.points.new_ones(patches.points.shape[:2])
-    local = jet_fit(patches.points, weights, model.config.jet_order).normal  # patch frame
-    return to_world_frame(local, patches.rotation).numpy()
+    every_pass = interleaved_patches(tree, torch.from_numpy(indices), *sampling, passes)
+    support = torch.cat(
+        [every_pass[0].points, *(patches.points[:, 1:] for patches in every_pass[1:])], dim=1
+    )
+    weights = support.new_ones(support.shape[:2])
+    local = jet_fit(support, weights, model.config.jet_order).normal  # patch frame
+    return to_world_frame(local, every_pass[0].rotation).numpy()
 
 
 def _evaluate_shape(
@@ -184,6 +194,7 @@ def _evaluate_shape(
     batch_size: int,
     max_eval_points: int | None,
     patch_neighbors: int | str,
+    support_passes: int | str,
 ) -> ShapeResult:
     if shape.eval_indices is None:
         indices = np.arange(len(shape.points), dtype=np.int64)
@@ -203,10 +214,13 @@ def _evaluate_shape(
             batch_size=batch_size,
             progress=False,
             patch_neighbors=patch_neighbors,
+            support_passes=support_passes,
         )
         seconds[MODEL_KEY] = time.perf_counter() - start
         scores[MODEL_KEY] = Scores.of(normals, gt)
-        patch_jet = _patch_jet_normals(shape.points, indices, model, patch_neighbors)
+        patch_jet = _patch_jet_normals(
+            shape.points, indices, model, patch_neighbors, support_passes
+        )
         scores[PATCH_JET_KEY] = Scores.of(patch_jet, gt)
     if methods:
         start = time.perf_counter()
@@ -230,6 +244,7 @@ def evaluate(
     max_eval_points: int | None = None,
     progress: bool = True,
     patch_neighbors: int | str = "auto",
+    support_passes: int | str = ALL_SUPPORT_PASSES,
 ) -> EvaluationReport:
     """Runs the PCPNet benchmark protocol on a list of shapes (see the module docstring).
 
@@ -253,6 +268,9 @@ def evaluate(
         patch_neighbors: the model's patch support, as in
             :func:`graphfit.inference.estimate_normals` (default "auto": chosen per shape from
             its noise level).
+        support_passes: the model's passes per patch centre, as in
+            :func:`graphfit.inference.estimate_normals` (default "all"). The unweighted jet of
+            the report's patch-jet row is fitted to the same points (every pass's).
 
     Returns:
         :class:`EvaluationReport`.
@@ -265,7 +283,8 @@ def evaluate(
             (see :func:`graphfit.baselines.classical_normals`), a bad batch size, a shape name
             without a known setting, a shape with fewer points than the largest k (or the
             model's patches: see :func:`graphfit.inference.required_points`), a bad
-            ``patch_neighbors`` or one given without a model, or the file errors of
+            ``patch_neighbors`` or ``support_passes``, either given without a model, or the
+            file errors of
             :func:`graphfit.data.pcpnet.read_shape`.
     """
     if model is not None and not isinstance(model, GraphFit):
@@ -282,6 +301,12 @@ def evaluate(
             f"patch_neighbors={patch_neighbors!r} has no effect without a model: pass a model "
             "or leave it at 'auto'"
         )
+    if model is None and support_passes != ALL_SUPPORT_PASSES:
+        raise ValueError(
+            f"support_passes={support_passes!r} has no effect without a model: pass a model "
+            f"or leave it at {ALL_SUPPORT_PASSES!r}"
+        )
+    support_passes = check_support_passes(support_passes, owner="evaluate")
     needed = None if model is None else required_points(model, patch_neighbors, owner="evaluate")
     if max_eval_points is not None and (
         isinstance(max_eval_points, bool)
@@ -318,6 +343,7 @@ def evaluate(
                 batch_size,
                 max_eval_points,
                 patch_neighbors,
+                support_passes,
             )
         )
     has_model = model is not None

@@ -28,8 +28,9 @@ __all__ = [
 
 #: Key of the learned model's scores in :attr:`ShapeResult.scores`.
 MODEL_KEY = "model"
-#: Score key of the unweighted jet (the model's order, no offsets) on the model's own patches:
-#: the model's row minus this one is what the learned weights and offsets add.
+#: Score key of the unweighted jet (the model's order, no offsets) on the model's own patches
+#: (every point its passes weight): the model's row minus this one is what the learned weights
+#: and offsets add.
 PATCH_JET_KEY = "jet_on_model_patches"
 #: Column / key of the mean over settings (the headline number).
 AVERAGE = "average"
@@ -426,6 +427,7 @@ def _format_table(report: EvaluationReport) -> str:
     if report.has_patch_jet:
         lines.append(
             "jet, model's patches: the model's jet order fitted with uniform weights and no "
-            "offsets to the model's own patches (what the network adds is the difference)."
+            "offsets to the points of the model's own patches, every pass's (what the network adds "
+            "is the difference)."
         )
     return "\n".join(lines)

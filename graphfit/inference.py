@@ -13,16 +13,23 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from graphfit.data.patches import make_patches, to_patch_frame, to_world_frame
 from graphfit.inputs import as_indices, as_points, like_input, normalise_cloud
+from graphfit.network_passes import (
+    ALL_SUPPORT_PASSES,
+    check_support_passes,
+    cover_queries,
+    jet_estimates,
+    passes_per_centre,
+)
 from graphfit.nn import GraphFit, PatchSampling
 from graphfit.nn.precision import PRECISIONS, resolve_precision
-from graphfit.ops import KDTree, jet_curvatures, jet_normals_at
+from graphfit.ops import KDTree
 from graphfit.orient import DEFAULT_ORIENTATION_NEIGHBORS, check_orientation, orient_normals
 from graphfit.support import auto_patch_sampling
 from graphfit.validation import as_bool, as_int, check_at_least
 
 __all__ = [
+    "ALL_SUPPORT_PASSES",
     "DEFAULT_BATCH_SIZE",
     "PRECISIONS",
     "PRETRAINED_CHECKPOINT",
@@ -37,8 +44,6 @@ __all__ = [
 # to 1024 patches per pass (benchmarks/bench_inference.py); 256 keeps the largest activation
 # (B x P x 256 floats, the head's first layer; the 512-wide pooled layers run in chunks) at 32 MB.
 DEFAULT_BATCH_SIZE = 256
-# Seed of the fixed random order in which those centres are chosen (results are reproducible).
-_COVER_SEED = 0
 # The checkpoint shipped inside the package (see graphfit/pretrained/README.md).
 PRETRAINED_CHECKPOINT = "graphfit_small.pt"
 # The named choices of estimate_normals's patch_neighbors: patches chosen from the cloud's noise
@@ -129,6 +134,7 @@ def estimate_normals(
     precision: str = "auto",
     points_per_pass: int = 1,
     patch_neighbors: int | str = "auto",
+    support_passes: int | str = ALL_SUPPORT_PASSES,
 ) -> ArrayLike | tuple[ArrayLike, ArrayLike]:
     """Estimates unit normals of a point cloud with a GraphFit model.
 
@@ -176,7 +182,8 @@ def estimate_normals(
             method as published): every point is the centre of its own patch. m > 1: centres
             are chosen greedily (in a fixed random order) so that each requested point is
             among the m nearest neighbours of one centre, and takes the normal (and
-            curvatures) of that centre's fitted jet at its own position: up to m times fewer
+            curvatures) of that centre's fitted jets at its own position (averaged over the
+            centre's ``support_passes``, signs aligned): up to m times fewer
             passes, for some accuracy (measured in benchmarks/bench_inference.py).
             1 <= m <= the model's K (``model.patch_sampling``; the call's K for a model without
             one and an explicit PatchSampling); m is capped at the K of the
@@ -200,6 +207,16 @@ def estimate_normals(
             the shipped model: its k1 graph and the jet's 10 coefficients);
             :func:`patch_sampling` tells the choice. Every choice but a PatchSampling needs the
             model's own sampling.
+        support_passes: how many network passes each patch centre gets when its P points are
+            drawn from K >= 2P neighbours: "all" (default) K // P passes, over the interleaved
+            subsamplings of the same K neighbours (:func:`graphfit.data.interleaved_patches`,
+            disjoint but for the centre: for K a multiple of P every neighbour but the farthest
+            K // P - 1 is weighted once), whose normals (and curvatures) are averaged, signs
+            aligned (an explicit ``patch_neighbors`` of K >= 2P gets them too); an
+            int n >= 1: min(n, K // P) passes; 1 is the method as published. The default
+            patches have K >= 2P only on noisy clouds (P from 3P: three passes), where the
+            average is measured more accurate (graphfit/pretrained/README.md); K < 2P always
+            has one pass.
 
     Returns:
         (N, 3) or (M, 3) unit normals. The type follows ``points``: a float32 or float64 numpy
@@ -217,7 +234,8 @@ def estimate_normals(
             (``model.config.fewest_patch_points``, or K for an int or "model"
             ``patch_neighbors``), a model without ``patch_sampling`` where one is needed, bad
             indices (out of range, beyond int64, a mask of another length), ints given as
-            floats, strings or bools (``batch_size``, ``num_threads``, ``points_per_pass``),
+            floats, strings or bools (``batch_size``, ``num_threads``, ``points_per_pass``,
+            ``support_passes`` other than "all"),
             non-bool flags (``return_curvatures``, ``progress``), a model that is not a
             GraphFit, and the orientation errors of :func:`graphfit.orient.check_orientation`
             (a viewpoint with NaN included).
@@ -236,6 +254,7 @@ def estimate_normals(
     batch_size = as_int(batch_size, "batch_size", _OWNER)
     points_per_pass = as_int(points_per_pass, "points_per_pass", _OWNER)
     return_curvatures = as_bool(return_curvatures, "return_curvatures", _OWNER)
+    support_passes = check_support_passes(support_passes, _OWNER)
     progress = _show_progress(progress)
     viewpoint, direction = check_orientation(
         orient, viewpoint, direction, queries.shape[0], name="orient", owner=_OWNER
@@ -263,13 +282,14 @@ def estimate_normals(
                 cloud, model, patch_neighbors, fixed, return_curvatures, _OWNER
             )
             per_pass = min(points_per_pass, sampling.patch_neighbors)
-            served = _cover(tree, cloud.shape[0], unique, per_pass)
+            served = cover_queries(tree, cloud.shape[0], unique, per_pass)
+            passes = passes_per_centre(sampling, support_passes)
             network = _inference_network(given)
             with torch.inference_mode():
                 for batch in _batches(served.shape[0], batch_size, progress):
-                    batch_normals, batch_curvatures = _jet_estimates(
-                        network, sampling, tree, normalised, unique, served[batch], precision,
-                        return_curvatures,
+                    batch_normals, batch_curvatures = jet_estimates(
+                        network, sampling, passes, tree, normalised, unique, served[batch],
+                        precision, return_curvatures,
                     )  # fmt: skip
                     valid = served[batch] >= 0
                     normals[served[batch][valid]] = batch_normals[valid]
@@ -510,69 +530,3 @@ def _float32(network: GraphFit) -> GraphFit:
     """``network`` (a copy of the caller's model) with float32 parameters: the patches are
     float32, so a model converted with ``.double()`` or ``.half()`` runs in float32."""
     return network if _is_float32(network) else network.float()
-
-
-def _cover(tree: KDTree, cloud_size: int, queries: Tensor, points_per_pass: int) -> Tensor:
-    """Which requested points each network pass serves: (C, points_per_pass) int64 positions
-    into ``queries``, a row per pass, its centre first, -1 where a row has fewer points.
-
-    Greedy, in a fixed random order of the queries: an unserved query becomes a centre and
-    serves the unserved queries among its ``points_per_pass`` nearest neighbours (itself
-    included). With 1, every query is its own centre.
-    """
-    count = queries.shape[0]
-    if points_per_pass == 1:
-        return torch.arange(count)[:, None]
-    position = np.full(cloud_size, -1)
-    position[queries.numpy()] = np.arange(count)
-    # (M, points_per_pass) query positions, -1 for points that were not requested
-    nearest = position[tree.knn(queries, points_per_pass).idx.numpy()]
-    served = np.zeros(count, dtype=bool)
-    rows = np.full((count, points_per_pass), -1)
-    passes = 0
-    for query in np.random.default_rng(_COVER_SEED).permutation(count):
-        if served[query]:
-            continue
-        members = nearest[query]
-        members = members[members >= 0]
-        members = members[~served[members]]  # the query itself is its own nearest neighbour
-        served[members] = True
-        rows[passes, : len(members)] = members
-        passes += 1
-    return torch.from_numpy(rows[:passes])
-
-
-def _jet_estimates(
-    network: GraphFit,
-    sampling: PatchSampling,
-    tree: KDTree,
-    normalised: Tensor,
-    queries: Tensor,
-    served: Tensor,
-    precision: str,
-    return_curvatures: bool,
-) -> tuple[Tensor, Tensor | None]:
-    """Normals (C, m, 3) (float64, world frame) and, if asked, curvatures (C, m, 2) (in
-    1 / the units of ``normalised``) of the
-    points ``served`` (C, m) (positions into ``queries``, the centre first, -1 for none) from
-    one network pass over the C centres' patches (drawn as ``sampling`` says): each point
-    gets its centre's jet at its own position (the centre at the origin). ``precision`` applies
-    to the network alone."""
-    members = queries[served.clamp(min=0)]  # (C, m) cloud indices; empty slots: the centre's
-    members = torch.where(served >= 0, members, members[:, :1])
-    patches = make_patches(tree, members[:, 0], *sampling)
-    with torch.autocast("cpu", torch.bfloat16, enabled=precision == "bfloat16"):
-        output = network(patches.points.to(next(network.parameters()).device))
-    rotation, scale = patches.rotation.double(), patches.scale.double()[:, None, None]
-    offsets = normalised[members] - normalised[members[:, :1]]  # (C, m, 3)
-    local = to_patch_frame(offsets, rotation) / scale  # the patch frame
-    jet_frame = output.input_transform
-    jet_frame = torch.eye(3).expand(len(members), 3, 3) if jet_frame is None else jet_frame
-    jet_frame = jet_frame.cpu().double()
-    beta = output.beta.cpu().double()
-    xy = (local @ jet_frame)[..., :2]
-    normals = jet_normals_at(beta, xy) @ jet_frame.transpose(1, 2)  # jet frame -> patch frame
-    world = torch.nn.functional.normalize(to_world_frame(normals, rotation), dim=-1)
-    if not return_curvatures:
-        return world, None
-    return world, jet_curvatures(beta, xy) / scale  # patch units: normalised units / scale

@@ -8,7 +8,8 @@ resolves detail on clean and unevenly sampled clouds, a wide one averages out no
 holds for the classical estimators, whose best k falls from 256 to 16 between the noisiest and the
 cleanest settings of the benchmark. :func:`auto_patch_sampling` makes that choice per cloud from
 its noise level: 3P/4 points from 3P/4 neighbours on clean clouds, P from P under mild noise, P
-from 3P under stronger noise.
+from 3P under stronger noise (where :func:`graphfit.estimate_normals` by default runs the network
+on the three interleaved subsamplings of those 3P neighbours and averages: ``support_passes``).
 
 The noise level is scale-free: the median, over a fixed sample of points, of the RMS residual of
 an unweighted order-2 jet fitted to their nearest neighbours, in units of the patch radius (the

@@ -123,6 +123,7 @@ LAYERS = (
         "graphfit.inputs",
         "graphfit.synthetic",
         "graphfit.support",
+        "graphfit.network_passes",
         "graphfit.orient",
         "graphfit.baselines",
         "graphfit.io",

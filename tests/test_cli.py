@@ -128,6 +128,10 @@ ESTIMATE_ERRORS = [
         "argument --points-per-pass: expected an int >= 1, got '0'",
     ),
     (
+        ["{sphere}", "-o", "{tmp}/o.ply", "--support-passes", "some"],
+        "argument --support-passes: expected all or an int >= 1, got 'some'",
+    ),
+    (
         ["{sphere}", "-o", "{tmp}/o.ply", "--patch-neighbors", "wide"],
         "argument --patch-neighbors: expected auto, model or an int K >= 1, got 'wide'",
     ),
@@ -267,7 +271,7 @@ def test_many_inputs_and_folders(tmp_path, tiny_checkpoint, sphere_points, capsy
     lines = captured.out.splitlines()
     assert len(lines) == 3
     assert f"a.xyz -> {out}/a_normals.xyz: 400 points, patches of " in lines[0]
-    assert "neighbours (auto)" in lines[0] and "normals/s" in lines[0]
+    assert "neighbours (auto), " in lines[0] and "normals/s" in lines[0]  # one pass: no count
     assert "%|" in captured.err  # the progress bar is shown without -q
 
 
@@ -661,6 +665,34 @@ def test_estimate_options_reach_estimate_normals(
     assert np.abs(np.einsum("ij,ij->i", written.normals, default)).min() < 0.999
 
 
+def test_estimate_support_passes_reach_estimate_normals(
+    tmp_path, tiny_checkpoint, sphere_file, capsys
+):
+    """The tiny model's 32 points from 96 neighbours: three passes by default, one with
+    --support-passes 1; each file holds the library's normals for its option, and the summary
+    line tells the passes."""
+    written = {}
+    for passes in ("all", "1"):
+        output = tmp_path / f"passes_{passes}.ply"
+        options = ("--patch-neighbors", "96", "--support-passes", passes)
+        assert run_estimate(sphere_file, output, tiny_checkpoint, *options) == 0
+        written[passes] = read_point_cloud(output)
+        expected = library_normals(
+            written[passes].points,
+            tiny_checkpoint,
+            patch_neighbors=96,
+            support_passes=passes if passes == "all" else int(passes),
+        )
+        np.testing.assert_allclose(written[passes].normals, expected, atol=1e-5)
+    alignment = np.einsum("ij,ij->i", written["all"].normals, written["1"].normals)
+    assert np.abs(alignment).min() < 0.999
+    capsys.readouterr()
+    arguments = [str(sphere_file), "-o", str(tmp_path / "shown.ply"), "--patch-neighbors", "96"]
+    assert main(["estimate", *arguments, "--checkpoint", str(tiny_checkpoint)]) == 0
+    line = capsys.readouterr().out
+    assert "patches of 32 points from 96 neighbours in 3 interleaved passes, " in line
+
+
 def test_estimate_in_bfloat16_is_close_to_float32(tmp_path, tiny_checkpoint, sphere_file):
     normals = []
     for precision in ("float32", "bfloat16"):
@@ -813,6 +845,40 @@ def test_evaluate_passes_the_patch_support(tmp_path, generator, tiny_checkpoint)
     )
     written = EvaluationReport.from_json(report)
     assert written.average(MODEL_KEY).rmse == expected.average(MODEL_KEY).rmse
+
+
+def test_evaluate_passes_the_support_passes(tmp_path, generator, tiny_checkpoint):
+    """--support-passes reaches graphfit.evaluate: 32 points from 96 neighbours in one pass
+    score as the library's, not as its default three."""
+    from graphfit.data.pcpnet import write_shape, write_shape_list
+    from graphfit.evaluation import MODEL_KEY, EvaluationReport, evaluate
+
+    points, normals = sphere_cloud(800, generator)
+    write_shape(tmp_path, "ball_clean", points.numpy(), normals.numpy(), eval_indices=np.arange(60))
+    write_shape_list(tmp_path / "list.txt", ["ball_clean"])
+    report = tmp_path / "report.json"
+    arguments = ["--data", str(tmp_path), "--list", str(tmp_path / "list.txt"), "--checkpoint"]
+    code = main(
+        ["evaluate", *arguments, str(tiny_checkpoint), "--patch-neighbors", "96"]
+        + ["--support-passes", "1", "--json", str(report), "-q"]
+    )
+    assert code == 0
+    model = GraphFit.from_checkpoint(tiny_checkpoint)
+    expected = {
+        passes: evaluate(
+            tmp_path,
+            ["ball_clean"],
+            model=model,
+            progress=False,
+            patch_neighbors=96,
+            support_passes=passes,
+        )
+        .average(MODEL_KEY)
+        .rmse  # fmt: skip
+        for passes in (1, "all")
+    }
+    written = EvaluationReport.from_json(report).average(MODEL_KEY).rmse
+    assert written == expected[1] and abs(written - expected["all"]) > 1e-3
 
 
 @pytest.mark.parametrize(

@@ -6,7 +6,9 @@ import re
 
 import numpy as np
 import pytest
+import torch
 
+from graphfit.data import interleaved_patches, to_world_frame
 from graphfit.data.meshes import SETTINGS
 from graphfit.data.pcpnet import read_shape, write_shape, write_shape_list
 from graphfit.evaluation import (
@@ -22,7 +24,9 @@ from graphfit.evaluation import (
     setting_of_shape,
 )
 from graphfit.inference import estimate_normals
+from graphfit.inputs import normalise_cloud
 from graphfit.nn import GraphFit, GraphFitConfig, PatchSampling
+from graphfit.ops import KDTree, jet_fit
 
 SEED = 0
 # The patches of configs/tiny.toml, the tiny models' own here: 32 points from 32 neighbours.
@@ -198,6 +202,43 @@ def test_patch_neighbors_reaches_the_model(tmp_path, rng):
         scores[support] = report.average(MODEL_KEY).rmse
         assert scores[support] == pytest.approx(Scores.of(estimate, normals[indices]).rmse)
     assert abs(scores[32] - scores[96]) > 0.1
+
+
+def test_support_passes_reach_the_model_and_the_patch_jet(tmp_path, rng):
+    """16 points from 48 neighbours on a noisy sphere: the model's score is that of
+    estimate_normals with the same passes, and the unweighted jet is fitted to every point the
+    passes weight: with three, the 46 nearest of the 48 neighbours (in their PCA frame), with
+    one, the first patch's 16."""
+    points, normals = sphere_and_ellipsoid(rng)["sphere"]
+    points = points + rng.normal(0, NOISE_MED_SIGMA, points.shape)
+    indices = np.arange(0, CLOUD_POINTS, 50)
+    write_shape(tmp_path, "ball_noise_med", points, normals, eval_indices=indices)
+    shape = read_shape(tmp_path, "ball_noise_med")
+    model = GraphFit(GraphFitConfig.tiny(), patch_sampling=TINY_SAMPLING).eval()
+    sampling = PatchSampling(16, 48)
+    normalised, _ = normalise_cloud(shape.points.astype(np.float64))
+    tree = KDTree(torch.from_numpy(normalised).float())
+    whole = tree.extract_patches(torch.from_numpy(indices), 48)
+    nearest = whole.patches[:, :46]
+    uniform = jet_fit(nearest, nearest.new_ones(nearest.shape[:2]), 3).normal
+    expected_jet = {"all": to_world_frame(uniform, whole.rotation).numpy()}
+    first = interleaved_patches(tree, torch.from_numpy(indices), 16, 48, 1)[0].points
+    uniform = jet_fit(first, first.new_ones(first.shape[:2]), 3).normal
+    expected_jet[1] = to_world_frame(uniform, whole.rotation).numpy()
+    for passes in ("all", 1):
+        report = evaluate(
+            tmp_path, ["ball_noise_med"], model=model, classical=False, progress=False,
+            patch_neighbors=sampling, support_passes=passes,
+        )  # fmt: skip
+        estimate = estimate_normals(
+            shape.points, indices, model, progress=False, patch_neighbors=sampling,
+            support_passes=passes,
+        )  # fmt: skip
+        gt = shape.normals[indices]
+        assert report.average(MODEL_KEY).rmse == pytest.approx(Scores.of(estimate, gt).rmse)
+        jet = Scores.of(expected_jet[passes], gt).rmse
+        assert report.average(PATCH_JET_KEY).rmse == pytest.approx(jet, abs=1e-3)
+    assert Scores.of(expected_jet["all"], gt).rmse < Scores.of(expected_jet[1], gt).rmse
 
 
 # ------------------------------------------------------------------ constructed numbers
@@ -388,6 +429,19 @@ def test_setting_of_shape_rejects_other_names(name):
             {"patch_neighbors": 64},
             ValueError,
             "patch_neighbors=64 has no effect without a model",
+        ),
+        (
+            {"support_passes": 1},
+            ValueError,
+            "support_passes=1 has no effect without a model",
+        ),
+        (
+            {
+                "model": GraphFit(GraphFitConfig.tiny(), patch_sampling=TINY_SAMPLING),
+                "support_passes": "many",
+            },
+            ValueError,
+            "evaluate: expected support_passes as 'all' or an int >= 1, got 'many'",
         ),
     ],
 )

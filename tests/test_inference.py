@@ -7,10 +7,13 @@ import numpy as np
 import pytest
 import torch
 
-from graphfit import inference
+from graphfit import inference, network_passes
+from graphfit.data import interleaved_patches, to_world_frame
 from graphfit.demo import load_demo_cloud
-from graphfit.inference import _cover, estimate_normals, load_pretrained, patch_sampling
+from graphfit.inference import estimate_normals, load_pretrained, patch_sampling
+from graphfit.inputs import normalise_cloud
 from graphfit.metrics import angle_errors_deg, rmse_deg
+from graphfit.network_passes import add_aligned, cover_queries
 from graphfit.nn import GraphFit, GraphFitConfig, PatchSampling
 from graphfit.nn.precision import native_bfloat16
 from graphfit.ops import KDTree
@@ -314,6 +317,106 @@ def test_points_per_pass_is_bounded_by_the_models_k_and_capped_by_the_calls(tiny
     assert angle_errors_deg(capped, one).max() > 1  # the passes were shared
 
 
+def test_support_passes_average_the_interleaved_patches(tiny_model, cloud):
+    """16 points from 48 neighbours: "all" is the sign-aligned mean of the network's normals on
+    the three interleaved patches (computed here by hand), 1 the first patch alone; more than
+    K // P passes are capped at it."""
+    sampling = PatchSampling(16, 48)
+    indices = np.arange(0, 600, 7)
+    normals = {
+        passes: estimate_normals(
+            cloud,
+            indices,
+            tiny_model,
+            progress=False,
+            patch_neighbors=sampling,
+            support_passes=passes,
+            precision="float32",
+        )
+        for passes in (1, 2, "all", 10)
+    }
+    np.testing.assert_array_equal(normals[10], normals["all"])
+    normalised, _ = normalise_cloud(cloud)
+    tree = KDTree(torch.from_numpy(normalised).float())
+    network = tiny_model.for_inference()
+    with torch.no_grad():
+        every = interleaved_patches(tree, torch.from_numpy(indices), *sampling, 3)
+        each = [to_world_frame(network(p.points).normal, p.rotation).double() for p in every]
+    total = each[0]
+    for more in each[1:]:
+        total = total + torch.where((more * total).sum(-1, keepdim=True) < 0, -more, more)
+    assert angle_errors_deg(normals[1], each[0]).max() < 1e-3
+    assert angle_errors_deg(normals["all"], total).max() < 1e-3
+    assert angle_errors_deg(normals[2], normals["all"]).max() > 0.1  # the passes differ
+    assert angle_errors_deg(normals[2], normals[1]).max() > 0.1
+
+
+def test_support_passes_average_curvatures_and_serve_shared_passes(tiny_model, cloud, monkeypatch):
+    """Three passes: the curvatures are the mean of each pass's own (each computed alone, by
+    letting a one-pass call see only that pass's patch), flipped with a normal that points the
+    other way; with points_per_pass = 4 the centres keep the normals of one pass per point."""
+    sampling = PatchSampling(16, 48)
+    options = {"patch_neighbors": sampling, "precision": "float32", "progress": False}
+    normals, curvatures = estimate_normals(
+        cloud, model=tiny_model, return_curvatures=True, **options
+    )
+    alone = []
+    for shift in range(3):
+        monkeypatch.setattr(
+            network_passes,
+            "interleaved_patches",
+            lambda tree, centres, p, k, passes, s=shift: [
+                interleaved_patches(tree, centres, p, k, s + 1)[s]
+            ],
+        )
+        alone.append(
+            estimate_normals(
+                cloud, model=tiny_model, return_curvatures=True, support_passes=1, **options
+            )
+        )
+    monkeypatch.undo()
+    total, summed = map(torch.from_numpy, alone[0])
+    for more_normals, more_curvatures in alone[1:]:
+        flipped = torch.from_numpy((more_normals * total.numpy()).sum(1, keepdims=True) < 0)
+        total = total + torch.where(flipped, -1.0, 1.0) * torch.from_numpy(more_normals)
+        more = torch.from_numpy(more_curvatures)
+        summed = summed + torch.where(flipped, -more.flip(-1), more)
+    assert angle_errors_deg(normals, total).max() < 1e-3
+    np.testing.assert_allclose(curvatures, (summed / 3).numpy(), rtol=1e-4, atol=1e-6)
+    single = estimate_normals(cloud, model=tiny_model, **options)
+    shared = estimate_normals(cloud, model=tiny_model, points_per_pass=4, **options)
+    tree = KDTree(torch.from_numpy(cloud - cloud.mean(0)).float())
+    centres = cover_queries(tree, 600, torch.arange(600), 4)[:, 0].numpy()
+    assert angle_errors_deg(shared[centres], single[centres]).max() < 0.01
+
+
+def test_support_passes_need_two_p_neighbours(tiny_model, cloud):
+    """32 points from 48 (K < 2P): one pass, whatever support_passes says."""
+    sampling = PatchSampling(32, 48)
+    one, every = (
+        estimate_normals(
+            cloud, model=tiny_model, progress=False, patch_neighbors=sampling, support_passes=n
+        )
+        for n in (1, "all")
+    )
+    np.testing.assert_array_equal(one, every)
+
+
+def test_aligned_sums_flip_the_curvatures_with_their_normal():
+    """A pass whose normal points the other way counts with the sign of the sum: its normal
+    negated, its curvatures negated and swapped (k1 >= k2 stays true)."""
+    normal_sum = torch.tensor([[0.0, 0.0, 1.0]])
+    curvature_sum = torch.tensor([[0.5, 0.25]])
+    normals = torch.tensor([[0.6, 0.0, -0.8]])
+    total, curvatures = add_aligned(normal_sum, curvature_sum, normals, torch.tensor([[1.0, -2.0]]))
+    torch.testing.assert_close(total, torch.tensor([[-0.6, 0.0, 1.8]]))
+    torch.testing.assert_close(curvatures, torch.tensor([[2.5, -0.75]]))
+    same, kept = add_aligned(normal_sum, curvature_sum, -normals, torch.tensor([[1.0, -2.0]]))
+    torch.testing.assert_close(same, torch.tensor([[-0.6, 0.0, 1.8]]))
+    torch.testing.assert_close(kept, torch.tensor([[1.5, -1.75]]))
+    assert add_aligned(normal_sum, None, normals, None)[1] is None
+
+
 # The shipped model on a noisy sphere it never saw: RMSE bound in degrees (measured 1.08 with
 # the automatic patches, 128 points from 128 neighbours; 1.18 on its own 128 from 160).
 PRETRAINED_SPHERE_RMSE_DEG = 6.0
@@ -405,7 +508,7 @@ def test_cover_serves_every_query_once_from_a_near_centre(cloud, indices):
     pass's centre (itself first), and there are far fewer passes than points."""
     queries = torch.arange(600) if indices is None else torch.from_numpy(indices)
     tree = KDTree(torch.from_numpy(cloud).float())
-    rows = _cover(tree, 600, queries, 6)
+    rows = cover_queries(tree, 600, queries, 6)
     served = rows[rows >= 0]
     assert torch.equal(served.sort().values, torch.arange(len(queries)))
     nearest = tree.extract_patches(queries[rows[:, 0]], 6).idx
@@ -427,7 +530,7 @@ def test_points_per_pass_keeps_the_centres_and_batch_independence(tiny_model, cl
     np.testing.assert_allclose(shared, in_batches, atol=1e-6)
     np.testing.assert_allclose(np.linalg.norm(shared, axis=1), 1, atol=1e-5)
     tree = KDTree(torch.from_numpy(cloud - cloud.mean(0)).float())
-    centres = _cover(tree, 600, torch.arange(600), 4)[:, 0].numpy()
+    centres = cover_queries(tree, 600, torch.arange(600), 4)[:, 0].numpy()
     alignment = np.abs(np.einsum("ij,ij->i", single[centres], shared[centres]))
     assert alignment.min() > np.cos(np.radians(0.01))
 

@@ -165,6 +165,8 @@ OWNER = "graphfit.estimate_normals: "
         ({"num_threads": 2.5}, "expected num_threads as an int, got 2.5"),
         ({"num_threads": True}, "expected num_threads as an int, got True"),
         ({"points_per_pass": True}, "expected points_per_pass as an int, got True"),
+        ({"support_passes": 2.0}, "expected support_passes as an int, got 2.0"),
+        ({"support_passes": True}, "expected support_passes as an int, got True"),
         (
             {"return_curvatures": "yes"},
             r"expected return_curvatures as a bool \(True or False\), got 'yes'",
@@ -215,6 +217,11 @@ def test_loose_types_are_refused(tiny_model, cloud, kwargs, message):
         (
             {"direction": [0, 0, 1]},
             "direction is only used with orient='direction' or 'mst', got orient=None",
+        ),
+        ({"support_passes": 0}, "expected support_passes >= 1, got 0"),
+        (
+            {"support_passes": "every"},
+            "expected support_passes as 'all' or an int >= 1, got 'every'",
         ),
         (
             {"orient": "direction", "direction": [0, 0, 0]},

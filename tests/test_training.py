@@ -795,6 +795,51 @@ def test_resume_of_a_state_written_before_the_sampling_left_the_model(dataset, t
     assert b["metadata"]["patch_sampling"] == {"points": 32, "neighbors": 32}
 
 
+def test_resume_from_a_carried_checkpoint_continues_the_schedule(dataset, tmp_path):
+    """A run's last.pt, copied alone to another folder (as a session commits it for the next
+    machine): resumed at its end it changes nothing; continued, the schedule goes on at its step
+    (the lr of the uninterrupted run at every step), with the counters and validation history
+    carried, on a new stream of patches."""
+    settings = {"patches_per_shape": 8}  # 12 steps; the lr drops at steps 6 and 9
+    full = tmp_path / "full"
+    train(_config(dataset, full, **settings), progress=False)
+    train(_config(dataset, tmp_path / "part", max_steps=7, **settings), progress=False)
+    carried = tmp_path / "carried.pt"
+    shutil.copy(tmp_path / "part" / LAST_CHECKPOINT, carried)
+    elsewhere = tmp_path / "elsewhere"
+    same = train(
+        _config(dataset, elsewhere, max_steps=7, **settings), resume=carried, progress=False
+    )
+    before, after = torch.load(carried, weights_only=True), torch.load(same, weights_only=True)
+    for name, value in before["state_dict"].items():
+        assert torch.equal(value, after["state_dict"][name]), name
+    assert after["metadata"]["validation_history"] == before["metadata"]["validation_history"]
+    shutil.rmtree(elsewhere)
+    resumed = train(_config(dataset, elsewhere, **settings), resume=carried, progress=False)
+    rows = _log(elsewhere)
+    assert [int(row["step"]) for row in rows] == list(range(8, 13))
+    full_rates = {int(row["step"]): float(row["lr"]) for row in _log(full)}
+    assert [float(row["lr"]) for row in rows] == pytest.approx(
+        [full_rates[s] for s in range(8, 13)]
+    )
+    meta = torch.load(resumed, weights_only=True)["metadata"]
+    full_meta = torch.load(full / LAST_CHECKPOINT, weights_only=True)["metadata"]
+    assert meta["step"] == 12 and meta["patches_seen"] == full_meta["patches_seen"]
+    carried_steps = [entry["step"] for entry in before["metadata"]["validation_history"]]
+    assert [entry["step"] for entry in meta["validation_history"]] == [*carried_steps, 12]
+    # another stream of patches than the uninterrupted run's from step 8 on
+    assert [row["normal"] for row in rows] != [row["normal"] for row in _log(full)[7:]]
+
+
+def test_resume_refuses_a_checkpoint_no_run_wrote(dataset, tmp_path, tiny_checkpoint):
+    with pytest.raises(
+        ValueError,
+        match=r"train: cannot resume from .*: its metadata has no 'train_config', so no run "
+        "wrote it; pass it as init_checkpoint",
+    ):
+        train(_config(dataset, tmp_path / "run"), resume=tiny_checkpoint, progress=False)
+
+
 def test_train_never_overwrites_a_run(dataset, tmp_path):
     config = _config(dataset, tmp_path / "run", max_steps=1)
     train(config, progress=False)

@@ -6,7 +6,7 @@ Commands:
                                           meshes), written with everything the inputs held
   graphfit prepare-data MESHES OUT --validation NAME ...
                                           a PCPNet-format dataset from meshes, with splits
-  graphfit train --config FILE [--set KEY=VALUE ...] [--resume STATE]
+  graphfit train --config FILE [--set KEY=VALUE ...] [--resume STATE|CHECKPOINT]
   graphfit evaluate --data ROOT --list FILE [--checkpoint PATH] [--json OUT] [--plot OUT.png]
   graphfit render CLOUD -o VIEW.png [--style shade|glyphs]
                                           a picture of the normals stored in a file
@@ -127,7 +127,12 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="KEY=VALUE",
         help="override a config value (repeatable), e.g. --set batch_size=32",
     )
-    train.add_argument("--resume", help="last_state.pt of an interrupted run, or its folder")
+    train.add_argument(
+        "--resume",
+        help="last_state.pt of an interrupted run, or its folder (exact); or a checkpoint the run "
+        "wrote, e.g. its last.pt carried to another machine (its weights and point of the "
+        "schedule, a fresh optimizer)",
+    )
     add_quiet(train)
     train.set_defaults(run=_train)
 

@@ -7,15 +7,18 @@ from pathlib import Path
 import torch
 
 from graphfit.inference import PATCH_NEIGHBOR_CHOICES, load_pretrained
+from graphfit.network_passes import ALL_SUPPORT_PASSES
 from graphfit.nn import GraphFit
 
 __all__ = [
     "FORMATTER",
     "add_patch_neighbors",
     "add_quiet",
+    "add_support_passes",
     "count_argument",
     "load_model",
     "patch_neighbors_argument",
+    "support_passes_argument",
 ]
 
 #: Help keeps its line breaks and examples as written.
@@ -88,6 +91,31 @@ def add_patch_neighbors(command: argparse.ArgumentParser) -> None:
         help="the model's patches: auto (sized from each cloud's noise level), model (the "
         "model's own), or K: the model's points per patch drawn from K neighbours "
         "(default: %(default)s)",
+    )
+
+
+def support_passes_argument(text: str) -> int | str:
+    """--support-passes: "all" or an int n >= 1."""
+    if text == ALL_SUPPORT_PASSES:
+        return text
+    try:
+        return count_argument(text)
+    except argparse.ArgumentTypeError:
+        raise argparse.ArgumentTypeError(
+            f"expected {ALL_SUPPORT_PASSES} or an int >= 1, got {text!r}"
+        ) from None
+
+
+def add_support_passes(command: argparse.ArgumentParser) -> None:
+    """Adds --support-passes (estimate_normals' ``support_passes``) to ``command``."""
+    command.add_argument(
+        "--support-passes",
+        type=support_passes_argument,
+        default=ALL_SUPPORT_PASSES,
+        metavar="{all,N}",
+        help="network passes per patch centre when its P points come from K >= 2P neighbours "
+        "(noisy clouds): all (K // P interleaved patches, their normals averaged) or at most N; "
+        "1 is the method as published (default: %(default)s)",
     )
 
 

@@ -18,6 +18,7 @@ from graphfit.cli.common import (
     FORMATTER,
     add_patch_neighbors,
     add_quiet,
+    add_support_passes,
     count_argument,
     load_model,
 )
@@ -32,6 +33,7 @@ from graphfit.io import (
     read_point_cloud,
     write_point_cloud,
 )
+from graphfit.network_passes import ALL_SUPPORT_PASSES, passes_per_centre
 from graphfit.nn import GraphFit
 from graphfit.nn.precision import PRECISIONS
 from graphfit.orient import ORIENTATIONS
@@ -65,6 +67,7 @@ class FileSummary(NamedTuple):
     points: int
     sampling: PatchSampling
     automatic: bool
+    passes: int
     read_seconds: float
     estimate_seconds: float
     write_seconds: float
@@ -73,11 +76,12 @@ class FileSummary(NamedTuple):
         """One line for the terminal."""
         rate = self.points / max(self.estimate_seconds, sys.float_info.min)
         chosen = " (auto)" if self.automatic else ""
+        passes = f" in {self.passes} interleaved passes" if self.passes > 1 else ""
         return (
             f"{self.source} -> {self.target}: {self.points:,} points, patches of "
             f"{self.sampling.points_per_patch} points from {self.sampling.patch_neighbors} "
-            f"neighbours{chosen}, {self.estimate_seconds:.1f} s ({rate:,.0f} normals/s; read "
-            f"{self.read_seconds:.1f} s, write {self.write_seconds:.1f} s)"
+            f"neighbours{chosen}{passes}, {self.estimate_seconds:.1f} s ({rate:,.0f} normals/s; "
+            f"read {self.read_seconds:.1f} s, write {self.write_seconds:.1f} s)"
         )
 
 
@@ -145,6 +149,7 @@ def estimate_file(
         len(cloud),
         sampling,
         requested == "auto",
+        passes_per_centre(sampling, options.get("support_passes", ALL_SUPPORT_PASSES)),
         read_done - start,
         estimated - read_done,
         time.perf_counter() - estimated,
@@ -350,6 +355,11 @@ def _run_tiled(args: argparse.Namespace, pairs: list[tuple[Path, Path]]) -> int:
             # graphfit.distributed.estimate_normals.
             ("--viewpoint-columns", args.viewpoint_columns is not None),
             (f"--points-per-pass {args.points_per_pass}", args.points_per_pass != 1),
+            # Tiles run estimate_normals' default passes.
+            (
+                f"--support-passes {args.support_passes}",
+                args.support_passes != ALL_SUPPORT_PASSES,
+            ),
         )
         if given
     ]
@@ -399,6 +409,7 @@ def run_estimate(args: argparse.Namespace) -> int:
         "precision": args.precision,
         "points_per_pass": args.points_per_pass,
         "patch_neighbors": args.patch_neighbors,
+        "support_passes": args.support_passes,
     }
     for source, target in pairs:
         summary = estimate_file(
@@ -558,5 +569,6 @@ def add_estimate_command(commands) -> None:
         "their borders), each written from its part",
     )
     add_patch_neighbors(estimate)
+    add_support_passes(estimate)
     add_quiet(estimate)
     estimate.set_defaults(run=run_estimate)

@@ -7,6 +7,7 @@ from graphfit.cli.common import (
     FORMATTER,
     add_patch_neighbors,
     add_quiet,
+    add_support_passes,
     count_argument,
     load_model,
 )
@@ -46,6 +47,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
         max_eval_points=args.max_eval_points,
         progress=not args.quiet,
         patch_neighbors=args.patch_neighbors,
+        support_passes=args.support_passes,
     )
     print(report.format_table())
     if args.json:
@@ -87,5 +89,6 @@ def add_evaluate_command(commands) -> None:
         help="evaluate the first N evaluation points of each shape (default: all)",
     )
     add_patch_neighbors(evaluation)
+    add_support_passes(evaluation)
     add_quiet(evaluation)
     evaluation.set_defaults(run=run_evaluate)

@@ -22,6 +22,7 @@ from graphfit.data.meshes import (
 from graphfit.data.patches import (
     ModelPatches,
     PatchSampling,
+    interleaved_patches,
     make_patches,
     subsample_ranks,
     to_patch_frame,
@@ -57,6 +58,7 @@ __all__ = [
     "density_gradient",
     "density_striped",
     "generate_dataset",
+    "interleaved_patches",
     "load_mesh",
     "make_benchmark_cloud",
     "make_benchmark_clouds",

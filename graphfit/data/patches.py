@@ -16,6 +16,7 @@ from graphfit.validation import check_int
 __all__ = [
     "ModelPatches",
     "PatchSampling",
+    "interleaved_patches",
     "make_patches",
     "subsample_ranks",
     "to_patch_frame",
@@ -80,10 +81,64 @@ class ModelPatches(NamedTuple):
     scale: Tensor
 
 
-def subsample_ranks(points_per_patch: int, neighbors: int) -> Tensor:
-    """The distance ranks (j * K) // P, j = 0..P-1, kept from K sorted neighbours: rank 0 (the
-    query) first, then an even spread over the K neighbours. (P,) int64."""
-    return torch.arange(points_per_patch) * neighbors // points_per_patch
+def subsample_ranks(points_per_patch: int, neighbors: int, shift: int = 0) -> Tensor:
+    """The distance ranks kept from K sorted neighbours: rank 0 (the query) first, then
+    ``(j * K) // P - shift`` for j = 1..P-1, an even spread over the K neighbours. (P,) int64.
+
+    ``shift`` s in [0, K // P) picks the s-th of the K // P interleaved subsamplings of the same
+    neighbours (see :func:`interleaved_patches`); they share only the query, and when K is a
+    multiple of P they hold together every neighbour but the farthest K // P - 1.
+
+    Raises:
+        ValueError: a shift outside [0, K // P) (or other than 0 for K < 2P).
+    """
+    subsamplings = max(neighbors // points_per_patch, 1)
+    if not 0 <= shift < subsamplings:
+        raise ValueError(
+            f"subsample_ranks: expected shift in [0, {subsamplings}) (K // P for "
+            f"{points_per_patch} points from {neighbors}), got {shift}"
+        )
+    ranks = torch.arange(points_per_patch) * neighbors // points_per_patch
+    ranks[1:] -= shift
+    return ranks
+
+
+def interleaved_patches(
+    tree: KDTree, center_idx: Tensor, points_per_patch: int, neighbors: int, passes: int
+) -> list[ModelPatches]:
+    """``passes`` patches of ``points_per_patch`` points per centre, drawn from the same
+    ``neighbors`` nearest neighbours by the interleaved subsamplings of :func:`subsample_ranks`
+    (shifts 0, 1, ...), in the PCA frame of those K neighbours (one kNN query for all).
+
+    Args:
+        tree: kd-tree over the cloud (float32 for the model).
+        center_idx: (Q,) int64 query point indices.
+        points_per_patch: P.
+        neighbors: K >= P, at most the number of points in the cloud.
+        passes: 1 <= passes <= K // P; the first patch is that of :func:`make_patches`.
+    """
+    if neighbors < points_per_patch:
+        raise ValueError(
+            f"interleaved_patches: expected neighbors K >= points_per_patch P = "
+            f"{points_per_patch}, got {neighbors}"
+        )
+    if not 1 <= passes <= neighbors // points_per_patch:
+        raise ValueError(
+            f"interleaved_patches: expected passes in [1, {neighbors // points_per_patch}] "
+            f"(K // P for {points_per_patch} points from {neighbors}), got {passes}"
+        )
+    patches = tree.extract_patches(center_idx, neighbors)
+    if neighbors == points_per_patch:
+        return [ModelPatches(patches.patches, patches.idx, patches.rotation, patches.scale)]
+    chosen = []
+    for shift in range(passes):
+        ranks = subsample_ranks(points_per_patch, neighbors, shift)
+        chosen.append(
+            ModelPatches(
+                patches.patches[:, ranks], patches.idx[:, ranks], patches.rotation, patches.scale
+            )
+        )
+    return chosen
 
 
 def make_patches(
@@ -98,13 +153,7 @@ def make_patches(
         points_per_patch: P.
         neighbors: K >= P, at most the number of points in the cloud.
     """
-    patches = tree.extract_patches(center_idx, neighbors)
-    if neighbors == points_per_patch:
-        return ModelPatches(patches.patches, patches.idx, patches.rotation, patches.scale)
-    ranks = subsample_ranks(points_per_patch, neighbors)
-    return ModelPatches(
-        patches.patches[:, ranks], patches.idx[:, ranks], patches.rotation, patches.scale
-    )
+    return interleaved_patches(tree, center_idx, points_per_patch, neighbors, 1)[0]
 
 
 def to_patch_frame(vectors: Tensor, rotation: Tensor) -> Tensor:

@@ -32,7 +32,7 @@ from graphfit.distributed.tiles import (
     tile_normals,
 )
 from graphfit.distributed.tiling import cell_counts, make_grid, plan_tiles, running_sum
-from graphfit.inference import DEFAULT_BATCH_SIZE
+from graphfit.inference import ALL_SUPPORT_PASSES, DEFAULT_BATCH_SIZE
 from graphfit.nn.precision import resolve_precision
 from graphfit.orient import check_orientation
 
@@ -240,12 +240,14 @@ def default_options(
     direction=None,
 ) -> dict:
     """The keyword arguments of :func:`graphfit.estimate_normals` that every tile gets (the
-    orientation ones are applied by the tile itself, see :mod:`graphfit.distributed.tiles`)."""
+    orientation ones are applied by the tile itself, see :mod:`graphfit.distributed.tiles`);
+    ``support_passes`` is always the default, named so that the tiles' results key holds it."""
     options = {
         "batch_size": batch_size,
         "num_threads": num_threads,
         "precision": precision,
         "return_curvatures": return_curvatures,
+        "support_passes": ALL_SUPPORT_PASSES,
     }
     if orient is not None:
         options["orient"] = orient

@@ -1,7 +1,9 @@
 """The run loop of :func:`train`: the run's length and schedule, its state, checkpoints and log.
 
 Everything a run writes goes into ``config.out_dir`` (see :mod:`graphfit.training`); a run
-resumed from ``last_state.pt`` repeats the uninterrupted one exactly.
+resumed from ``last_state.pt`` repeats the uninterrupted one exactly, one resumed from a
+checkpoint it wrote (``last.pt``, small enough to commit and carry to another machine) goes on
+from the same weights and point of the schedule with a fresh optimizer.
 """
 
 import csv
@@ -13,6 +15,7 @@ import signal
 import subprocess
 import threading
 import time
+import warnings
 from pathlib import Path
 from typing import Any, NamedTuple, Self
 
@@ -52,6 +55,16 @@ LOG_FILE = "train_log.csv"
 CONFIG_FILE = "config.json"
 
 _STATE_FORMAT_VERSION = 1
+# What a checkpoint's metadata holds of its run: enough to resume it without last_state.pt.
+_CHECKPOINT_RUN_KEYS = (
+    "train_config",
+    "step",
+    "patches_seen",
+    "elapsed_hours",
+    "validation_history",
+    "best_validation_rmse_deg",
+    "best_step",
+)
 # Independent random streams derived from TrainConfig.seed, one per use.
 _MODEL_SEED_TAG = 0
 _SAMPLER_SEED_TAG = 1
@@ -129,8 +142,13 @@ def train(
         config: the run.
         resume: ``last_state.pt`` of an earlier run of the same config (or the folder holding
             it): training continues from its step with the same weights, optimizer and
-            scheduler state, sampler generator, validation history and counters. Only the fields
-            in :data:`RUN_CONTROL_FIELDS` may differ from the saved config.
+            scheduler state, sampler generator, validation history and counters. Or a
+            checkpoint that such a run wrote (``last.pt`` or ``best.pt``: a third of the size,
+            what a session commits to carry a run to another machine): its weights, counters,
+            validation history and the schedule's position at its step, with fresh Adam
+            moments and a sampler stream seeded from the config's seed and that step, so the
+            run goes on where it was, though not bit for bit. Only the fields in
+            :data:`RUN_CONTROL_FIELDS` may differ from the saved config.
         progress: show a tqdm progress bar (loss, patches/s, lr).
 
     Returns:
@@ -142,8 +160,9 @@ def train(
         FileExistsError: ``out_dir`` already holds a run (``last_state.pt``) and ``resume`` is
             None: runs are never overwritten.
         FileNotFoundError: a missing resume state, list file or shape file.
-        ValueError: an unavailable device, a resume state of another config or format, data
-            errors (see :class:`PatchSampler`).
+        ValueError: an unavailable device, a resume state of another config or format, a
+            checkpoint without a run's record (one not written by :func:`train`), data errors
+            (see :class:`PatchSampler`).
         FloatingPointError: a non-finite loss (the last checkpoint stays as it was).
     """
     if not isinstance(config, TrainConfig):
@@ -189,9 +208,11 @@ def _resolve_device(name: str) -> torch.device:
     return device
 
 
-def _derived_seed(seed: int, tag: int) -> int:
-    """A 63-bit seed for the stream ``tag`` of ``seed``: streams are independent."""
-    return int(np.random.SeedSequence([seed, tag]).generate_state(1, np.uint64)[0] >> 1)
+def _derived_seed(seed: int, tag: int, *more: int) -> int:
+    """A 63-bit seed for the stream ``tag`` of ``seed`` (and ``more``, e.g. a step): streams
+    are independent."""
+    entropy = [seed, tag, *more]
+    return int(np.random.SeedSequence(entropy).generate_state(1, np.uint64)[0] >> 1)
 
 
 def _load_state(path: Path, config: TrainConfig) -> dict[str, Any]:
@@ -200,6 +221,8 @@ def _load_state(path: Path, config: TrainConfig) -> dict[str, Any]:
     if not path.is_file():
         raise FileNotFoundError(f"train: resume state not found: {path}")
     state = torch.load(path, map_location="cpu", weights_only=True)
+    if isinstance(state, dict) and "state_dict" in state:  # a checkpoint of the run
+        state = _state_of_checkpoint(state, path)
     version = state.get("format_version") if isinstance(state, dict) else None
     if version != _STATE_FORMAT_VERSION:
         raise ValueError(
@@ -222,6 +245,23 @@ def _load_state(path: Path, config: TrainConfig) -> dict[str, Any]:
             f"{list(RUN_CONTROL_FIELDS)} may change"
         )
     return state
+
+
+def _state_of_checkpoint(checkpoint: dict[str, Any], path: Path) -> dict[str, Any]:
+    """The resume state that a run's checkpoint holds: weights and the run's record, without
+    the optimizer, scheduler and sampler states (:meth:`_Run._restore` makes those)."""
+    metadata = checkpoint.get("metadata") or {}
+    missing = [key for key in _CHECKPOINT_RUN_KEYS if key not in metadata]
+    if missing:
+        raise ValueError(
+            f"train: cannot resume from {path}: its metadata has no {missing[0]!r}, so no "
+            "run wrote it; pass it as init_checkpoint to start a run from its weights"
+        )
+    return {
+        "format_version": _STATE_FORMAT_VERSION,
+        "model": checkpoint["state_dict"],
+        **{key: metadata[key] for key in _CHECKPOINT_RUN_KEYS},
+    }
 
 
 def _shape_sampling(config: TrainConfig) -> SamplingChoice:
@@ -395,9 +435,17 @@ class _Run:
 
     def _restore(self, state: dict[str, Any]) -> None:
         self.model.load_state_dict(state["model"])
-        self.optimizer.load_state_dict(state["optimizer"])
-        self.scheduler.load_state_dict(state["scheduler"])
-        self.generator.set_state(state["generator"])
+        if "optimizer" in state:  # last_state.pt: exactly where the run was
+            self.optimizer.load_state_dict(state["optimizer"])
+            self.scheduler.load_state_dict(state["scheduler"])
+            self.generator.set_state(state["generator"])
+        else:  # a checkpoint: the schedule at its step, fresh moments, a new sampler stream
+            with warnings.catch_warnings():  # the schedule stepped before any optimizer step
+                warnings.simplefilter("ignore", UserWarning)
+                for _ in range(state["step"]):
+                    self.scheduler.step()
+            seed = _derived_seed(self.config.seed, _SAMPLER_SEED_TAG, state["step"])
+            self.generator.manual_seed(seed)
         self.step = state["step"]
         self.patches_seen = state["patches_seen"]
         self.hours_before = state["elapsed_hours"]
