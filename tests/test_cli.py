@@ -820,9 +820,23 @@ def test_evaluate_read_only_json_folder(tmp_path, generator, capsys, no_work, mo
     assert f"output folder is not writable: {tmp_path}" in capsys.readouterr().err
 
 
-def test_evaluate_passes_the_patch_support(tmp_path, generator, tiny_checkpoint):
-    """--patch-neighbors reaches graphfit.evaluate: the written report's model score is the
-    library's for the same support."""
+@pytest.mark.parametrize(
+    ("flags", "options", "without"),
+    [
+        (["--patch-neighbors", "48"], {"patch_neighbors": 48}, {}),
+        (
+            ["--patch-neighbors", "96", "--support-passes", "1"],
+            {"patch_neighbors": 96, "support_passes": 1},
+            {"patch_neighbors": 96},
+        ),
+    ],
+)
+def test_evaluate_options_reach_evaluate(
+    tmp_path, generator, tiny_checkpoint, flags, options, without
+):
+    """--patch-neighbors and --support-passes reach graphfit.evaluate: the written report's model
+    score is the library's with the same options, not the one without them (automatic patches;
+    all three passes of 32 points from 96 neighbours)."""
     from graphfit.data.pcpnet import write_shape, write_shape_list
     from graphfit.evaluation import MODEL_KEY, EvaluationReport, evaluate
 
@@ -831,54 +845,17 @@ def test_evaluate_passes_the_patch_support(tmp_path, generator, tiny_checkpoint)
     write_shape_list(tmp_path / "list.txt", ["ball_clean"])
     report = tmp_path / "report.json"
     arguments = ["--data", str(tmp_path), "--list", str(tmp_path / "list.txt"), "--checkpoint"]
-    code = main(
-        ["evaluate", *arguments, str(tiny_checkpoint), "--patch-neighbors", "48"]
-        + ["--json", str(report), "-q"]
-    )
-    assert code == 0
-    expected = evaluate(
-        tmp_path,
-        ["ball_clean"],
-        model=GraphFit.from_checkpoint(tiny_checkpoint),
-        progress=False,
-        patch_neighbors=48,
-    )
-    written = EvaluationReport.from_json(report)
-    assert written.average(MODEL_KEY).rmse == expected.average(MODEL_KEY).rmse
-
-
-def test_evaluate_passes_the_support_passes(tmp_path, generator, tiny_checkpoint):
-    """--support-passes reaches graphfit.evaluate: 32 points from 96 neighbours in one pass
-    score as the library's, not as its default three."""
-    from graphfit.data.pcpnet import write_shape, write_shape_list
-    from graphfit.evaluation import MODEL_KEY, EvaluationReport, evaluate
-
-    points, normals = sphere_cloud(800, generator)
-    write_shape(tmp_path, "ball_clean", points.numpy(), normals.numpy(), eval_indices=np.arange(60))
-    write_shape_list(tmp_path / "list.txt", ["ball_clean"])
-    report = tmp_path / "report.json"
-    arguments = ["--data", str(tmp_path), "--list", str(tmp_path / "list.txt"), "--checkpoint"]
-    code = main(
-        ["evaluate", *arguments, str(tiny_checkpoint), "--patch-neighbors", "96"]
-        + ["--support-passes", "1", "--json", str(report), "-q"]
-    )
+    code = main(["evaluate", *arguments, str(tiny_checkpoint), *flags, "--json", str(report), "-q"])
     assert code == 0
     model = GraphFit.from_checkpoint(tiny_checkpoint)
-    expected = {
-        passes: evaluate(
-            tmp_path,
-            ["ball_clean"],
-            model=model,
-            progress=False,
-            patch_neighbors=96,
-            support_passes=passes,
-        )
-        .average(MODEL_KEY)
-        .rmse  # fmt: skip
-        for passes in (1, "all")
-    }
+
+    def library(**chosen) -> float:
+        result = evaluate(tmp_path, ["ball_clean"], model=model, progress=False, **chosen)
+        return result.average(MODEL_KEY).rmse
+
     written = EvaluationReport.from_json(report).average(MODEL_KEY).rmse
-    assert written == expected[1] and abs(written - expected["all"]) > 1e-3
+    assert written == library(**options)
+    assert abs(written - library(**without)) > 1e-3
 
 
 @pytest.mark.parametrize(

@@ -795,17 +795,24 @@ def test_resume_of_a_state_written_before_the_sampling_left_the_model(dataset, t
     assert b["metadata"]["patch_sampling"] == {"points": 32, "neighbors": 32}
 
 
-def test_resume_from_a_carried_checkpoint_continues_the_schedule(dataset, tmp_path):
+def test_resume_from_a_carried_checkpoint_continues_the_schedule(
+    dataset, tmp_path, tiny_checkpoint
+):
     """A run's last.pt, copied alone to another folder (as a session commits it for the next
-    machine): resumed at its end it changes nothing; continued, the schedule goes on at its step
-    (the lr of the uninterrupted run at every step), with the counters and validation history
-    carried, on a new stream of patches."""
-    settings = {"patches_per_shape": 8}  # 12 steps; the lr drops at steps 6 and 9
+    machine, where the run's init_checkpoint may be missing): resumed at its end it changes
+    nothing; continued, the schedule goes on at its step (the lr of the uninterrupted run at
+    every step), with the counters and validation history carried, on a new stream of
+    patches."""
+    initial = tmp_path / "initial.pt"
+    shutil.copy(tiny_checkpoint, initial)
+    # 12 steps; the lr drops at steps 6 and 9
+    settings = {"patches_per_shape": 8, "init_checkpoint": str(initial)}
     full = tmp_path / "full"
     train(_config(dataset, full, **settings), progress=False)
     train(_config(dataset, tmp_path / "part", max_steps=7, **settings), progress=False)
     carried = tmp_path / "carried.pt"
     shutil.copy(tmp_path / "part" / LAST_CHECKPOINT, carried)
+    initial.unlink()  # not on the next machine
     elsewhere = tmp_path / "elsewhere"
     same = train(
         _config(dataset, elsewhere, max_steps=7, **settings), resume=carried, progress=False

@@ -71,14 +71,7 @@ def count_argument(text: str) -> int:
 
 def patch_neighbors_argument(text: str) -> int | str:
     """--patch-neighbors: "auto", "model" or an int K >= 1 (estimate_normals checks K)."""
-    if text in PATCH_NEIGHBOR_CHOICES:
-        return text
-    try:
-        return count_argument(text)
-    except argparse.ArgumentTypeError:
-        raise argparse.ArgumentTypeError(
-            f"expected auto, model or an int K >= 1, got {text!r}"
-        ) from None
+    return _name_or_count(text, PATCH_NEIGHBOR_CHOICES, "auto, model or an int K >= 1")
 
 
 def add_patch_neighbors(command: argparse.ArgumentParser) -> None:
@@ -96,14 +89,17 @@ def add_patch_neighbors(command: argparse.ArgumentParser) -> None:
 
 def support_passes_argument(text: str) -> int | str:
     """--support-passes: "all" or an int n >= 1."""
-    if text == ALL_SUPPORT_PASSES:
+    return _name_or_count(text, (ALL_SUPPORT_PASSES,), f"{ALL_SUPPORT_PASSES} or an int >= 1")
+
+
+def _name_or_count(text: str, names: tuple[str, ...], expected: str) -> int | str:
+    """``text`` if it is one of ``names``, else an int >= 1; the error says ``expected``."""
+    if text in names:
         return text
     try:
         return count_argument(text)
     except argparse.ArgumentTypeError:
-        raise argparse.ArgumentTypeError(
-            f"expected {ALL_SUPPORT_PASSES} or an int >= 1, got {text!r}"
-        ) from None
+        raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}") from None
 
 
 def add_support_passes(command: argparse.ArgumentParser) -> None:

@@ -272,7 +272,7 @@ class TrainConfig(SerializableConfig):
             included, replace the random initialisation: the run fine-tunes that model with
             this config's schedule. Its model config must equal ``model`` (the architecture;
             its patch sampling may differ from this run's). None: start from the seeded random
-            initialisation.
+            initialisation. A resumed run does not read it (its weights are the resumed ones).
 
     Raises:
         TypeError, ValueError: at construction, naming the field and the value.

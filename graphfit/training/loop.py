@@ -395,7 +395,7 @@ class _Run:
         with torch.random.fork_rng(devices=[]):  # leave the caller's global RNG alone
             torch.manual_seed(_derived_seed(config.seed, _MODEL_SEED_TAG))
             self.model = GraphFit(config.model, patch_sampling=config.sampling)
-        if config.init_checkpoint is not None:
+        if config.init_checkpoint is not None and state is None:  # a resumed run has its own
             self.model.load_state_dict(_initial_weights(config))
         self.model.to(device).train()
         self.generator = torch.Generator().manual_seed(
