@@ -4,14 +4,22 @@ bfloat16; the step's FLOP against this machine's matmul rate at the same precisi
 sampler's share of a step.
 
 A step is what ``graphfit train`` runs: forward, ``graphfit_loss``, backward and an Adam update
-of a batch of 64 patches (the small() and paper() presets). Before timing, the loss and every
-gradient of graphfit's paths are checked against the model as written (float32: loss within
-5e-4 relative, each gradient within 5% of its norm or of 1% of the largest one's: float32
-rounding, which compilation reorders, moves the first layers' gradients by up to 1.7% on the
-small preset, while in float64 the compiled step equals the model as written to 1e-6; bfloat16: a
-loss within 25% and finite gradients; their cosine with float32's is printed: 0.99 on the
-shipped weights since the model keeps its front end on the raw points in float32, -0.2 to 0.75
-before).
+of a batch of 64 patches (the small() and paper() presets). Before timing, each of graphfit's
+paths is checked against the model as written twice. In float64 (its float32 form: compiled or
+not, on the C++ kernel or not), where rounding cannot change a neighbourhood: the loss within
+1e-9 relative and every gradient within 1e-6 of its norm. Then in the precision it is timed in,
+on the same batch: float32, the loss within 5e-4 relative and the gradient (all parameters as
+one vector) at a cosine of at least 0.95 with the model as written's; bfloat16, a loss within 25%
+and finite gradients, their cosine with float32's printed (0.99 on the shipped weights since
+the model keeps its front end on the raw points in float32, -0.2 to 0.75 before). Float32 is not
+compared gradient by gradient: the graph layers' feature-space kNN is discontinuous, and the
+rounding of a reordered sum (compilation, another vector width) swaps near-tied neighbours of a
+few points. On the shipped weights, 2 cores of an AMD EPYC (AVX2), 1 thread: the model as
+written moves its gradient by 2.9% from float64's, the compiled step by 18% (the input
+transformer's gradients, 88% of the norm, by 20-27%; the predicted point weights by up to
+0.14, the normals by up to 0.5 degrees: values that only a swapped neighbour moves so far) at a
+cosine of 0.985, while the compiled step in float64 equals the model as written to 1e-12; on
+the AVX-512 Xeon the first layers moved by at most 1.7%.
 
 The small preset starts from the shipped weights (its trained operating point), paper from a
 random initialisation.
@@ -68,6 +76,16 @@ compiled step fell from 75.7 to 60.1 patches/s in float32 and from 114.7 to 77.2
 (1 thread, same run), so the layers keep ``max(dim).values``. Inductor's ``aggressive_fusion``
 (with ``max_fusion_size`` 256 or not) moved the step by -4% to +5%, within noise.
 
+On 2 cores of an AMD EPYC (AVX2, no native bfloat16), one run, the campaign paused (2026-12-25,
+``--presets small``), patches/s at 1 / 2 threads: as written 16.5 / 25.5; eager float32 48.2 /
+82.3; compiled float32 49.6 / 90.6 (3.00x / 3.56x, 56.7% / 52.8% of the float32 matmul rate,
+35.7 / 70.1 GFLOP/s); compiled float32, tensor form 40.5 / 55.3. The products run near the
+matmul rate here, but the model as written, mostly large products on the edge tensors, keeps
+more of its speed on AVX2 than on the Xeon. Where the compiled step's time went (torch.profiler,
+2 threads, same day): aten::mm 43% (the kernel's blocks), the kernel's backward 11% and forward
+6% of their own, Inductor's loops 17%, addmm 8%, the weight gradients' addmm_ 7%, feature kNN
+1.4%, Adam 0.9%.
+
     python benchmarks/bench_training.py            # small and paper presets, 1 and all threads
     python benchmarks/bench_training.py --quick    # tiny preset, all threads, eager paths only
                                                    # (a compilation outlasts the run): the tests
@@ -102,8 +120,12 @@ QUICK_MATMUL_SIZE = 256
 # Compiled float32 at 2 threads moves the small preset's loss by 1.4e-4 (reordered reductions,
 # either route of the graph layers).
 LOSS_RTOL = 5e-4
-GRADIENT_TOLERANCE = 5e-2  # of the gradient's norm, float32 (compiled, small: 1.7% at worst)
-GRADIENT_FLOOR = 1e-2  # of the largest gradient's norm: the scale of rounding noise
+# The float32 gradient's cosine with the model as written's: 0.985 for the compiled small preset
+# on AVX2 (near-tied feature neighbours swapped, see above).
+GRADIENT_MIN_COSINE = 0.95
+EXACT_LOSS_RTOL = 1e-9  # float64
+EXACT_GRADIENT_TOLERANCE = 1e-6  # float64, of the gradient's norm (or of the floor below)
+GRADIENT_FLOOR = 1e-2  # of the largest gradient's norm: below it, a gradient is rounding noise
 BFLOAT16_LOSS_RTOL = 0.25
 # Each preset's architecture and the patches it trains on: small, the shipped model's (the small
 # preset, 128 points from 160 neighbours), paper, configs/paper.toml's; tiny, configs/tiny.toml's.
@@ -158,10 +180,14 @@ def make_batch(sampling: PatchSampling, batch: int, cloud_points: int):
     return (patches.points, normal, neighbors), sampling
 
 
-def build(config: GraphFitConfig, path: TrainingPath, state: dict) -> tuple[GraphFit, Callable]:
-    """The model of ``path`` with the weights ``state``, and one training step on a batch."""
+def build(
+    config: GraphFitConfig, path: TrainingPath, state: dict, dtype: torch.dtype = torch.float32
+) -> tuple[GraphFit, Callable]:
+    """The model of ``path`` with the weights ``state`` in ``dtype``, and one training step on a
+    batch (of that dtype)."""
     model = GraphFit(config, reference_ops=path.reference_ops)
     model.load_state_dict(state)
+    model.to(dtype)
     model.train()
     for layer in model.modules():
         if isinstance(layer, MultiScaleGraphLayer):
@@ -183,29 +209,47 @@ def build(config: GraphFitConfig, path: TrainingPath, state: dict) -> tuple[Grap
     return model, step
 
 
-def check(path: TrainingPath, result, expected) -> None:
-    """Raises unless ``result`` (loss, gradients) matches the model as written."""
+def flat(gradients: dict[str, torch.Tensor]) -> torch.Tensor:
+    """All parameters' gradients as one float64 vector."""
+    return torch.cat([g.flatten().double() for g in gradients.values()])
+
+
+def check_exact(path: TrainingPath, result, expected) -> None:
+    """Raises unless ``result`` (loss, gradients, float64) equals the model as written's to
+    float64 rounding, gradient by gradient."""
     (loss, gradients), (expected_loss, expected_gradients) = result, expected
+    assert abs(loss - expected_loss) <= EXACT_LOSS_RTOL * abs(expected_loss), (path, loss)
+    # Gradients that vanish in exact arithmetic (a bias before BatchNorm) are compared on the
+    # scale of the largest gradient.
+    floor = GRADIENT_FLOOR * max(g.norm() for g in expected_gradients.values())
+    for name, gradient in gradients.items():
+        reference = expected_gradients[name]
+        error = (gradient - reference).norm() / torch.clamp(reference.norm(), min=floor)
+        message = f"{path.name}: float64 gradient of {name} off by {error:.2g}"
+        assert error <= EXACT_GRADIENT_TOLERANCE, message
+    print(f"check: {path.name}: in float64, loss and every gradient equal the model as written's")
+
+
+def check(path: TrainingPath, result, expected) -> None:
+    """Raises unless ``result`` (loss, gradients) agrees with the model as written's in float32
+    (``expected``): the loss to rounding, the gradient in direction (float32) or finite
+    (bfloat16)."""
+    (loss, gradients), (expected_loss, expected_gradients) = result, expected
+    cosine = torch.nn.functional.cosine_similarity(flat(gradients), flat(expected_gradients), dim=0)
     if path.precision == "bfloat16":  # rounding moves a random network's loss by percents
         assert abs(loss - expected_loss) <= BFLOAT16_LOSS_RTOL * abs(expected_loss), (path, loss)
         assert all(g.isfinite().all() for g in gradients.values()), path
-        flat = torch.cat([g.flatten() for g in gradients.values()])
-        expected_flat = torch.cat([g.flatten() for g in expected_gradients.values()])
-        cosine = torch.nn.functional.cosine_similarity(flat, expected_flat, dim=0)
         print(
             f"check: {path.name}: loss {loss:.4f} against {expected_loss:.4f}, finite gradients, "
             f"cosine {cosine:.2f} with float32's"
         )
         return
     assert abs(loss - expected_loss) <= LOSS_RTOL * abs(expected_loss), (path, loss)
-    # Gradients that vanish in exact arithmetic (a bias before BatchNorm) are rounding noise:
-    # they are compared on the scale of the largest gradient.
-    floor = GRADIENT_FLOOR * max(g.norm() for g in expected_gradients.values())
-    for name, gradient in gradients.items():
-        reference = expected_gradients[name]
-        error = (gradient - reference).norm() / torch.clamp(reference.norm(), min=floor)
-        assert error <= GRADIENT_TOLERANCE, f"{path.name}: gradient of {name} off by {error:.2g}"
-    print(f"check: {path.name}: loss and gradients match the model as written")
+    assert cosine >= GRADIENT_MIN_COSINE, f"{path.name}: gradient cosine {cosine:.3f}"
+    print(
+        f"check: {path.name}: loss within {LOSS_RTOL:.0e} of the model as written's, "
+        f"gradient cosine {cosine:.3f}"
+    )
 
 
 def step_gflop(config: GraphFitConfig, batch) -> float:
@@ -219,6 +263,23 @@ def step_gflop(config: GraphFitConfig, batch) -> float:
     return counter.get_total_flops() / 1e9
 
 
+def check_in_float64(config: GraphFitConfig, state: dict, batch, compiled: bool) -> None:
+    """Each of graphfit's float32 paths (``compiled`` ones too) in float64 against the model as
+    written in float64."""
+    batch = tuple(x.double() for x in batch)
+    expected = None
+    for path in paths(compiled):
+        if path.precision != "float32":
+            continue
+        torch._dynamo.reset()
+        _, step = build(config, path, state, torch.float64)
+        result = step(batch)
+        if expected is None:
+            expected = result
+        else:
+            check_exact(path, result, expected)
+
+
 def run_preset(name: str, config: GraphFitConfig, patches: PatchSampling, quick: bool) -> None:
     batch_size = QUICK_BATCH_SIZE if quick else BATCH_SIZE
     steps = QUICK_TIMED_STEPS if quick else TIMED_STEPS
@@ -230,6 +291,7 @@ def run_preset(name: str, config: GraphFitConfig, patches: PatchSampling, quick:
         f"{patches.patch_neighbors} neighbours, batch {batch_size}, "
         f"{gflop:.3g} GFLOP per step (matrix products, forward and backward)"
     )
+    check_in_float64(config, state, batch, compiled=not quick)
     print(
         f"{'threads':>7} {'path':<38} {'patches/s':>10} {'speed-up':>9} "
         f"{'GFLOP/s':>8} {'matmul GFLOP/s':>15} {'share':>6} {'sampler':>8}"
