@@ -55,7 +55,12 @@ from graphfit.evaluation_report import (
 )
 from graphfit.inference import estimate_normals, patch_sampling, required_points
 from graphfit.inputs import normalise_cloud
-from graphfit.network_passes import ALL_SUPPORT_PASSES, check_support_passes, passes_per_centre
+from graphfit.network_passes import (
+    ALL_SUPPORT_PASSES,
+    check_frame_flips,
+    check_support_passes,
+    passes_per_centre,
+)
 from graphfit.nn import GraphFit
 from graphfit.ops import KDTree, jet_fit
 from graphfit.validation import check_sweep
@@ -195,6 +200,7 @@ def _evaluate_shape(
     max_eval_points: int | None,
     patch_neighbors: int | str,
     support_passes: int | str,
+    frame_flips: int,
 ) -> ShapeResult:
     if shape.eval_indices is None:
         indices = np.arange(len(shape.points), dtype=np.int64)
@@ -215,6 +221,7 @@ def _evaluate_shape(
             progress=False,
             patch_neighbors=patch_neighbors,
             support_passes=support_passes,
+            frame_flips=frame_flips,
         )
         seconds[MODEL_KEY] = time.perf_counter() - start
         scores[MODEL_KEY] = Scores.of(normals, gt)
@@ -245,6 +252,7 @@ def evaluate(
     progress: bool = True,
     patch_neighbors: int | str = "auto",
     support_passes: int | str = ALL_SUPPORT_PASSES,
+    frame_flips: int = 1,
 ) -> EvaluationReport:
     """Runs the PCPNet benchmark protocol on a list of shapes (see the module docstring).
 
@@ -271,6 +279,8 @@ def evaluate(
         support_passes: the model's passes per patch centre, as in
             :func:`graphfit.inference.estimate_normals` (default "all"). The unweighted jet of
             the report's patch-jet row is fitted to the same points (every pass's).
+        frame_flips: the sign flips of its frame each patch runs in, as in
+            :func:`graphfit.inference.estimate_normals` (default 1).
 
     Returns:
         :class:`EvaluationReport`.
@@ -283,7 +293,8 @@ def evaluate(
             (see :func:`graphfit.baselines.classical_normals`), a bad batch size, a shape name
             without a known setting, a shape with fewer points than the largest k (or the
             model's patches: see :func:`graphfit.inference.required_points`), a bad
-            ``patch_neighbors`` or ``support_passes``, either given without a model, or the
+            ``patch_neighbors``, ``support_passes`` or ``frame_flips``, any of them given
+            other than its default without a model, or the
             file errors of
             :func:`graphfit.data.pcpnet.read_shape`.
     """
@@ -306,7 +317,13 @@ def evaluate(
             f"support_passes={support_passes!r} has no effect without a model: pass a model "
             f"or leave it at {ALL_SUPPORT_PASSES!r}"
         )
+    if model is None and frame_flips != 1:
+        raise ValueError(
+            f"frame_flips={frame_flips!r} has no effect without a model: pass a model or "
+            "leave it at 1"
+        )
     support_passes = check_support_passes(support_passes, owner="evaluate")
+    frame_flips = check_frame_flips(frame_flips, owner="evaluate")
     needed = None if model is None else required_points(model, patch_neighbors, owner="evaluate")
     if max_eval_points is not None and (
         isinstance(max_eval_points, bool)
@@ -344,6 +361,7 @@ def evaluate(
                 max_eval_points,
                 patch_neighbors,
                 support_passes,
+                frame_flips,
             )
         )
     has_model = model is not None

@@ -16,6 +16,7 @@ from torch import Tensor
 from graphfit.inputs import as_indices, as_points, like_input, normalise_cloud
 from graphfit.network_passes import (
     ALL_SUPPORT_PASSES,
+    check_frame_flips,
     check_support_passes,
     cover_queries,
     jet_estimates,
@@ -135,6 +136,7 @@ def estimate_normals(
     points_per_pass: int = 1,
     patch_neighbors: int | str = "auto",
     support_passes: int | str = ALL_SUPPORT_PASSES,
+    frame_flips: int = 1,
 ) -> ArrayLike | tuple[ArrayLike, ArrayLike]:
     """Estimates unit normals of a point cloud with a GraphFit model.
 
@@ -217,6 +219,14 @@ def estimate_normals(
             patches have K >= 2P only on noisy clouds (P from 3P: three passes), where the
             average is measured more accurate (graphfit/pretrained/README.md); K < 2P always
             has one pass.
+        frame_flips: in how many sign flips of its PCA frame each patch runs, an int in
+            [1, 4]: 1 (default) the frame itself; more, the patch also with its axes flipped as
+            :data:`graphfit.network_passes.FRAME_FLIPS` lists (2: the normal axis turned over;
+            4: all four frames with determinant +1, in which turning the cloud presents the
+            same patch), the normals turned back and averaged with the support passes'. The
+            network is not invariant to these flips, so their average is more accurate, at f
+            times the network's work (measured in graphfit/pretrained/README.md); with 4 the
+            normals no longer depend on the frame's sign convention.
 
     Returns:
         (N, 3) or (M, 3) unit normals. The type follows ``points``: a float32 or float64 numpy
@@ -235,7 +245,8 @@ def estimate_normals(
             ``patch_neighbors``), a model without ``patch_sampling`` where one is needed, bad
             indices (out of range, beyond int64, a mask of another length), ints given as
             floats, strings or bools (``batch_size``, ``num_threads``, ``points_per_pass``,
-            ``support_passes`` other than "all"),
+            ``support_passes`` other than "all", ``frame_flips``), ``frame_flips`` outside
+            [1, 4],
             non-bool flags (``return_curvatures``, ``progress``), a model that is not a
             GraphFit, and the orientation errors of :func:`graphfit.orient.check_orientation`
             (a viewpoint with NaN included).
@@ -255,6 +266,7 @@ def estimate_normals(
     points_per_pass = as_int(points_per_pass, "points_per_pass", _OWNER)
     return_curvatures = as_bool(return_curvatures, "return_curvatures", _OWNER)
     support_passes = check_support_passes(support_passes, _OWNER)
+    frame_flips = check_frame_flips(frame_flips, _OWNER)
     progress = _show_progress(progress)
     viewpoint, direction = check_orientation(
         orient, viewpoint, direction, queries.shape[0], name="orient", owner=_OWNER
@@ -289,7 +301,7 @@ def estimate_normals(
                 for batch in _batches(served.shape[0], batch_size, progress):
                     batch_normals, batch_curvatures = jet_estimates(
                         network, sampling, passes, tree, normalised, unique, served[batch],
-                        precision, return_curvatures,
+                        precision, return_curvatures, frame_flips,
                     )  # fmt: skip
                     valid = served[batch] >= 0
                     normals[served[batch][valid]] = batch_normals[valid]

@@ -1,6 +1,9 @@
 """The network passes of :func:`graphfit.estimate_normals`: which requested points each pass
 serves (``points_per_pass``), how many interleaved patches each centre gets
-(``support_passes``), and the normals and curvatures of the fitted jets at the points served."""
+(``support_passes``), in how many sign flips of its frame each patch runs (``frame_flips``),
+and the normals and curvatures of the fitted jets at the points served."""
+
+import itertools
 
 import numpy as np
 import torch
@@ -19,7 +22,9 @@ from graphfit.validation import as_int, check_at_least
 __all__ = [
     "ALL_SUPPORT_PASSES",
     "COVER_SEED",
+    "FRAME_FLIPS",
     "add_aligned",
+    "check_frame_flips",
     "check_support_passes",
     "cover_queries",
     "jet_estimates",
@@ -28,6 +33,11 @@ __all__ = [
 
 # The named choice of support_passes: every interleaved subsampling, K // P.
 ALL_SUPPORT_PASSES = "all"
+# The proper sign flips of a patch's PCA frame (x, y, z axes scaled by these; determinant +1):
+# the frames in which the patch frame's sign convention presents the same patch when the cloud
+# is turned, all of which training saw. The first is the frame itself, the second turns the
+# normal axis over.
+FRAME_FLIPS = ((1.0, 1.0, 1.0), (1.0, -1.0, -1.0), (-1.0, -1.0, 1.0), (-1.0, 1.0, -1.0))
 # Seed of the fixed random order in which the centres of shared passes are chosen (results are
 # reproducible).
 COVER_SEED = 0
@@ -49,6 +59,20 @@ def check_support_passes(support_passes: int | str, owner: str) -> int | str:
     passes = as_int(support_passes, "support_passes", owner)
     check_at_least(owner, "support_passes", passes, 1)
     return passes
+
+
+def check_frame_flips(frame_flips: int, owner: str) -> int:
+    """``frame_flips`` of :func:`graphfit.estimate_normals`, checked: an int in [1, 4].
+
+    Raises:
+        TypeError, ValueError: naming ``owner``, the argument and the value.
+    """
+    flips = as_int(frame_flips, "frame_flips", owner)
+    if not 1 <= flips <= len(FRAME_FLIPS):
+        raise ValueError(
+            f"{owner}: expected frame_flips in [1, {len(FRAME_FLIPS)}], got {frame_flips!r}"
+        )
+    return flips
 
 
 def passes_per_centre(sampling: PatchSampling, support_passes: int | str) -> int:
@@ -112,6 +136,7 @@ def jet_estimates(
     served: Tensor,
     precision: str,
     return_curvatures: bool,
+    frame_flips: int = 1,
 ) -> tuple[Tensor, Tensor | None]:
     """Normals (C, m, 3) (float64, world frame) and, if asked, curvatures (C, m, 2) (in
     1 / the units of ``normalised``) of the
@@ -120,7 +145,10 @@ def jet_estimates(
     says): each point gets each pass's jet at its own position (the centre at the origin),
     the passes' normals summed with signs aligned to the sum so far (so they never cancel) and
     normalised, their curvatures averaged with them (a flipped normal flips its curvatures'
-    signs and order). ``precision`` applies to the network alone."""
+    signs and order). With ``frame_flips`` f > 1 each patch also runs in the next f - 1 of
+    :data:`FRAME_FLIPS`, its points' axes flipped, and those normals are turned back and join
+    the sum (curvatures, relative to the normal, are unchanged by a rotation). ``precision``
+    applies to the network alone."""
     members = queries[served.clamp(min=0)]  # (C, m) cloud indices; empty slots: the centre's
     members = torch.where(served >= 0, members, members[:, :1])
     every_pass = interleaved_patches(tree, members[:, 0], *sampling, passes)
@@ -130,15 +158,17 @@ def jet_estimates(
     local = to_patch_frame(offsets, rotation) / scale  # the patch frame
     device = next(network.parameters()).device
     normal_sum = curvature_sum = None
-    for patches in every_pass:
+    for patches, flip in itertools.product(every_pass, FRAME_FLIPS[:frame_flips]):
+        flip = torch.tensor(flip, dtype=torch.float64)  # its own inverse
         with torch.autocast("cpu", torch.bfloat16, enabled=precision == "bfloat16"):
-            output = network(patches.points.to(device))
+            output = network((patches.points * flip.float()).to(device))
         jet_frame = output.input_transform
         jet_frame = torch.eye(3).expand(len(members), 3, 3) if jet_frame is None else jet_frame
         jet_frame = jet_frame.cpu().double()
         beta = output.beta.cpu().double()
-        xy = (local @ jet_frame)[..., :2]
-        normals = jet_normals_at(beta, xy) @ jet_frame.transpose(1, 2)  # jet -> patch frame
+        xy = ((local * flip) @ jet_frame)[..., :2]
+        # jet -> flipped patch frame -> patch frame
+        normals = (jet_normals_at(beta, xy) @ jet_frame.transpose(1, 2)) * flip
         curvatures = jet_curvatures(beta, xy) if return_curvatures else None
         if normal_sum is None:
             normal_sum, curvature_sum = normals, curvatures
@@ -148,4 +178,4 @@ def jet_estimates(
     if not return_curvatures:
         return world, None
     # patch units: normalised units / scale
-    return world, curvature_sum / (len(every_pass) * scale)
+    return world, curvature_sum / (len(every_pass) * frame_flips * scale)

@@ -132,6 +132,10 @@ ESTIMATE_ERRORS = [
         "argument --support-passes: expected all or an int >= 1, got 'some'",
     ),
     (
+        ["{sphere}", "-o", "{tmp}/o.ply", "--frame-flips", "5"],
+        "argument --frame-flips: invalid choice: 5 (choose from 1, 2, 3, 4)",
+    ),
+    (
         ["{sphere}", "-o", "{tmp}/o.ply", "--patch-neighbors", "wide"],
         "argument --patch-neighbors: expected auto, model or an int K >= 1, got 'wide'",
     ),
@@ -693,6 +697,27 @@ def test_estimate_support_passes_reach_estimate_normals(
     assert "patches of 32 points from 96 neighbours in 3 interleaved passes, " in line
 
 
+def test_estimate_frame_flips_reach_estimate_normals(
+    tmp_path, tiny_checkpoint, sphere_file, capsys
+):
+    """--frame-flips 4: the file holds the library's normals with four flips, and the summary
+    line tells them with the passes."""
+    output = tmp_path / "flips.ply"
+    options = ("--patch-neighbors", "96", "--frame-flips", "4", "-q")
+    assert run_estimate(sphere_file, output, tiny_checkpoint, *options) == 0
+    written = read_point_cloud(output)
+    expected = library_normals(written.points, tiny_checkpoint, patch_neighbors=96, frame_flips=4)
+    np.testing.assert_allclose(written.normals, expected, atol=1e-5)
+    one = library_normals(written.points, tiny_checkpoint, patch_neighbors=96)
+    assert np.abs(np.einsum("ij,ij->i", written.normals, one)).min() < 0.999
+    capsys.readouterr()
+    arguments = [str(sphere_file), "-o", str(tmp_path / "shown.ply"), "--frame-flips", "2"]
+    arguments += ["--patch-neighbors", "96", "--checkpoint", str(tiny_checkpoint)]
+    assert main(["estimate", *arguments]) == 0
+    line = capsys.readouterr().out
+    assert "from 96 neighbours in 3 interleaved passes x 2 frame flips, " in line
+
+
 def test_estimate_in_bfloat16_is_close_to_float32(tmp_path, tiny_checkpoint, sphere_file):
     normals = []
     for precision in ("float32", "bfloat16"):
@@ -829,14 +854,15 @@ def test_evaluate_read_only_json_folder(tmp_path, generator, capsys, no_work, mo
             {"patch_neighbors": 96, "support_passes": 1},
             {"patch_neighbors": 96},
         ),
+        (["--frame-flips", "4"], {"frame_flips": 4}, {}),
     ],
 )
 def test_evaluate_options_reach_evaluate(
     tmp_path, generator, tiny_checkpoint, flags, options, without
 ):
-    """--patch-neighbors and --support-passes reach graphfit.evaluate: the written report's model
-    score is the library's with the same options, not the one without them (automatic patches;
-    all three passes of 32 points from 96 neighbours)."""
+    """--patch-neighbors, --support-passes and --frame-flips reach graphfit.evaluate: the
+    written report's model score is the library's with the same options, not the one without
+    them (automatic patches; all three passes of 32 points from 96 neighbours; one flip)."""
     from graphfit.data.pcpnet import write_shape, write_shape_list
     from graphfit.evaluation import MODEL_KEY, EvaluationReport, evaluate
 

@@ -654,11 +654,11 @@ def test_cli_estimate_in_tiles_on_a_scheduler(client, checkpoint, model, tmp_pat
     assert angle_errors_deg(table[:, 3:], single_call(points, model)).max() <= SAME_NORMAL_DEG
     code = main(["estimate", str(tmp_path / "scan.npy"), "-o", str(tmp_path / "out") + "/",
                  "--overwrite", "--workers", "2", "--columns", "x,y,z", "--points-per-pass", "4",
-                 "--support-passes", "1"])  # fmt: skip
+                 "--support-passes", "1", "--frame-flips", "4"])  # fmt: skip
     assert code == 1
     assert capsys.readouterr().err.strip() == (
         "graphfit estimate: error: --workers, --scheduler, --tile-points and --one-cloud take "
-        "no --columns, --points-per-pass 4, --support-passes 1"
+        "no --columns, --points-per-pass 4, --support-passes 1, --frame-flips 4"
     )
 
 

@@ -241,6 +241,28 @@ def test_support_passes_reach_the_model_and_the_patch_jet(tmp_path, rng):
     assert Scores.of(expected_jet["all"], gt).rmse < Scores.of(expected_jet[1], gt).rmse
 
 
+def test_frame_flips_reach_the_model_and_leave_the_patch_jet(tmp_path, rng):
+    """The model's score with four frame flips is estimate_normals' with them, and differs from
+    one flip's; the unweighted jet on the same points is the same either way."""
+    points, normals = sphere_and_ellipsoid(rng)["sphere"]
+    points = points + rng.normal(0, NOISE_MED_SIGMA, points.shape)
+    indices = np.arange(0, CLOUD_POINTS, 50)
+    write_shape(tmp_path, "ball_noise_med", points, normals, eval_indices=indices)
+    shape = read_shape(tmp_path, "ball_noise_med")
+    model = GraphFit(GraphFitConfig.tiny(), patch_sampling=TINY_SAMPLING).eval()
+    options = {"model": model, "classical": False, "progress": False}
+    reports = {
+        flips: evaluate(tmp_path, ["ball_noise_med"], frame_flips=flips, **options)
+        for flips in (1, 4)
+    }
+    estimate = estimate_normals(shape.points, indices, model, progress=False, frame_flips=4)
+    model_rmse = {flips: report.average(MODEL_KEY).rmse for flips, report in reports.items()}
+    assert model_rmse[4] == pytest.approx(Scores.of(estimate, shape.normals[indices]).rmse)
+    assert abs(model_rmse[4] - model_rmse[1]) > 0.1
+    jets = [report.average(PATCH_JET_KEY).rmse for report in reports.values()]
+    assert jets[0] == jets[1]
+
+
 # ------------------------------------------------------------------ constructed numbers
 def shape(name, setting, rmse, model=None):
     """A ShapeResult whose classical (and model) RMSEs are given; PGPs derived from them."""
@@ -442,6 +464,19 @@ def test_setting_of_shape_rejects_other_names(name):
             },
             ValueError,
             "evaluate: expected support_passes as 'all' or an int >= 1, got 'many'",
+        ),
+        (
+            {"frame_flips": 4},
+            ValueError,
+            "frame_flips=4 has no effect without a model",
+        ),
+        (
+            {
+                "model": GraphFit(GraphFitConfig.tiny(), patch_sampling=TINY_SAMPLING),
+                "frame_flips": 8,
+            },
+            ValueError,
+            r"evaluate: expected frame_flips in \[1, 4\], got 8",
         ),
     ],
 )

@@ -13,7 +13,7 @@ from graphfit.demo import load_demo_cloud
 from graphfit.inference import estimate_normals, load_pretrained, patch_sampling
 from graphfit.inputs import normalise_cloud
 from graphfit.metrics import angle_errors_deg, rmse_deg
-from graphfit.network_passes import add_aligned, cover_queries
+from graphfit.network_passes import FRAME_FLIPS, add_aligned, cover_queries
 from graphfit.nn import GraphFit, GraphFitConfig, PatchSampling
 from graphfit.nn.precision import native_bfloat16
 from graphfit.ops import KDTree
@@ -400,6 +400,60 @@ def test_support_passes_need_two_p_neighbours(tiny_model, cloud):
         for n in (1, "all")
     )
     np.testing.assert_array_equal(one, every)
+
+
+def test_four_frame_flips_make_the_estimates_independent_of_the_frame_sign_convention(
+    tiny_model, cloud
+):
+    """Half a turn about z changes the signs the patch frames get (their largest component
+    positive). With all four frame flips the network sees the same four patches either way, so
+    normals and curvatures turn with the cloud to rounding; with one or two they do not (the
+    network is not invariant to the flips). One flip is the default."""
+    turn = np.diag([-1.0, -1.0, 1.0])
+    options = {"progress": False, "precision": "float32", "return_curvatures": True}
+    worst = {}
+    for flips in (1, 2, 4):
+        normals, curvatures = estimate_normals(
+            cloud, None, tiny_model, frame_flips=flips, **options
+        )
+        turned, turned_curvatures = estimate_normals(
+            cloud @ turn, None, tiny_model, frame_flips=flips, **options
+        )
+        flipped = ((normals @ turn) * turned).sum(1, keepdims=True) < 0  # unoriented normals
+        expected = np.where(flipped, -curvatures[:, ::-1], curvatures)
+        worst[flips] = (
+            angle_errors_deg(normals @ turn, turned).max(),
+            np.abs(turned_curvatures - expected).max(),
+        )
+        if flips == 1:
+            default = estimate_normals(cloud, None, tiny_model, **options)
+            np.testing.assert_array_equal(default[0], normals)
+    assert worst[4][0] < 1e-3 and worst[4][1] < 1e-3 * np.abs(curvatures).max()
+    assert worst[1][0] > 1 and worst[2][0] > 0.1
+
+
+def test_frame_flips_turn_each_normal_back_before_averaging(tiny_model, cloud):
+    """Two flips: the sign-aligned mean of the network's normal on each patch and on the patch
+    with its y and z axes negated (that normal negated in y and z again), computed here by hand."""
+    indices = np.arange(0, 600, 9)
+    sampling = PatchSampling(32, 32)
+    two = estimate_normals(
+        cloud, indices, tiny_model, progress=False, precision="float32", frame_flips=2,
+        patch_neighbors=sampling,
+    )  # fmt: skip
+    normalised, _ = normalise_cloud(cloud)
+    tree = KDTree(torch.from_numpy(normalised).float())
+    network = tiny_model.for_inference()
+    flip = torch.tensor(FRAME_FLIPS[1])
+    with torch.no_grad():
+        patches = interleaved_patches(tree, torch.from_numpy(indices), *sampling, 1)[0]
+        first = network(patches.points).normal
+        second = network(patches.points * flip).normal * flip
+    total = first + torch.where((first * second).sum(-1, keepdim=True) < 0, -second, second)
+    assert FRAME_FLIPS[1] == (1.0, -1.0, -1.0)
+    assert angle_errors_deg(two, to_world_frame(total, patches.rotation).double()).max() < 1e-3
+    one = estimate_normals(cloud, indices, tiny_model, progress=False, patch_neighbors=sampling)
+    assert angle_errors_deg(two, one).max() > 0.1
 
 
 def test_aligned_sums_flip_the_curvatures_with_their_normal():

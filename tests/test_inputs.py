@@ -167,6 +167,8 @@ OWNER = "graphfit.estimate_normals: "
         ({"points_per_pass": True}, "expected points_per_pass as an int, got True"),
         ({"support_passes": 2.0}, "expected support_passes as an int, got 2.0"),
         ({"support_passes": True}, "expected support_passes as an int, got True"),
+        ({"frame_flips": 4.0}, "expected frame_flips as an int, got 4.0"),
+        ({"frame_flips": "4"}, "expected frame_flips as an int, got '4'"),
         (
             {"return_curvatures": "yes"},
             r"expected return_curvatures as a bool \(True or False\), got 'yes'",
@@ -219,6 +221,8 @@ def test_loose_types_are_refused(tiny_model, cloud, kwargs, message):
             "direction is only used with orient='direction' or 'mst', got orient=None",
         ),
         ({"support_passes": 0}, "expected support_passes >= 1, got 0"),
+        ({"frame_flips": 0}, r"expected frame_flips in \[1, 4\], got 0"),
+        ({"frame_flips": 5}, r"expected frame_flips in \[1, 4\], got 5"),
         (
             {"support_passes": "every"},
             "expected support_passes as 'all' or an int >= 1, got 'every'",

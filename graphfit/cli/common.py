@@ -7,11 +7,12 @@ from pathlib import Path
 import torch
 
 from graphfit.inference import PATCH_NEIGHBOR_CHOICES, load_pretrained
-from graphfit.network_passes import ALL_SUPPORT_PASSES
+from graphfit.network_passes import ALL_SUPPORT_PASSES, FRAME_FLIPS
 from graphfit.nn import GraphFit
 
 __all__ = [
     "FORMATTER",
+    "add_frame_flips",
     "add_patch_neighbors",
     "add_quiet",
     "add_support_passes",
@@ -119,4 +120,18 @@ def add_quiet(command: argparse.ArgumentParser) -> None:
     """Adds -q/--quiet to ``command``."""
     command.add_argument(
         "-q", "--quiet", action="store_true", help="no progress bars and no summary lines"
+    )
+
+
+def add_frame_flips(command: argparse.ArgumentParser) -> None:
+    """Adds --frame-flips (estimate_normals' ``frame_flips``) to ``command``."""
+    command.add_argument(
+        "--frame-flips",
+        type=int,
+        choices=range(1, len(FRAME_FLIPS) + 1),
+        default=1,
+        metavar="{1,2,3,4}",
+        help="sign flips of its frame each patch also runs in, the normals averaged: 4 makes "
+        "them independent of the frame's sign convention (turning the cloud), for 4 times the "
+        "network's work (default: %(default)s)",
     )

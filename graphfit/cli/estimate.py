@@ -16,6 +16,7 @@ import numpy as np
 
 from graphfit.cli.common import (
     FORMATTER,
+    add_frame_flips,
     add_patch_neighbors,
     add_quiet,
     add_support_passes,
@@ -68,6 +69,7 @@ class FileSummary(NamedTuple):
     sampling: PatchSampling
     automatic: bool
     passes: int
+    flips: int
     read_seconds: float
     estimate_seconds: float
     write_seconds: float
@@ -76,7 +78,9 @@ class FileSummary(NamedTuple):
         """One line for the terminal."""
         rate = self.points / max(self.estimate_seconds, sys.float_info.min)
         chosen = " (auto)" if self.automatic else ""
-        passes = f" in {self.passes} interleaved passes" if self.passes > 1 else ""
+        repeats = [f"{self.passes} interleaved passes"] if self.passes > 1 else []
+        repeats += [f"{self.flips} frame flips"] if self.flips > 1 else []
+        passes = f" in {' x '.join(repeats)}" if repeats else ""
         return (
             f"{self.source} -> {self.target}: {self.points:,} points, patches of "
             f"{self.sampling.points_per_patch} points from {self.sampling.patch_neighbors} "
@@ -150,6 +154,7 @@ def estimate_file(
         sampling,
         requested == "auto",
         passes_per_centre(sampling, options.get("support_passes", ALL_SUPPORT_PASSES)),
+        options.get("frame_flips", 1),
         read_done - start,
         estimated - read_done,
         time.perf_counter() - estimated,
@@ -360,6 +365,7 @@ def _run_tiled(args: argparse.Namespace, pairs: list[tuple[Path, Path]]) -> int:
                 f"--support-passes {args.support_passes}",
                 args.support_passes != ALL_SUPPORT_PASSES,
             ),
+            (f"--frame-flips {args.frame_flips}", args.frame_flips != 1),
         )
         if given
     ]
@@ -410,6 +416,7 @@ def run_estimate(args: argparse.Namespace) -> int:
         "points_per_pass": args.points_per_pass,
         "patch_neighbors": args.patch_neighbors,
         "support_passes": args.support_passes,
+        "frame_flips": args.frame_flips,
     }
     for source, target in pairs:
         summary = estimate_file(
@@ -570,5 +577,6 @@ def add_estimate_command(commands) -> None:
     )
     add_patch_neighbors(estimate)
     add_support_passes(estimate)
+    add_frame_flips(estimate)
     add_quiet(estimate)
     estimate.set_defaults(run=run_estimate)

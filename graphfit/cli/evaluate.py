@@ -5,6 +5,7 @@ from pathlib import Path
 
 from graphfit.cli.common import (
     FORMATTER,
+    add_frame_flips,
     add_patch_neighbors,
     add_quiet,
     add_support_passes,
@@ -48,6 +49,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
         progress=not args.quiet,
         patch_neighbors=args.patch_neighbors,
         support_passes=args.support_passes,
+        frame_flips=args.frame_flips,
     )
     print(report.format_table())
     if args.json:
@@ -90,5 +92,6 @@ def add_evaluate_command(commands) -> None:
     )
     add_patch_neighbors(evaluation)
     add_support_passes(evaluation)
+    add_frame_flips(evaluation)
     add_quiet(evaluation)
     evaluation.set_defaults(run=run_evaluate)
