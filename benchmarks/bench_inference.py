@@ -28,7 +28,8 @@ nearby points through the centre's jet) on the demo cloud (the pinion mesh, shar
 Then that of ``support_passes`` on the same cloud with 0.6% noise added (PCPNet's medium
 noise, where "auto" draws P points from 3P neighbours): one network pass per point against the
 default's K // P interleaved passes, their normals averaged, and those passes with 2 and 4
-``frame_flips`` (each patch also run in sign flips of its frame). These and the peak memory of
+``frame_flips`` (each patch also run in sign flips of its frame; ``--quick``: one pass and
+the default's passes with 2 flips). These and the peak memory of
 a 10M-point cloud run estimate_normals as users do, with the default ``patch_neighbors="auto"``.
 
 For context, Open3D's PCA normals at k = 30 and k = 256 on the whole cloud, when Open3D is
@@ -88,8 +89,11 @@ SHARING = (1, 4, 8, 16)  # points_per_pass values of the trade-off
 QUICK_SHARING = (1, 8)
 SHARING_CLOUD = 8000  # normals asked for in the demo cloud
 QUICK_SHARING_CLOUD = 800
-# The noise of the support_passes and frame_flips rows: PCPNet's medium noise (a share of the bounding-box
-# diagonal), and the seed of its draw.
+# (support_passes, frame_flips) of the passes table: one pass, the default, then its flips
+NETWORK_PASSES = ((1, 1), ("all", 1), ("all", 2), ("all", 4))
+QUICK_NETWORK_PASSES = ((1, 1), ("all", 2))
+# The noise of the support_passes and frame_flips rows: PCPNet's medium noise (a share of the
+# bounding-box diagonal), and the seed of its draw.
 NOISE_MED = NOISE_LEVELS["med"]
 NOISE_SEED = 3
 _STATUS = Path("/proc/self/status")
@@ -258,10 +262,10 @@ def print_sharing(model: GraphFit, threads: int, size: int, sharing: tuple[int, 
         print(f"{count:>8} {rate:>8,.0f} {rate / first_rate:>9.2f} {error:>9.2f}")
 
 
-def print_network_passes(model: GraphFit, threads: int, size: int):
-    """Points/s and angle RMSE of estimate_normals at support_passes 1 and "all", and of "all"
-    with 2 and 4 frame flips, on the demo cloud with medium noise added, on the same ``size``
-    points as :func:`print_sharing`."""
+def print_network_passes(model: GraphFit, threads: int, size: int, passes: tuple):
+    """Points/s and angle RMSE of estimate_normals at each (support_passes, frame_flips) of
+    ``passes`` on the demo cloud with medium noise added, on the same ``size`` points as
+    :func:`print_sharing`."""
     demo = load_demo_cloud()
     noisy = add_gaussian_noise(demo.points, NOISE_MED, np.random.default_rng(NOISE_SEED))
     region = torch.from_numpy(np.argsort(demo.points[:, 0])[-size:].copy())
@@ -274,16 +278,16 @@ def print_network_passes(model: GraphFit, threads: int, size: int):
     )
     print(f"{'passes':>8} {'flips':>6} {'pts/s':>8} {'speed-up':>9} {'RMSE deg':>9}")
     first_rate = None
-    for passes, flips in ((1, 1), ("all", 1), ("all", 2), ("all", 4)):
+    for support, flips in passes:
         start = time.perf_counter()
         normals = estimate_normals(
-            noisy, region, model, num_threads=threads, progress=False, support_passes=passes,
+            noisy, region, model, num_threads=threads, progress=False, support_passes=support,
             frame_flips=flips,
         )  # fmt: skip
         rate = size / (time.perf_counter() - start)
         first_rate = first_rate or rate
         error = rmse_deg(torch.from_numpy(normals), truth)
-        print(f"{passes:>8} {flips:>6} {rate:>8,.0f} {rate / first_rate:>9.2f} {error:>9.2f}")
+        print(f"{support:>8} {flips:>6} {rate:>8,.0f} {rate / first_rate:>9.2f} {error:>9.2f}")
 
 
 def print_large_cloud(size: int, queries: int, model: GraphFit, threads: int):
@@ -394,7 +398,8 @@ def main():
     print_large_cloud(*(QUICK_LARGE_CLOUD if args.quick else LARGE_CLOUD), fast, threads)
     sharing_cloud = QUICK_SHARING_CLOUD if args.quick else SHARING_CLOUD
     print_sharing(fast, threads, sharing_cloud, QUICK_SHARING if args.quick else SHARING)
-    print_network_passes(fast, threads, sharing_cloud)
+    passes = QUICK_NETWORK_PASSES if args.quick else NETWORK_PASSES
+    print_network_passes(fast, threads, sharing_cloud, passes)
 
 
 if __name__ == "__main__":

@@ -120,8 +120,9 @@ QUICK_MATMUL_SIZE = 256
 # Compiled float32 at 2 threads moves the small preset's loss by 1.4e-4 (reordered reductions,
 # either route of the graph layers).
 LOSS_RTOL = 5e-4
-# The float32 gradient's cosine with the model as written's: 0.985 for the compiled small preset
-# on AVX2 (near-tied feature neighbours swapped, see above).
+# The float32 gradient's cosine with the model as written's in float32: 0.986-0.987 for the
+# compiled small preset on AVX2, 1 and 2 threads (0.985 with float64's, 1 thread; near-tied
+# feature neighbours swapped, see above).
 GRADIENT_MIN_COSINE = 0.95
 EXACT_LOSS_RTOL = 1e-9  # float64
 EXACT_GRADIENT_TOLERANCE = 1e-6  # float64, of the gradient's norm (or of the floor below)

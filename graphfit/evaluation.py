@@ -57,6 +57,7 @@ from graphfit.inference import estimate_normals, patch_sampling, required_points
 from graphfit.inputs import normalise_cloud
 from graphfit.network_passes import (
     ALL_SUPPORT_PASSES,
+    DEFAULT_FRAME_FLIPS,
     check_frame_flips,
     check_support_passes,
     passes_per_centre,
@@ -252,7 +253,7 @@ def evaluate(
     progress: bool = True,
     patch_neighbors: int | str = "auto",
     support_passes: int | str = ALL_SUPPORT_PASSES,
-    frame_flips: int = 1,
+    frame_flips: int = DEFAULT_FRAME_FLIPS,
 ) -> EvaluationReport:
     """Runs the PCPNet benchmark protocol on a list of shapes (see the module docstring).
 
@@ -317,10 +318,10 @@ def evaluate(
             f"support_passes={support_passes!r} has no effect without a model: pass a model "
             f"or leave it at {ALL_SUPPORT_PASSES!r}"
         )
-    if model is None and frame_flips != 1:
+    if model is None and frame_flips != DEFAULT_FRAME_FLIPS:
         raise ValueError(
             f"frame_flips={frame_flips!r} has no effect without a model: pass a model or "
-            "leave it at 1"
+            f"leave it at {DEFAULT_FRAME_FLIPS}"
         )
     support_passes = check_support_passes(support_passes, owner="evaluate")
     frame_flips = check_frame_flips(frame_flips, owner="evaluate")

@@ -16,6 +16,7 @@ from torch import Tensor
 from graphfit.inputs import as_indices, as_points, like_input, normalise_cloud
 from graphfit.network_passes import (
     ALL_SUPPORT_PASSES,
+    DEFAULT_FRAME_FLIPS,
     check_frame_flips,
     check_support_passes,
     cover_queries,
@@ -136,7 +137,7 @@ def estimate_normals(
     points_per_pass: int = 1,
     patch_neighbors: int | str = "auto",
     support_passes: int | str = ALL_SUPPORT_PASSES,
-    frame_flips: int = 1,
+    frame_flips: int = DEFAULT_FRAME_FLIPS,
 ) -> ArrayLike | tuple[ArrayLike, ArrayLike]:
     """Estimates unit normals of a point cloud with a GraphFit model.
 
@@ -185,7 +186,7 @@ def estimate_normals(
             are chosen greedily (in a fixed random order) so that each requested point is
             among the m nearest neighbours of one centre, and takes the normal (and
             curvatures) of that centre's fitted jets at its own position (averaged over the
-            centre's ``support_passes``, signs aligned): up to m times fewer
+            centre's ``support_passes`` and ``frame_flips``, signs aligned): up to m times fewer
             passes, for some accuracy (measured in benchmarks/bench_inference.py).
             1 <= m <= the model's K (``model.patch_sampling``; the call's K for a model without
             one and an explicit PatchSampling); m is capped at the K of the
@@ -219,14 +220,14 @@ def estimate_normals(
             patches have K >= 2P only on noisy clouds (P from 3P: three passes), where the
             average is measured more accurate (graphfit/pretrained/README.md); K < 2P always
             has one pass.
-        frame_flips: in how many sign flips of its PCA frame each patch runs, an int in
-            [1, 4]: 1 (default) the frame itself; more, the patch also with its axes flipped as
-            :data:`graphfit.network_passes.FRAME_FLIPS` lists (2: the normal axis turned over;
-            4: all four frames with determinant +1, in which turning the cloud presents the
-            same patch), the normals turned back and averaged with the support passes'. The
-            network is not invariant to these flips, so their average is more accurate, at f
-            times the network's work (measured in graphfit/pretrained/README.md); with 4 the
-            normals no longer depend on the frame's sign convention.
+        frame_flips: in how many proper sign flips of its PCA frame each patch runs: 1
+            (default) the frame itself; 2 also with its normal axis turned over; 4 in all four
+            frames with determinant +1 (:data:`graphfit.network_passes.FRAME_FLIPS`), in which
+            turning the cloud presents the same patch. The normals are turned back and averaged
+            with the support passes'. The network is not invariant to these flips, so their
+            average is more accurate, at that many times the network's work (measured in
+            graphfit/pretrained/README.md); with 4 the normals no longer depend on the frame's
+            sign convention.
 
     Returns:
         (N, 3) or (M, 3) unit normals. The type follows ``points``: a float32 or float64 numpy
@@ -245,8 +246,8 @@ def estimate_normals(
             ``patch_neighbors``), a model without ``patch_sampling`` where one is needed, bad
             indices (out of range, beyond int64, a mask of another length), ints given as
             floats, strings or bools (``batch_size``, ``num_threads``, ``points_per_pass``,
-            ``support_passes`` other than "all", ``frame_flips``), ``frame_flips`` outside
-            [1, 4],
+            ``support_passes`` other than "all", ``frame_flips``), ``frame_flips`` other than
+            1, 2 or 4,
             non-bool flags (``return_curvatures``, ``progress``), a model that is not a
             GraphFit, and the orientation errors of :func:`graphfit.orient.check_orientation`
             (a viewpoint with NaN included).

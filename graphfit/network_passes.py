@@ -22,7 +22,9 @@ from graphfit.validation import as_int, check_at_least
 __all__ = [
     "ALL_SUPPORT_PASSES",
     "COVER_SEED",
+    "DEFAULT_FRAME_FLIPS",
     "FRAME_FLIPS",
+    "FRAME_FLIP_COUNTS",
     "add_aligned",
     "check_frame_flips",
     "check_support_passes",
@@ -38,6 +40,11 @@ ALL_SUPPORT_PASSES = "all"
 # is turned, all of which training saw. The first is the frame itself, the second turns the
 # normal axis over.
 FRAME_FLIPS = ((1.0, 1.0, 1.0), (1.0, -1.0, -1.0), (-1.0, -1.0, 1.0), (-1.0, 1.0, -1.0))
+# How many of them a patch may run in: the frame alone (the method as published, the default),
+# with its normal axis turned over, or all four (a group: the result no longer depends on the
+# sign convention). Three would be no group, and was never measured.
+FRAME_FLIP_COUNTS = (1, 2, 4)
+DEFAULT_FRAME_FLIPS = 1
 # Seed of the fixed random order in which the centres of shared passes are chosen (results are
 # reproducible).
 COVER_SEED = 0
@@ -62,15 +69,16 @@ def check_support_passes(support_passes: int | str, owner: str) -> int | str:
 
 
 def check_frame_flips(frame_flips: int, owner: str) -> int:
-    """``frame_flips`` of :func:`graphfit.estimate_normals`, checked: an int in [1, 4].
+    """``frame_flips`` of :func:`graphfit.estimate_normals`, checked: one of
+    :data:`FRAME_FLIP_COUNTS`.
 
     Raises:
         TypeError, ValueError: naming ``owner``, the argument and the value.
     """
     flips = as_int(frame_flips, "frame_flips", owner)
-    if not 1 <= flips <= len(FRAME_FLIPS):
+    if flips not in FRAME_FLIP_COUNTS:
         raise ValueError(
-            f"{owner}: expected frame_flips in [1, {len(FRAME_FLIPS)}], got {frame_flips!r}"
+            f"{owner}: expected frame_flips in {FRAME_FLIP_COUNTS}, got {frame_flips!r}"
         )
     return flips
 
@@ -136,7 +144,7 @@ def jet_estimates(
     served: Tensor,
     precision: str,
     return_curvatures: bool,
-    frame_flips: int = 1,
+    frame_flips: int,
 ) -> tuple[Tensor, Tensor | None]:
     """Normals (C, m, 3) (float64, world frame) and, if asked, curvatures (C, m, 2) (in
     1 / the units of ``normalised``) of the
@@ -158,8 +166,8 @@ def jet_estimates(
     local = to_patch_frame(offsets, rotation) / scale  # the patch frame
     device = next(network.parameters()).device
     normal_sum = curvature_sum = None
-    for patches, flip in itertools.product(every_pass, FRAME_FLIPS[:frame_flips]):
-        flip = torch.tensor(flip, dtype=torch.float64)  # its own inverse
+    flips = torch.tensor(FRAME_FLIPS[:frame_flips], dtype=torch.float64)  # each its own inverse
+    for patches, flip in itertools.product(every_pass, flips):
         with torch.autocast("cpu", torch.bfloat16, enabled=precision == "bfloat16"):
             output = network((patches.points * flip.float()).to(device))
         jet_frame = output.input_transform

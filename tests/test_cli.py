@@ -132,8 +132,8 @@ ESTIMATE_ERRORS = [
         "argument --support-passes: expected all or an int >= 1, got 'some'",
     ),
     (
-        ["{sphere}", "-o", "{tmp}/o.ply", "--frame-flips", "5"],
-        "argument --frame-flips: invalid choice: 5 (choose from 1, 2, 3, 4)",
+        ["{sphere}", "-o", "{tmp}/o.ply", "--frame-flips", "3"],
+        "argument --frame-flips: invalid choice: 3 (choose from 1, 2, 4)",
     ),
     (
         ["{sphere}", "-o", "{tmp}/o.ply", "--patch-neighbors", "wide"],

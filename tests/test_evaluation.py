@@ -476,7 +476,7 @@ def test_setting_of_shape_rejects_other_names(name):
                 "frame_flips": 8,
             },
             ValueError,
-            r"evaluate: expected frame_flips in \[1, 4\], got 8",
+            r"evaluate: expected frame_flips in \(1, 2, 4\), got 8",
         ),
     ],
 )

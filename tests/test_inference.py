@@ -402,15 +402,18 @@ def test_support_passes_need_two_p_neighbours(tiny_model, cloud):
     np.testing.assert_array_equal(one, every)
 
 
+@pytest.mark.parametrize("points_per_pass", [1, 4])
 def test_four_frame_flips_make_the_estimates_independent_of_the_frame_sign_convention(
-    tiny_model, cloud
+    tiny_model, cloud, points_per_pass
 ):
     """Half a turn about z changes the signs the patch frames get (their largest component
     positive). With all four frame flips the network sees the same four patches either way, so
-    normals and curvatures turn with the cloud to rounding; with one or two they do not (the
-    network is not invariant to the flips). One flip is the default."""
+    normals and curvatures turn with the cloud to rounding, at the centres and at the points a
+    centre serves; with one or two they do not (the network is not invariant to the flips).
+    One flip is the default."""
     turn = np.diag([-1.0, -1.0, 1.0])
     options = {"progress": False, "precision": "float32", "return_curvatures": True}
+    options["points_per_pass"] = points_per_pass
     worst = {}
     for flips in (1, 2, 4):
         normals, curvatures = estimate_normals(
@@ -430,6 +433,18 @@ def test_four_frame_flips_make_the_estimates_independent_of_the_frame_sign_conve
             np.testing.assert_array_equal(default[0], normals)
     assert worst[4][0] < 1e-3 and worst[4][1] < 1e-3 * np.abs(curvatures).max()
     assert worst[1][0] > 1 and worst[2][0] > 0.1
+
+
+def test_frame_flips_average_their_curvatures(tiny_model, cloud, monkeypatch):
+    """Four flips that are all the frame itself give one flip's normals and curvatures: the
+    average divides by the flips it summed."""
+    options = {"progress": False, "precision": "float32", "return_curvatures": True}
+    one = estimate_normals(cloud, None, tiny_model, points_per_pass=4, **options)
+    monkeypatch.setattr(network_passes, "FRAME_FLIPS", ((1.0, 1.0, 1.0),) * 4)
+    same = estimate_normals(cloud, None, tiny_model, points_per_pass=4, frame_flips=4, **options)
+    assert angle_errors_deg(one[0], same[0]).max() < 1e-3
+    np.testing.assert_allclose(same[1], one[1], rtol=1e-5, atol=1e-6)
+    assert np.abs(one[1]).max() > 0.1  # curvatures to compare
 
 
 def test_frame_flips_turn_each_normal_back_before_averaging(tiny_model, cloud):

@@ -169,6 +169,7 @@ OWNER = "graphfit.estimate_normals: "
         ({"support_passes": True}, "expected support_passes as an int, got True"),
         ({"frame_flips": 4.0}, "expected frame_flips as an int, got 4.0"),
         ({"frame_flips": "4"}, "expected frame_flips as an int, got '4'"),
+        ({"frame_flips": True}, "expected frame_flips as an int, got True"),
         (
             {"return_curvatures": "yes"},
             r"expected return_curvatures as a bool \(True or False\), got 'yes'",
@@ -221,8 +222,8 @@ def test_loose_types_are_refused(tiny_model, cloud, kwargs, message):
             "direction is only used with orient='direction' or 'mst', got orient=None",
         ),
         ({"support_passes": 0}, "expected support_passes >= 1, got 0"),
-        ({"frame_flips": 0}, r"expected frame_flips in \[1, 4\], got 0"),
-        ({"frame_flips": 5}, r"expected frame_flips in \[1, 4\], got 5"),
+        ({"frame_flips": 0}, r"expected frame_flips in \(1, 2, 4\), got 0"),
+        ({"frame_flips": 3}, r"expected frame_flips in \(1, 2, 4\), got 3"),
         (
             {"support_passes": "every"},
             "expected support_passes as 'all' or an int >= 1, got 'every'",

@@ -7,7 +7,7 @@ from pathlib import Path
 import torch
 
 from graphfit.inference import PATCH_NEIGHBOR_CHOICES, load_pretrained
-from graphfit.network_passes import ALL_SUPPORT_PASSES, FRAME_FLIPS
+from graphfit.network_passes import ALL_SUPPORT_PASSES, DEFAULT_FRAME_FLIPS, FRAME_FLIP_COUNTS
 from graphfit.nn import GraphFit
 
 __all__ = [
@@ -128,10 +128,11 @@ def add_frame_flips(command: argparse.ArgumentParser) -> None:
     command.add_argument(
         "--frame-flips",
         type=int,
-        choices=range(1, len(FRAME_FLIPS) + 1),
-        default=1,
-        metavar="{1,2,3,4}",
-        help="sign flips of its frame each patch also runs in, the normals averaged: 4 makes "
-        "them independent of the frame's sign convention (turning the cloud), for 4 times the "
-        "network's work (default: %(default)s)",
+        choices=FRAME_FLIP_COUNTS,
+        default=DEFAULT_FRAME_FLIPS,
+        metavar="{" + ",".join(map(str, FRAME_FLIP_COUNTS)) + "}",
+        help="in how many sign flips of its PCA frame each patch runs, the normals averaged: 1 "
+        "the frame itself, 2 also with its normal axis turned over, 4 all four (normals "
+        "independent of turning the cloud), for that many times the network's work "
+        "(default: %(default)s)",
     )

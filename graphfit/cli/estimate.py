@@ -34,7 +34,7 @@ from graphfit.io import (
     read_point_cloud,
     write_point_cloud,
 )
-from graphfit.network_passes import ALL_SUPPORT_PASSES, passes_per_centre
+from graphfit.network_passes import ALL_SUPPORT_PASSES, DEFAULT_FRAME_FLIPS, passes_per_centre
 from graphfit.nn import GraphFit
 from graphfit.nn.precision import PRECISIONS
 from graphfit.orient import ORIENTATIONS
@@ -154,7 +154,7 @@ def estimate_file(
         sampling,
         requested == "auto",
         passes_per_centre(sampling, options.get("support_passes", ALL_SUPPORT_PASSES)),
-        options.get("frame_flips", 1),
+        options.get("frame_flips", DEFAULT_FRAME_FLIPS),
         read_done - start,
         estimated - read_done,
         time.perf_counter() - estimated,
@@ -365,7 +365,7 @@ def _run_tiled(args: argparse.Namespace, pairs: list[tuple[Path, Path]]) -> int:
                 f"--support-passes {args.support_passes}",
                 args.support_passes != ALL_SUPPORT_PASSES,
             ),
-            (f"--frame-flips {args.frame_flips}", args.frame_flips != 1),
+            (f"--frame-flips {args.frame_flips}", args.frame_flips != DEFAULT_FRAME_FLIPS),
         )
         if given
     ]

@@ -157,7 +157,8 @@ def estimate_normals(
         progress: a progress bar over tiles and a one-line summary (points, tiles, seconds,
             normals/s); default None: only when stderr is a terminal.
         points_per_pass: only 1 (its greedy cover spans the whole cloud). The tiles run
-            :func:`graphfit.estimate_normals`' default ``support_passes`` ("all").
+            :func:`graphfit.estimate_normals`' default ``support_passes`` ("all") and one
+            frame flip (``frame_flips``).
         work_dir: a folder the workers share, for the tiles' results; a rerun with the same
             folder and arguments skips the tiles already done. Default: a temporary folder,
             removed afterwards.

@@ -241,7 +241,8 @@ def default_options(
 ) -> dict:
     """The keyword arguments of :func:`graphfit.estimate_normals` that every tile gets (the
     orientation ones are applied by the tile itself, see :mod:`graphfit.distributed.tiles`);
-    ``support_passes`` is always the default, named so that the tiles' results key holds it."""
+    ``support_passes`` is always the default, named so that the tiles' results key holds it;
+    ``frame_flips`` is the default too, left unnamed (one flip, as before it existed)."""
     options = {
         "batch_size": batch_size,
         "num_threads": num_threads,
