@@ -204,17 +204,23 @@ def test_patch_neighbors_reaches_the_model(tmp_path, rng):
     assert abs(scores[32] - scores[96]) > 0.1
 
 
+def noisy_ball(tmp_path, rng):
+    """The sphere with medium noise written as shape "ball_noise_med" (every 50th point
+    evaluated) and read back, its evaluation indices, and a random tiny model in eval mode."""
+    points, normals = sphere_and_ellipsoid(rng)["sphere"]
+    points = points + rng.normal(0, NOISE_MED_SIGMA, points.shape)
+    indices = np.arange(0, CLOUD_POINTS, 50)
+    write_shape(tmp_path, "ball_noise_med", points, normals, eval_indices=indices)
+    model = GraphFit(GraphFitConfig.tiny(), patch_sampling=TINY_SAMPLING).eval()
+    return read_shape(tmp_path, "ball_noise_med"), indices, model
+
+
 def test_support_passes_reach_the_model_and_the_patch_jet(tmp_path, rng):
     """16 points from 48 neighbours on a noisy sphere: the model's score is that of
     estimate_normals with the same passes, and the unweighted jet is fitted to every point the
     passes weight: with three, the 46 nearest of the 48 neighbours (in their PCA frame), with
     one, the first patch's 16."""
-    points, normals = sphere_and_ellipsoid(rng)["sphere"]
-    points = points + rng.normal(0, NOISE_MED_SIGMA, points.shape)
-    indices = np.arange(0, CLOUD_POINTS, 50)
-    write_shape(tmp_path, "ball_noise_med", points, normals, eval_indices=indices)
-    shape = read_shape(tmp_path, "ball_noise_med")
-    model = GraphFit(GraphFitConfig.tiny(), patch_sampling=TINY_SAMPLING).eval()
+    shape, indices, model = noisy_ball(tmp_path, rng)
     sampling = PatchSampling(16, 48)
     normalised, _ = normalise_cloud(shape.points.astype(np.float64))
     tree = KDTree(torch.from_numpy(normalised).float())
@@ -244,12 +250,7 @@ def test_support_passes_reach_the_model_and_the_patch_jet(tmp_path, rng):
 def test_frame_flips_reach_the_model_and_leave_the_patch_jet(tmp_path, rng):
     """The model's score with four frame flips is estimate_normals' with them, and differs from
     one flip's; the unweighted jet on the same points is the same either way."""
-    points, normals = sphere_and_ellipsoid(rng)["sphere"]
-    points = points + rng.normal(0, NOISE_MED_SIGMA, points.shape)
-    indices = np.arange(0, CLOUD_POINTS, 50)
-    write_shape(tmp_path, "ball_noise_med", points, normals, eval_indices=indices)
-    shape = read_shape(tmp_path, "ball_noise_med")
-    model = GraphFit(GraphFitConfig.tiny(), patch_sampling=TINY_SAMPLING).eval()
+    shape, indices, model = noisy_ball(tmp_path, rng)
     options = {"model": model, "classical": False, "progress": False}
     reports = {
         flips: evaluate(tmp_path, ["ball_noise_med"], frame_flips=flips, **options)
