@@ -24,6 +24,7 @@ from graphfit.nn import GraphFit, GraphFitConfig, PatchSampling
 from graphfit.ops import KDTree
 from graphfit.support import auto_patch_sampling
 from graphfit.training import (
+    AVERAGE_CHECKPOINT,
     BEST_CHECKPOINT,
     LAST_CHECKPOINT,
     LOG_FILE,
@@ -32,6 +33,7 @@ from graphfit.training import (
     Interval,
     PatchSampler,
     TrainConfig,
+    WeightAverage,
     load_train_config,
     parse_overrides,
     prepare_dataset,
@@ -196,6 +198,17 @@ TINY_SAMPLING = PatchSampling(32, 32)
         ({"max_steps": 0}, ValueError, "expected max_steps >= 1, got max_steps=0"),
         ({"max_hours": 0}, ValueError, "expected a finite max_hours > 0, got max_hours=0"),
         ({"max_hours": "1"}, TypeError, "expected max_hours to be a number, got '1'"),
+        (
+            {"weight_average_decay": 1.0},
+            ValueError,
+            r"expected weight_average_decay in \[0, 1\), got weight_average_decay=1.0",
+        ),
+        (
+            {"weight_average_decay": -0.5},
+            ValueError,
+            "expected a finite weight_average_decay >= 0, got weight_average_decay=-0.5",
+        ),
+        ({"weight_average_decay": "0.9"}, TypeError, "expected weight_average_decay to be a"),
         ({"device": "gpu"}, ValueError, "expected a torch device such as 'cpu' or 'cuda', got"),
         ({"device": 0}, TypeError, "expected device to be a str, got 0"),
         ({"checkpoint_every": "5 hours"}, ValueError, "expected checkpoint_every as an int of"),
@@ -330,13 +343,15 @@ def test_shipped_configs_load():
     assert campaign.epochs == sum(campaign.lr_cycle_epochs * 2**cycle for cycle in range(5))
     length = run_length(campaign, 39 * len(TRAINING_SETTINGS))
     assert 9.7e6 < length.total_steps * campaign.batch_size < 9.8e6
+    assert campaign.weight_average_decay == 0.999
     # Its experiment differs only in the patches (and where it writes; it ran in bfloat16, before
-    # the campaign moved to float32)
+    # the campaign moved to float32 and took a weight average)
     second = load_train_config(CONFIGS / "campaign_auto.toml")
     assert (campaign.patch_support, second.patch_support) == ("fixed", "auto")
     assert (second.precision, campaign.precision) == ("auto", "float32")
     fixed = dataclasses.replace(second, patch_support="fixed", out_dir=campaign.out_dir)
-    assert dataclasses.replace(fixed, precision=campaign.precision) == campaign
+    averaged = dataclasses.replace(fixed, weight_average_decay=campaign.weight_average_decay)
+    assert dataclasses.replace(averaged, precision=campaign.precision) == campaign
     # The equal-compute experiment on the noisy shapes' patches, and its control
     finetune = load_train_config(CONFIGS / "finetune_wide_when_noisy.toml")
     control = load_train_config(
@@ -845,6 +860,106 @@ def test_resume_refuses_a_checkpoint_no_run_wrote(dataset, tmp_path, tiny_checkp
         "wrote it; pass it as init_checkpoint",
     ):
         train(_config(dataset, tmp_path / "run"), resume=tiny_checkpoint, progress=False)
+
+
+def test_weight_average_is_the_exponential_average_of_weights_and_statistics():
+    """After updates with weights w_1, w_2, w_3 the average is w_1 (the first update copies),
+    then d w_1 + (1 - d) w_2, then d (d w_1 + (1 - d) w_2) + (1 - d) w_3, for the parameters
+    and the BatchNorm statistics; the model it averages is left alone."""
+    decay = 0.75
+    model = GraphFit(GraphFitConfig.tiny(), patch_sampling=TINY_SAMPLING)
+    floating = {n: t for n, t in model.state_dict().items() if t.is_floating_point()}
+    snapshots = []
+    average = WeightAverage(model, decay)
+    assert average.updates == 0 and average.model is not model
+    generator = torch.Generator().manual_seed(0)
+    for _ in range(3):
+        with torch.no_grad():
+            for tensor in floating.values():
+                tensor.copy_(torch.randn(tensor.shape, generator=generator))
+        snapshots.append({n: t.clone() for n, t in floating.items()})
+        average.update(model)
+    assert average.updates == 3
+    averaged = average.model.state_dict()
+    assert average.model.patch_sampling == TINY_SAMPLING
+    assert any("running_mean" in name for name in floating)
+    for name, tensor in floating.items():
+        first, second, third = (snapshot[name] for snapshot in snapshots)
+        expected = decay * (decay * first + (1 - decay) * second) + (1 - decay) * third
+        torch.testing.assert_close(averaged[name], expected, rtol=1e-6, atol=1e-6)
+        assert torch.equal(tensor, third), name  # the model keeps its own weights
+
+    restored = WeightAverage(model, decay)
+    restored.load_state_dict(average.state_dict())
+    assert restored.updates == 3
+    for name, tensor in restored.model.state_dict().items():
+        assert torch.equal(tensor, averaged[name]), name
+
+
+def test_train_writes_and_validates_the_weight_average(dataset, tmp_path):
+    """average.pt holds the running average, validated next to the weights: with decay 0 it is
+    the last step's weights exactly; with 0.5 it differs from them, and the validation history's
+    average_rmse_deg is its own (recomputed from average.pt)."""
+    copy = _config(dataset, tmp_path / "copy", weight_average_decay=0.0)
+    train(copy, progress=False)
+    last = torch.load(tmp_path / "copy" / LAST_CHECKPOINT, weights_only=True)
+    average = torch.load(tmp_path / "copy" / AVERAGE_CHECKPOINT, weights_only=True)
+    for name, value in last["state_dict"].items():
+        if value.is_floating_point():
+            assert torch.equal(value, average["state_dict"][name]), name
+    history = last["metadata"]["validation_history"]
+    assert all(entry["average_rmse_deg"] == entry["rmse_deg"] for entry in history)
+
+    config = _config(dataset, tmp_path / "half", weight_average_decay=0.5)
+    train(config, progress=False)
+    written = sorted(p.name for p in (tmp_path / "half").iterdir())
+    assert AVERAGE_CHECKPOINT in written
+    last = torch.load(tmp_path / "half" / LAST_CHECKPOINT, weights_only=True)
+    average = torch.load(tmp_path / "half" / AVERAGE_CHECKPOINT, weights_only=True)
+    meta = average["metadata"]
+    assert meta["weight_average"] == {"decay": 0.5, "updates": 6}
+    assert meta["step"] == last["metadata"]["step"] == 6
+    assert not torch.equal(
+        last["state_dict"]["head.0.0.weight"], average["state_dict"]["head.0.0.weight"]
+    )
+    entry = meta["validation_history"][-1]
+    assert {"average_rmse_deg", "average_pgp5", "average_pgp10"} <= set(entry)
+    recomputed = _validation_rmse(tmp_path / "half" / AVERAGE_CHECKPOINT, config, config.sampling)
+    assert recomputed == pytest.approx(entry["average_rmse_deg"], rel=1e-6)
+    assert entry["average_rmse_deg"] != entry["rmse_deg"]
+    loaded = GraphFit.from_checkpoint(tmp_path / "half" / AVERAGE_CHECKPOINT)
+    assert loaded.config == config.model and loaded.patch_sampling == config.sampling
+
+
+def test_resume_carries_the_weight_average(dataset, tmp_path):
+    """Resumed from last_state.pt the average goes on exactly as in the uninterrupted run; a
+    run resumed with averaging turned on (a state without an average) starts it at the resumed
+    weights and averages the steps after them."""
+    settings = {"patches_per_shape": 8, "weight_average_decay": 0.5}  # 12 steps
+    train(_config(dataset, tmp_path / "full", **settings), progress=False)
+    train(_config(dataset, tmp_path / "part", max_steps=3, **settings), progress=False)
+    train(_config(dataset, tmp_path / "part", **settings), resume=tmp_path / "part", progress=False)
+    a = torch.load(tmp_path / "full" / AVERAGE_CHECKPOINT, weights_only=True)
+    b = torch.load(tmp_path / "part" / AVERAGE_CHECKPOINT, weights_only=True)
+    for name, value in a["state_dict"].items():
+        assert torch.equal(value, b["state_dict"][name]), name
+    assert b["metadata"]["weight_average"]["updates"] == 12
+
+    plain = {"patches_per_shape": 8}
+    train(_config(dataset, tmp_path / "late", max_steps=3, **plain), progress=False)
+    assert not (tmp_path / "late" / AVERAGE_CHECKPOINT).exists()
+    train(_config(dataset, tmp_path / "late", **settings), resume=tmp_path / "late", progress=False)
+    late = torch.load(tmp_path / "late" / AVERAGE_CHECKPOINT, weights_only=True)
+    assert late["metadata"]["weight_average"]["updates"] == 9
+    # the same training as the uninterrupted run (averaging never changes it), another average
+    full_last = torch.load(tmp_path / "full" / LAST_CHECKPOINT, weights_only=True)
+    late_last = torch.load(tmp_path / "late" / LAST_CHECKPOINT, weights_only=True)
+    assert torch.equal(
+        full_last["state_dict"]["head.0.0.weight"], late_last["state_dict"]["head.0.0.weight"]
+    )
+    assert not torch.equal(
+        a["state_dict"]["head.0.0.weight"], late["state_dict"]["head.0.0.weight"]
+    )
 
 
 def test_train_never_overwrites_a_run(dataset, tmp_path):

@@ -7,15 +7,19 @@ writes goes into ``config.out_dir``:
 
 - ``last.pt`` / ``best.pt``: model checkpoints (:func:`graphfit.nn.save_checkpoint`), the latest
   and the one with the lowest validation RMSE; ``GraphFit.from_checkpoint`` loads either.
+- ``average.pt``: with ``weight_average_decay``, the running average of the weights
+  (:class:`~graphfit.training.averaging.WeightAverage`), written with every checkpoint.
 - ``last_state.pt``: what ``train(config, resume=...)`` needs to continue exactly (weights,
   optimizer, scheduler, sampler generator, counters), readable with ``weights_only=True``.
 - ``train_log.csv``: one row per step (loss terms, lr, seconds).
 - ``config.json``: the :class:`TrainConfig` of the run.
 
 The modules: :mod:`~graphfit.training.config` (the config, TOML files, overrides),
-:mod:`~graphfit.training.step` (one step, validation) and :mod:`~graphfit.training.loop` (the
-run). The patch sampler and the dataset preparation a run trains on belong to the data layer
-(:mod:`graphfit.data.sampler`, :mod:`graphfit.data.prepare`) and are re-exported here.
+:mod:`~graphfit.training.step` (one step, validation), :mod:`~graphfit.training.averaging` (the
+weights' running average), :mod:`~graphfit.training.records` (the step log, atomic writes) and
+:mod:`~graphfit.training.loop` (the run). The patch sampler and the dataset preparation a run
+trains on belong to the data layer (:mod:`graphfit.data.sampler`, :mod:`graphfit.data.prepare`)
+and are re-exported here.
 
 Example:
     >>> info = prepare_dataset("meshes/", "data/pcpnet", ["bull", "hand"])  # doctest: +SKIP
@@ -30,6 +34,7 @@ from graphfit.data.prepare import (
     write_split_lists,
 )
 from graphfit.data.sampler import PatchBatch, PatchSampler
+from graphfit.training.averaging import WeightAverage
 from graphfit.training.config import (
     LR_SCHEDULES,
     MODEL_PRESETS,
@@ -41,6 +46,7 @@ from graphfit.training.config import (
     parse_overrides,
 )
 from graphfit.training.loop import (
+    AVERAGE_CHECKPOINT,
     BEST_CHECKPOINT,
     CONFIG_FILE,
     LAST_CHECKPOINT,
@@ -53,6 +59,7 @@ from graphfit.training.loop import (
 from graphfit.training.step import training_step, validate
 
 __all__ = [
+    "AVERAGE_CHECKPOINT",
     "BEST_CHECKPOINT",
     "CONFIG_FILE",
     "LAST_CHECKPOINT",
@@ -68,6 +75,7 @@ __all__ = [
     "PatchSampler",
     "RunLength",
     "TrainConfig",
+    "WeightAverage",
     "apply_overrides",
     "load_train_config",
     "parse_overrides",

@@ -62,6 +62,7 @@ RUN_CONTROL_FIELDS = (
     "max_steps",
     "precision",
     "compile",
+    "weight_average_decay",
 )
 
 #: Learning-rate schedules: "step" (x lr_gamma at each of lr_milestones) or "cosine" (cosine
@@ -133,6 +134,12 @@ def _parse_interval(name: str, value: Any) -> Interval:
 def _check_optional(name: str, value: Any, check) -> None:
     if value is not None:
         check(_OWNER, name, value)
+
+
+def _check_decay(owner: str, name: str, value: Any) -> None:
+    check_float(owner, name, value, positive=False)
+    if value >= 1:
+        raise ValueError(f"{owner}: expected {name} in [0, 1), got {name}={value}")
 
 
 def _check_text(name: str, value: Any) -> str:
@@ -267,6 +274,14 @@ class TrainConfig(SerializableConfig):
             stops after the current step, validates and checkpoints. None: no limit.
         max_steps: stop (validate, checkpoint) once this many steps are done in total, without
             changing the schedule, which still spans ``epochs``. None: run to the end.
+        weight_average_decay: None (the default) or a decay in [0, 1): the run also keeps an
+            exponential moving average of the weights and BatchNorm statistics it trains
+            (:class:`graphfit.training.averaging.WeightAverage`; 0.999 averages about the last
+            1,000 steps), validates it next to them (``average_rmse_deg`` and the rest in the
+            validation history) and writes it as ``average.pt`` with every checkpoint. Training
+            itself is unchanged, so a run may be resumed with averaging turned on, off or to
+            another decay (an average missing from the resumed state starts at the resumed
+            weights).
         init_checkpoint: a checkpoint of :func:`graphfit.nn.save_checkpoint` (e.g. the shipped
             ``graphfit/pretrained/graphfit_small.pt``) whose weights, BatchNorm statistics
             included, replace the random initialisation: the run fine-tunes that model with
@@ -308,6 +323,7 @@ class TrainConfig(SerializableConfig):
     validation_seed: int = 0
     max_hours: float | None = None
     max_steps: int | None = None
+    weight_average_decay: float | None = None
     init_checkpoint: str | None = None
 
     def __post_init__(self) -> None:
@@ -353,6 +369,7 @@ class TrainConfig(SerializableConfig):
             "max_hours", self.max_hours, lambda o, n, v: check_float(o, n, v, positive=True)
         )
         set_field(self, "device", self._checked_device())
+        _check_optional("weight_average_decay", self.weight_average_decay, _check_decay)
         for name in ("checkpoint_every", "validate_every"):
             set_field(self, name, str(_parse_interval(name, getattr(self, name))))
 

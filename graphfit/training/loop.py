@@ -6,13 +6,11 @@ checkpoint it wrote (``last.pt``, small enough to commit and carry to another ma
 from the same weights and point of the schedule with a fresh optimizer.
 """
 
-import csv
 import dataclasses
 import json
 import math
 import os
 import signal
-import subprocess
 import threading
 import time
 import warnings
@@ -32,11 +30,14 @@ from graphfit.nn.model import GraphFit, save_checkpoint
 from graphfit.nn.precision import resolve_precision
 from graphfit.ops import KDTree
 from graphfit.support import auto_patch_sampling
+from graphfit.training.averaging import WeightAverage
 from graphfit.training.config import RUN_CONTROL_FIELDS, Interval, TrainConfig
+from graphfit.training.records import StepLog, git_hash, save_atomic
 from graphfit.training.step import training_step, validate
 from graphfit.validation import check_int
 
 __all__ = [
+    "AVERAGE_CHECKPOINT",
     "BEST_CHECKPOINT",
     "CONFIG_FILE",
     "LAST_CHECKPOINT",
@@ -50,6 +51,7 @@ __all__ = [
 #: Files that :func:`train` writes inside ``out_dir``.
 LAST_CHECKPOINT = "last.pt"
 BEST_CHECKPOINT = "best.pt"
+AVERAGE_CHECKPOINT = "average.pt"  # with weight_average_decay only
 STATE_FILE = "last_state.pt"
 LOG_FILE = "train_log.csv"
 CONFIG_FILE = "config.json"
@@ -72,20 +74,6 @@ _SECONDS_PER_MINUTE = 60.0
 _SECONDS_PER_HOUR = 3600.0
 # Smoothing of the patches/s figure shown in the progress bar (exponential moving average).
 _RATE_SMOOTHING = 0.9
-_GIT_TIMEOUT_S = 5.0
-_LOG_COLUMNS = (
-    "step",
-    "epoch",
-    "lr",
-    "loss",
-    "normal",
-    "consistency",
-    "input_transform",
-    "feature_transform",
-    "seconds",
-)
-# graphfit/training/loop.py -> the folder holding the graphfit package (a git checkout or not).
-_SOURCE_ROOT_DEPTH = 2
 
 
 class RunLength(NamedTuple):
@@ -153,7 +141,8 @@ def train(
 
     Returns:
         ``out_dir / "last.pt"``, the checkpoint of the final weights; ``best.pt`` next to it is
-        the best validated one.
+        the best validated one, ``average.pt`` (with ``weight_average_decay``) the weights'
+        running average.
 
     Raises:
         TypeError: ``config`` is not a TrainConfig.
@@ -294,34 +283,6 @@ def _initial_weights(config: TrainConfig) -> dict[str, Tensor]:
     return initial.state_dict()
 
 
-def _git_hash() -> str | None:
-    """The commit of the source tree graphfit runs from, "-dirty" if modified, else None."""
-    root = Path(__file__).resolve().parents[_SOURCE_ROOT_DEPTH]
-
-    def git(*args: str) -> str:
-        done = subprocess.run(
-            ["git", *args], cwd=root, capture_output=True, text=True, timeout=_GIT_TIMEOUT_S
-        )
-        if done.returncode != 0:
-            raise subprocess.SubprocessError(done.stderr)
-        return done.stdout.strip()
-
-    try:
-        commit = git("rev-parse", "HEAD")
-        dirty = git("status", "--porcelain", "--untracked-files=no")
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return f"{commit}-dirty" if dirty else commit
-
-
-def _save_atomic(path: Path, write) -> None:
-    """Writes ``path`` through ``write(temporary_path)`` and a rename, so that an interruption
-    never leaves a truncated file behind."""
-    temporary = path.with_name(path.name + ".tmp")
-    write(temporary)
-    os.replace(temporary, path)
-
-
 class _InterruptFlag:
     """Turns the first SIGINT (Ctrl-C) into a stop request; a second one interrupts at once.
 
@@ -347,30 +308,6 @@ class _InterruptFlag:
     def __exit__(self, *exc: object) -> None:
         if self._installed:
             signal.signal(signal.SIGINT, self._previous)
-
-
-class _StepLog:
-    """``train_log.csv``: one row per step; on resume, rows after the resumed step are dropped
-    (they came from a run that went on past its last saved state)."""
-
-    def __init__(self, path: Path, resumed_step: int) -> None:
-        rows: list[list[str]] = []
-        if resumed_step > 0 and path.is_file():
-            with path.open(newline="") as file:
-                reader = csv.reader(file)
-                next(reader, None)
-                rows = [row for row in reader if row and int(row[0]) <= resumed_step]
-        self._file = path.open("w", newline="", buffering=1)
-        self._writer = csv.writer(self._file)
-        self._writer.writerow(_LOG_COLUMNS)
-        self._writer.writerows(rows)
-
-    def write(self, step: int, epoch: int, lr: float, terms: dict[str, float], seconds: float):
-        row = [step, epoch, lr, *(terms[name] for name in _LOG_COLUMNS[3:-1]), seconds]
-        self._writer.writerow(row)
-
-    def close(self) -> None:
-        self._file.close()
 
 
 class _Run:
@@ -427,7 +364,12 @@ class _Run:
         self.best_step: int | None = None
         if state is not None:
             self._restore(state)
-        self.git_hash = _git_hash()
+        self.average = None  # a copy of the weights as they are now, resumed or initial
+        if config.weight_average_decay is not None:
+            self.average = WeightAverage(self.model, config.weight_average_decay)
+            if state is not None and "average" in state:
+                self.average.load_state_dict(state["average"])
+        self.git_hash = git_hash()
         self.first_step = self.step  # of this call
         # A run resumed at its end is not validated twice at the same step.
         self.validated_step = self.history[-1]["step"] if self.history else -1
@@ -458,7 +400,7 @@ class _Run:
     def run(self, progress: bool) -> Path:
         self.out_dir.mkdir(parents=True, exist_ok=True)
         (self.out_dir / CONFIG_FILE).write_text(json.dumps(self.config.to_dict(), indent=2))
-        log = _StepLog(self.out_dir / LOG_FILE, self.step)
+        log = StepLog(self.out_dir / LOG_FILE, self.step)
         bar = tqdm(
             total=self.total_steps,
             initial=self.step,
@@ -477,6 +419,8 @@ class _Run:
                     self.trained, self.optimizer, batch, self.config.loss, self.precision
                 )
                 self.scheduler.step()
+                if self.average is not None:
+                    self.average.update(self.model)
                 self.step += 1
                 self.patches_seen += self.config.batch_size
                 seconds = time.perf_counter() - began
@@ -547,12 +491,15 @@ class _Run:
             "elapsed_hours": self.hours_before + self._elapsed_hours(),
             **result,
         }
+        if self.average is not None:
+            averaged = validate(self.average.model, self.validation, self.config.batch_size)
+            entry.update({f"average_{name}": value for name, value in averaged.items()})
         self.history.append(entry)
         self.validated_step = self.step
         if self.best_rmse is None or result["rmse_deg"] < self.best_rmse:
             self.best_rmse, self.best_step = result["rmse_deg"], self.step
             path = self.out_dir / BEST_CHECKPOINT
-            _save_atomic(path, lambda p: save_checkpoint(p, self.model, self._metadata()))
+            save_atomic(path, lambda p: save_checkpoint(p, self.model, self._metadata()))
 
     def _metadata(self) -> dict[str, Any]:
         return {
@@ -588,8 +535,18 @@ class _Run:
             "best_validation_rmse_deg": self.best_rmse,
             "best_step": self.best_step,
         }
-        _save_atomic(
+        save_atomic(
             self.out_dir / LAST_CHECKPOINT, lambda p: save_checkpoint(p, self.model, metadata)
         )
-        _save_atomic(self.out_dir / STATE_FILE, lambda p: torch.save(state, p))
+        if self.average is not None:
+            state["average"] = self.average.state_dict()
+            averaged = {
+                **metadata,
+                "weight_average": {"decay": self.average.decay, "updates": self.average.updates},
+            }
+            save_atomic(
+                self.out_dir / AVERAGE_CHECKPOINT,
+                lambda p: save_checkpoint(p, self.average.model, averaged),
+            )
+        save_atomic(self.out_dir / STATE_FILE, lambda p: torch.save(state, p))
         self.saved_step = self.step
