@@ -36,7 +36,9 @@ echo "data ready at $(( $(date +%s) - start )) s"
 mkdir -p "runs/$CAMPAIGN"
 resume=""
 if [ -f .gpu/run/last_state.pt ]; then
-  cp .gpu/run/last_state.pt .gpu/run/best.pt "runs/$CAMPAIGN/"
+  for name in last_state.pt best.pt; do  # a run has no best.pt until a validation beats its record
+    if [ -f ".gpu/run/$name" ]; then cp ".gpu/run/$name" "runs/$CAMPAIGN/"; fi
+  done
   resume="--resume runs/$CAMPAIGN"
 fi
 # precision=auto: bfloat16 on the GPU (the CPU campaign runs in float32 on its C++ kernel).
@@ -45,6 +47,8 @@ python3 -m graphfit train --config "configs/$CAMPAIGN.toml" $resume --set device
   --set precision=auto --set num_threads=16 --set max_hours="$HOURS" \
   --set checkpoint_every="2 minutes" \
   --quiet 2>&1 | tee "$OUT/train.log"
-cp "runs/$CAMPAIGN/last_state.pt" "runs/$CAMPAIGN/best.pt" "runs/$CAMPAIGN/last.pt" "$OUT/"
+for name in last_state.pt last.pt best.pt average.pt; do  # average.pt: weight_average_decay
+  if [ -f "runs/$CAMPAIGN/$name" ]; then cp "runs/$CAMPAIGN/$name" "$OUT/"; fi
+done
 tail -n 400 "runs/$CAMPAIGN/train_log.csv" > "$OUT/train_log_tail.csv"
 echo "done in $(( $(date +%s) - start )) s"

@@ -21,7 +21,7 @@ for wheel in trimesh plyfile laspy lazrs; do
 done
 cp -r "$MESHES" .gpu/meshes
 echo "$CAMPAIGN" > .gpu/run/campaign
-if [ -f "runs/$CAMPAIGN/last_state.pt" ]; then
-  cp "runs/$CAMPAIGN/last_state.pt" "runs/$CAMPAIGN/best.pt" .gpu/run/
-fi
+for name in last_state.pt best.pt; do  # best.pt only once a validation beat the run's record
+  if [ -f "runs/$CAMPAIGN/$name" ]; then cp "runs/$CAMPAIGN/$name" .gpu/run/; fi
+done
 du -sh .gpu

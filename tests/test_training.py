@@ -201,12 +201,12 @@ TINY_SAMPLING = PatchSampling(32, 32)
         (
             {"weight_average_decay": 1.0},
             ValueError,
-            r"expected weight_average_decay in \[0, 1\), got weight_average_decay=1.0",
+            r"expected a finite weight_average_decay in \[0, 1\), got weight_average_decay=1.0",
         ),
         (
             {"weight_average_decay": -0.5},
             ValueError,
-            "expected a finite weight_average_decay >= 0, got weight_average_decay=-0.5",
+            r"expected a finite weight_average_decay in \[0, 1\), got weight_average_decay=-0.5",
         ),
         ({"weight_average_decay": "0.9"}, TypeError, "expected weight_average_decay to be a"),
         ({"device": "gpu"}, ValueError, "expected a torch device such as 'cpu' or 'cuda', got"),
@@ -862,38 +862,63 @@ def test_resume_refuses_a_checkpoint_no_run_wrote(dataset, tmp_path, tiny_checkp
         train(_config(dataset, tmp_path / "run"), resume=tiny_checkpoint, progress=False)
 
 
-def test_weight_average_is_the_exponential_average_of_weights_and_statistics():
-    """After updates with weights w_1, w_2, w_3 the average is w_1 (the first update copies),
-    then d w_1 + (1 - d) w_2, then d (d w_1 + (1 - d) w_2) + (1 - d) w_3, for the parameters
-    and the BatchNorm statistics; the model it averages is left alone."""
+def test_weight_average_is_a_mean_then_an_exponential_average():
+    """With decay 0.75 (a horizon of 4 steps) the average of w_1 .. w_5 is their plain mean up
+    to w_4, then 0.75 a + 0.25 w_5, for the parameters and the BatchNorm statistics; the integer
+    batch counts are the model's; the model it averages is left alone."""
     decay = 0.75
     model = GraphFit(GraphFitConfig.tiny(), patch_sampling=TINY_SAMPLING)
     floating = {n: t for n, t in model.state_dict().items() if t.is_floating_point()}
-    snapshots = []
+    counts = {n: t for n, t in model.state_dict().items() if not t.is_floating_point()}
+    assert any("running_mean" in name for name in floating)
+    assert counts and all("num_batches_tracked" in name for name in counts)
     average = WeightAverage(model, decay)
-    assert average.updates == 0 and average.model is not model
+    assert (average.updates, average.decay) == (0, decay) and average.model is not model
     generator = torch.Generator().manual_seed(0)
-    for _ in range(3):
+    snapshots = []
+    for update in range(1, 6):
         with torch.no_grad():
             for tensor in floating.values():
                 tensor.copy_(torch.randn(tensor.shape, generator=generator))
+            for tensor in counts.values():
+                tensor.fill_(10 * update)
         snapshots.append({n: t.clone() for n, t in floating.items()})
         average.update(model)
-    assert average.updates == 3
+        if update == 3:
+            for name, tensor in average.model.state_dict().items():
+                if name in floating:
+                    mean = sum(snapshot[name] for snapshot in snapshots) / 3
+                    torch.testing.assert_close(tensor, mean, rtol=1e-5, atol=1e-6)
+    assert average.updates == 5
     averaged = average.model.state_dict()
     assert average.model.patch_sampling == TINY_SAMPLING
-    assert any("running_mean" in name for name in floating)
     for name, tensor in floating.items():
-        first, second, third = (snapshot[name] for snapshot in snapshots)
-        expected = decay * (decay * first + (1 - decay) * second) + (1 - decay) * third
-        torch.testing.assert_close(averaged[name], expected, rtol=1e-6, atol=1e-6)
-        assert torch.equal(tensor, third), name  # the model keeps its own weights
+        mean_of_four = sum(snapshot[name] for snapshot in snapshots[:4]) / 4
+        expected = decay * mean_of_four + (1 - decay) * snapshots[4][name]
+        torch.testing.assert_close(averaged[name], expected, rtol=1e-5, atol=1e-6)
+        assert torch.equal(tensor, snapshots[4][name]), name  # the model keeps its own weights
+    for name in counts:
+        assert averaged[name].item() == 50, name
 
     restored = WeightAverage(model, decay)
     restored.load_state_dict(average.state_dict())
-    assert restored.updates == 3
+    assert restored.updates == 5
     for name, tensor in restored.model.state_dict().items():
         assert torch.equal(tensor, averaged[name]), name
+
+
+@pytest.mark.parametrize(
+    ("decay", "error", "message"),
+    [
+        (1.0, ValueError, r"expected a finite decay in \[0, 1\), got decay=1.0"),
+        (math.nan, ValueError, r"expected a finite decay in \[0, 1\), got decay=nan"),
+        (True, TypeError, "expected decay to be a number, got True"),
+    ],
+)
+def test_weight_average_rejects_a_decay_outside_0_1(decay, error, message):
+    model = GraphFit(GraphFitConfig.tiny(), patch_sampling=TINY_SAMPLING)
+    with pytest.raises(error, match=f"WeightAverage: {message}"):
+        WeightAverage(model, decay)
 
 
 def test_train_writes_and_validates_the_weight_average(dataset, tmp_path):
@@ -913,7 +938,9 @@ def test_train_writes_and_validates_the_weight_average(dataset, tmp_path):
     config = _config(dataset, tmp_path / "half", weight_average_decay=0.5)
     train(config, progress=False)
     written = sorted(p.name for p in (tmp_path / "half").iterdir())
-    assert AVERAGE_CHECKPOINT in written
+    assert written == sorted(
+        [AVERAGE_CHECKPOINT, BEST_CHECKPOINT, "config.json", LAST_CHECKPOINT, STATE_FILE, LOG_FILE]
+    )
     last = torch.load(tmp_path / "half" / LAST_CHECKPOINT, weights_only=True)
     average = torch.load(tmp_path / "half" / AVERAGE_CHECKPOINT, weights_only=True)
     meta = average["metadata"]
@@ -933,8 +960,8 @@ def test_train_writes_and_validates_the_weight_average(dataset, tmp_path):
 
 def test_resume_carries_the_weight_average(dataset, tmp_path):
     """Resumed from last_state.pt the average goes on exactly as in the uninterrupted run; a
-    run resumed with averaging turned on (a state without an average) starts it at the resumed
-    weights and averages the steps after them."""
+    run resumed with averaging turned on (a state without an average) starts a new one, of the
+    steps after the resumed one; average.pt is refused as a resume source."""
     settings = {"patches_per_shape": 8, "weight_average_decay": 0.5}  # 12 steps
     train(_config(dataset, tmp_path / "full", **settings), progress=False)
     train(_config(dataset, tmp_path / "part", max_steps=3, **settings), progress=False)
@@ -960,6 +987,39 @@ def test_resume_carries_the_weight_average(dataset, tmp_path):
     assert not torch.equal(
         a["state_dict"]["head.0.0.weight"], late["state_dict"]["head.0.0.weight"]
     )
+    with pytest.raises(
+        ValueError,
+        match=r"train: cannot resume from .*average.pt: it holds a weight average "
+        r"\(weight_average=\{'decay': 0.5, 'updates': 12\}\), not the weights the run trained; "
+        "resume from last.pt or last_state.pt, or pass it as init_checkpoint",
+    ):
+        train(
+            _config(dataset, tmp_path / "again", **settings),
+            resume=tmp_path / "full" / AVERAGE_CHECKPOINT,
+            progress=False,
+        )
+
+
+def test_resume_from_a_checkpoint_restarts_the_weight_average(dataset, tmp_path):
+    """A carried last.pt holds no average: the run resumed from it averages only its own steps
+    (5 of 12), and turned off the average leaves the earlier average.pt as it was."""
+    settings = {"patches_per_shape": 8, "weight_average_decay": 0.5}
+    train(_config(dataset, tmp_path / "part", max_steps=7, **settings), progress=False)
+    carried = tmp_path / "carried.pt"
+    shutil.copy(tmp_path / "part" / LAST_CHECKPOINT, carried)
+    elsewhere = tmp_path / "elsewhere"
+    train(_config(dataset, elsewhere, **settings), resume=carried, progress=False)
+    average = torch.load(elsewhere / AVERAGE_CHECKPOINT, weights_only=True)["metadata"]
+    assert (average["step"], average["weight_average"]["updates"]) == (12, 5)
+
+    before = (tmp_path / "part" / AVERAGE_CHECKPOINT).read_bytes()
+    train(
+        _config(dataset, tmp_path / "part", patches_per_shape=8),
+        resume=tmp_path / "part",
+        progress=False,
+    )
+    assert (tmp_path / "part" / AVERAGE_CHECKPOINT).read_bytes() == before
+    assert "average" not in torch.load(tmp_path / "part" / STATE_FILE, weights_only=True)
 
 
 def test_train_never_overwrites_a_run(dataset, tmp_path):
@@ -1098,13 +1158,16 @@ def test_cuda_unavailable_is_an_error(dataset, tmp_path):
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_train_on_cuda(dataset, tmp_path):
-    config = _config(dataset, tmp_path / "run", device="cuda")
+    config = _config(dataset, tmp_path / "run", device="cuda", weight_average_decay=0.5)
     path = train(config, progress=False)
     meta = torch.load(path, weights_only=True, map_location="cpu")["metadata"]
     assert meta["device"] == "cuda"
     assert (meta["step"], meta["epoch"], meta["total_steps"]) == (6, 2, 6)  # as on the CPU
-    train(config, resume=tmp_path / "run")
-    assert GraphFit.from_checkpoint(path).config == config.model  # loads on a CPU-only host
+    train(config, resume=tmp_path / "run", progress=False)
+    for name in (LAST_CHECKPOINT, AVERAGE_CHECKPOINT):  # load on a CPU-only host
+        assert GraphFit.from_checkpoint(tmp_path / "run" / name).config == config.model
+    average = torch.load(tmp_path / "run" / AVERAGE_CHECKPOINT, weights_only=True)
+    assert average["metadata"]["weight_average"]["updates"] == 6
 
 
 def test_train_rejects_other_configs():

@@ -3,7 +3,6 @@
 import hashlib
 import os
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +21,7 @@ from graphfit.distributed.runner import (
 from graphfit.distributed.sources import CHUNK_POINTS, open_source
 from graphfit.distributed.tiles import flip_curvatures
 from graphfit.inference import DEFAULT_BATCH_SIZE
+from graphfit.io.atomic import atomic_path
 from graphfit.nn import GraphFit
 from graphfit.orient import check_orientation, orient_normals
 
@@ -268,10 +268,8 @@ def _points_file(points: np.ndarray, folder: Path) -> Path:
     digest = hashlib.sha256(np.ascontiguousarray(points).data).hexdigest()[:_DIGEST_LENGTH]
     path = folder / f"points-{digest}.npy"
     if not path.is_file():
-        handle, temporary = tempfile.mkstemp(dir=folder, suffix=".npy")
-        with os.fdopen(handle, "wb") as file:
-            np.save(file, points)
-        os.replace(temporary, path)
+        with atomic_path(path) as temporary:
+            np.save(temporary, points)
     return path
 
 

@@ -17,9 +17,6 @@ PLY, XYZ/TXT    read whole and written back with everything they held, normals a
 An ``.npy`` output of another format holds x y z nx ny nz (then k1 k2), float64.
 """
 
-import contextlib
-import os
-import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -32,27 +29,12 @@ from graphfit.io import (
     read_point_cloud,
     write_point_cloud,
 )
+from graphfit.io.atomic import atomic_path
 
 __all__ = ["write_output"]
 
 # Columns of the normals and of the curvatures in an NPY output.
 _NORMAL_COLUMNS, _CURVATURE_COLUMNS = 3, 2
-
-
-@contextlib.contextmanager
-def _atomic(path: Path) -> Iterator[Path]:
-    """A temporary path in ``path``'s folder, with its suffix, renamed to ``path`` when the
-    block succeeds and removed when it fails."""
-    handle, temporary = tempfile.mkstemp(
-        dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix
-    )
-    os.close(handle)
-    try:
-        yield Path(temporary)
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
 
 
 def write_output(
@@ -72,7 +54,7 @@ def write_output(
         curvatures: (N, 2) k1 >= k2 to write too, or None.
     """
     extra = 0 if curvatures is None else _CURVATURE_COLUMNS
-    with _atomic(output) as temporary:
+    with atomic_path(output) as temporary:
         if output_format == "npy":
             columns = 3 + _NORMAL_COLUMNS + extra
             chunks = iterate_chunks(source)

@@ -11,9 +11,7 @@ or not, and a rerun skips the done ones.
 
 import functools
 import os
-import tempfile
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -22,6 +20,7 @@ from graphfit.data.patches import PatchSampling
 from graphfit.distributed.sources import Source, read_box
 from graphfit.distributed.tiling import Grid, Tile
 from graphfit.inference import estimate_normals, load_pretrained, patch_sampling
+from graphfit.io.atomic import atomic_path
 from graphfit.nn import GraphFit
 from graphfit.nn.precision import resolve_precision
 from graphfit.ops import KDTree
@@ -182,7 +181,8 @@ def _compute(job: TileJob) -> TileStats:
     if job.mst and len(indices):
         arrays.update(_mst_within(last_region, indices, normals, curvatures, job))
     arrays["stats"] = np.array([len(indices), job.tile.count, region_points, recomputed])
-    _save_atomically(job.result, arrays)
+    with atomic_path(job.result) as temporary:
+        np.savez(temporary, **arrays)
     return TileStats(len(indices), job.tile.count, region_points, recomputed, reused=False)
 
 
@@ -302,19 +302,6 @@ def _mst_within(region, indices, normals, curvatures, job: TileJob) -> dict:
         "sample_positions": sample,
         "sample_points": points[rows][sample],
     }
-
-
-def _save_atomically(path: str, arrays: dict) -> None:
-    """Writes ``arrays`` to ``path`` (npz) through a temporary file in the same folder."""
-    folder = os.path.dirname(path)
-    handle, temporary = tempfile.mkstemp(dir=folder, suffix=".npz.part")
-    try:
-        with os.fdopen(handle, "wb") as file:
-            np.savez(file, **arrays)
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
 
 
 def read_tile_result(path: str) -> dict:

@@ -10,13 +10,14 @@ writes goes into ``config.out_dir``:
 - ``average.pt``: with ``weight_average_decay``, the running average of the weights
   (:class:`~graphfit.training.averaging.WeightAverage`), written with every checkpoint.
 - ``last_state.pt``: what ``train(config, resume=...)`` needs to continue exactly (weights,
-  optimizer, scheduler, sampler generator, counters), readable with ``weights_only=True``.
+  optimizer, scheduler, sampler generator, counters, the weight average), readable with
+  ``weights_only=True``.
 - ``train_log.csv``: one row per step (loss terms, lr, seconds).
 - ``config.json``: the :class:`TrainConfig` of the run.
 
 The modules: :mod:`~graphfit.training.config` (the config, TOML files, overrides),
 :mod:`~graphfit.training.step` (one step, validation), :mod:`~graphfit.training.averaging` (the
-weights' running average), :mod:`~graphfit.training.records` (the step log, atomic writes) and
+weights' running average), :mod:`~graphfit.training.records` (the step log, the source's commit) and
 :mod:`~graphfit.training.loop` (the run). The patch sampler and the dataset preparation a run
 trains on belong to the data layer (:mod:`graphfit.data.sampler`, :mod:`graphfit.data.prepare`)
 and are re-exported here.

@@ -24,6 +24,7 @@ from graphfit.data.prepare import TRAIN_LIST, VALIDATION_LIST
 from graphfit.losses import LossConfig
 from graphfit.nn.config import GraphFitConfig, SerializableConfig
 from graphfit.nn.precision import resolve_precision
+from graphfit.training.averaging import check_decay
 from graphfit.validation import check_bool, check_float, check_int
 
 __all__ = [
@@ -49,8 +50,8 @@ MODEL_PRESETS = {
 }
 _PRESET_KEY = "preset"
 
-#: TrainConfig fields that only steer how a run is executed, not what it computes: a run may be
-#: resumed with other values for these (every other field must match the saved config).
+#: TrainConfig fields that only steer how a run is executed, not the training it computes: a run
+#: may be resumed with other values for these (every other field must match the saved config).
 RUN_CONTROL_FIELDS = (
     "data_root",
     "out_dir",
@@ -134,12 +135,6 @@ def _parse_interval(name: str, value: Any) -> Interval:
 def _check_optional(name: str, value: Any, check) -> None:
     if value is not None:
         check(_OWNER, name, value)
-
-
-def _check_decay(owner: str, name: str, value: Any) -> None:
-    check_float(owner, name, value, positive=False)
-    if value >= 1:
-        raise ValueError(f"{owner}: expected {name} in [0, 1), got {name}={value}")
 
 
 def _check_text(name: str, value: Any) -> str:
@@ -274,14 +269,16 @@ class TrainConfig(SerializableConfig):
             stops after the current step, validates and checkpoints. None: no limit.
         max_steps: stop (validate, checkpoint) once this many steps are done in total, without
             changing the schedule, which still spans ``epochs``. None: run to the end.
-        weight_average_decay: None (the default) or a decay in [0, 1): the run also keeps an
-            exponential moving average of the weights and BatchNorm statistics it trains
+        weight_average_decay: None (the default) or a decay in [0, 1): the run also keeps a
+            running average of the weights and BatchNorm statistics it trains
             (:class:`graphfit.training.averaging.WeightAverage`; 0.999 averages about the last
-            1,000 steps), validates it next to them (``average_rmse_deg`` and the rest in the
-            validation history) and writes it as ``average.pt`` with every checkpoint. Training
-            itself is unchanged, so a run may be resumed with averaging turned on, off or to
-            another decay (an average missing from the resumed state starts at the resumed
-            weights).
+            1,000 steps), validates it next to them (``average_rmse_deg``, ``average_pgp5``,
+            ``average_pgp10`` in the validation history), writes it as ``average.pt`` with every
+            checkpoint and keeps it in ``last_state.pt``. Training itself is unchanged, so a run
+            may be resumed with averaging turned on, off or to another decay. A run resumed from
+            a checkpoint (``last.pt``) or from a state without an average starts a new one with
+            its first step; one resumed with averaging off leaves an earlier ``average.pt`` as
+            it was (its metadata's ``step`` says when it was written).
         init_checkpoint: a checkpoint of :func:`graphfit.nn.save_checkpoint` (e.g. the shipped
             ``graphfit/pretrained/graphfit_small.pt``) whose weights, BatchNorm statistics
             included, replace the random initialisation: the run fine-tunes that model with
@@ -369,7 +366,7 @@ class TrainConfig(SerializableConfig):
             "max_hours", self.max_hours, lambda o, n, v: check_float(o, n, v, positive=True)
         )
         set_field(self, "device", self._checked_device())
-        _check_optional("weight_average_decay", self.weight_average_decay, _check_decay)
+        _check_optional("weight_average_decay", self.weight_average_decay, check_decay)
         for name in ("checkpoint_every", "validate_every"):
             set_field(self, name, str(_parse_interval(name, getattr(self, name))))
 

@@ -26,13 +26,14 @@ from graphfit import __version__ as graphfit_version
 from graphfit.data.patches import PatchSampling
 from graphfit.data.pcpnet import read_shape_list
 from graphfit.data.sampler import PatchSampler, SamplingChoice
+from graphfit.io.atomic import atomic_path
 from graphfit.nn.model import GraphFit, save_checkpoint
 from graphfit.nn.precision import resolve_precision
 from graphfit.ops import KDTree
 from graphfit.support import auto_patch_sampling
 from graphfit.training.averaging import WeightAverage
 from graphfit.training.config import RUN_CONTROL_FIELDS, Interval, TrainConfig
-from graphfit.training.records import StepLog, git_hash, save_atomic
+from graphfit.training.records import StepLog, git_hash
 from graphfit.training.step import training_step, validate
 from graphfit.validation import check_int
 
@@ -57,6 +58,8 @@ LOG_FILE = "train_log.csv"
 CONFIG_FILE = "config.json"
 
 _STATE_FORMAT_VERSION = 1
+# The metadata entry of an average.pt: the decay and the steps averaged.
+_AVERAGE_KEY = "weight_average"
 # What a checkpoint's metadata holds of its run: enough to resume it without last_state.pt.
 _CHECKPOINT_RUN_KEYS = (
     "train_config",
@@ -131,12 +134,14 @@ def train(
         resume: ``last_state.pt`` of an earlier run of the same config (or the folder holding
             it): training continues from its step with the same weights, optimizer and
             scheduler state, sampler generator, validation history and counters. Or a
-            checkpoint that such a run wrote (``last.pt`` or ``best.pt``: a third of the size,
-            what a session commits to carry a run to another machine): its weights, counters,
-            validation history and the schedule's position at its step, with fresh Adam
-            moments and a sampler stream seeded from the config's seed and that step, so the
-            run goes on where it was, though not bit for bit. Only the fields in
-            :data:`RUN_CONTROL_FIELDS` may differ from the saved config.
+            checkpoint that such a run wrote (``last.pt`` or ``best.pt``: a quarter to a third
+            of the size, what a session commits to carry a run to another machine): its
+            weights, counters, validation history and the schedule's position at its step, with
+            fresh Adam moments, a sampler stream seeded from the config's seed and that step
+            and a new weight average (``weight_average_decay``), so the run goes on where it
+            was, though not bit for bit. Not ``average.pt``: its weights were never trained
+            as they are. Only the fields in :data:`RUN_CONTROL_FIELDS` may differ from the
+            saved config.
         progress: show a tqdm progress bar (loss, patches/s, lr).
 
     Returns:
@@ -150,7 +155,8 @@ def train(
             None: runs are never overwritten.
         FileNotFoundError: a missing resume state, list file or shape file.
         ValueError: an unavailable device, a resume state of another config or format, a
-            checkpoint without a run's record (one not written by :func:`train`), data errors
+            checkpoint without a run's record (one not written by :func:`train`) or of a weight
+            average, data errors
             (see :class:`PatchSampler`).
         FloatingPointError: a non-finite loss (the last checkpoint stays as it was).
     """
@@ -245,6 +251,12 @@ def _state_of_checkpoint(checkpoint: dict[str, Any], path: Path) -> dict[str, An
         raise ValueError(
             f"train: cannot resume from {path}: its metadata has no {missing[0]!r}, so no "
             "run wrote it; pass it as init_checkpoint to start a run from its weights"
+        )
+    if _AVERAGE_KEY in metadata:
+        raise ValueError(
+            f"train: cannot resume from {path}: it holds a weight average "
+            f"({_AVERAGE_KEY}={metadata[_AVERAGE_KEY]}), not the weights the run trained; "
+            f"resume from {LAST_CHECKPOINT} or {STATE_FILE}, or pass it as init_checkpoint"
         )
     return {
         "format_version": _STATE_FORMAT_VERSION,
@@ -364,7 +376,9 @@ class _Run:
         self.best_step: int | None = None
         if state is not None:
             self._restore(state)
-        self.average = None  # a copy of the weights as they are now, resumed or initial
+        # Made after _restore: the average starts as a copy of the resumed weights (or takes
+        # the resumed average), whose first update then replaces it.
+        self.average: WeightAverage | None = None
         if config.weight_average_decay is not None:
             self.average = WeightAverage(self.model, config.weight_average_decay)
             if state is not None and "average" in state:
@@ -492,14 +506,13 @@ class _Run:
             **result,
         }
         if self.average is not None:
-            averaged = validate(self.average.model, self.validation, self.config.batch_size)
-            entry.update({f"average_{name}": value for name, value in averaged.items()})
+            average_result = validate(self.average.model, self.validation, self.config.batch_size)
+            entry.update({f"average_{name}": value for name, value in average_result.items()})
         self.history.append(entry)
         self.validated_step = self.step
         if self.best_rmse is None or result["rmse_deg"] < self.best_rmse:
             self.best_rmse, self.best_step = result["rmse_deg"], self.step
-            path = self.out_dir / BEST_CHECKPOINT
-            save_atomic(path, lambda p: save_checkpoint(p, self.model, self._metadata()))
+            _write_checkpoint(self.out_dir / BEST_CHECKPOINT, self.model, self._metadata())
 
     def _metadata(self) -> dict[str, Any]:
         return {
@@ -535,18 +548,24 @@ class _Run:
             "best_validation_rmse_deg": self.best_rmse,
             "best_step": self.best_step,
         }
-        save_atomic(
-            self.out_dir / LAST_CHECKPOINT, lambda p: save_checkpoint(p, self.model, metadata)
-        )
+        _write_checkpoint(self.out_dir / LAST_CHECKPOINT, self.model, metadata)
         if self.average is not None:
             state["average"] = self.average.state_dict()
-            averaged = {
+            # The run's record, the trained weights' scores in it (rmse_deg, best_step) included,
+            # and what the average is.
+            average_metadata = {
                 **metadata,
-                "weight_average": {"decay": self.average.decay, "updates": self.average.updates},
+                _AVERAGE_KEY: {"decay": self.average.decay, "updates": self.average.updates},
             }
-            save_atomic(
-                self.out_dir / AVERAGE_CHECKPOINT,
-                lambda p: save_checkpoint(p, self.average.model, averaged),
+            _write_checkpoint(
+                self.out_dir / AVERAGE_CHECKPOINT, self.average.model, average_metadata
             )
-        save_atomic(self.out_dir / STATE_FILE, lambda p: torch.save(state, p))
+        with atomic_path(self.out_dir / STATE_FILE) as temporary:
+            torch.save(state, temporary)
         self.saved_step = self.step
+
+
+def _write_checkpoint(path: Path, model: GraphFit, metadata: dict[str, Any]) -> None:
+    """:func:`save_checkpoint`, replacing ``path`` atomically (never a truncated file)."""
+    with atomic_path(path) as temporary:
+        save_checkpoint(temporary, model, metadata)

@@ -1,13 +1,11 @@
-"""What a training run writes besides its weights: the step log, files replaced atomically and
-the commit of the source it ran from."""
+"""What a training run records besides its weights: the step log and the commit of the source it
+ran from."""
 
 import csv
-import os
 import subprocess
-from collections.abc import Callable
 from pathlib import Path
 
-__all__ = ["LOG_COLUMNS", "StepLog", "git_hash", "save_atomic"]
+__all__ = ["LOG_COLUMNS", "StepLog", "git_hash"]
 
 #: The columns of ``train_log.csv``: the step, its epoch and learning rate, the loss and its
 #: terms (:func:`graphfit.losses.graphfit_loss`), the step's wall-clock seconds.
@@ -47,14 +45,6 @@ def git_hash() -> str | None:
     return f"{commit}-dirty" if dirty else commit
 
 
-def save_atomic(path: Path, write: Callable[[Path], object]) -> None:
-    """Writes ``path`` through ``write(temporary_path)`` and a rename, so that an interruption
-    never leaves a truncated file behind."""
-    temporary = path.with_name(path.name + ".tmp")
-    write(temporary)
-    os.replace(temporary, path)
-
-
 class StepLog:
     """``train_log.csv``: one row per step; on resume, rows after the resumed step are dropped
     (they came from a run that went on past its last saved state)."""
@@ -71,7 +61,9 @@ class StepLog:
         self._writer.writerow(LOG_COLUMNS)
         self._writer.writerows(rows)
 
-    def write(self, step: int, epoch: int, lr: float, terms: dict[str, float], seconds: float):
+    def write(
+        self, step: int, epoch: int, lr: float, terms: dict[str, float], seconds: float
+    ) -> None:
         row = [step, epoch, lr, *(terms[name] for name in LOG_COLUMNS[3:-1]), seconds]
         self._writer.writerow(row)
 
