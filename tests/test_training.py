@@ -746,6 +746,17 @@ def test_train_with_wide_support_when_noisy(dataset, tmp_path, monkeypatch):
     assert recomputed == pytest.approx(meta["best_validation_rmse_deg"], rel=1e-6)
 
 
+def test_the_final_validation_reaches_the_checkpoints(dataset, tmp_path):
+    """A run whose last step was checkpointed in the loop and not validated there validates it
+    at the end, and writes the checkpoints again with that validation."""
+    config = _config(dataset, tmp_path / "run", checkpoint_every=1, validate_every=100, max_steps=4)
+    train(config, progress=False)
+    last = torch.load(tmp_path / "run" / LAST_CHECKPOINT, weights_only=True)["metadata"]
+    state = torch.load(tmp_path / "run" / STATE_FILE, weights_only=True)
+    assert [entry["step"] for entry in last["validation_history"]] == [4]
+    assert [entry["step"] for entry in state["validation_history"]] == [4]
+
+
 def test_train_is_deterministic(dataset, tmp_path):
     train(_config(dataset, tmp_path / "a"), progress=False)
     train(_config(dataset, tmp_path / "b"), progress=False)

@@ -462,9 +462,12 @@ class _Run:
         finally:
             bar.close()
             log.close()
-        if self.validated_step != self.step:
+        # The last step is validated and saved, the checkpoint holding that validation even where
+        # the loop had saved it already.
+        final_validation = self.validated_step != self.step
+        if final_validation:
             self._validate()
-        if self.saved_step != self.step:
+        if final_validation or self.saved_step != self.step:
             self._save()
         return self.out_dir / LAST_CHECKPOINT
 
