@@ -156,8 +156,7 @@ def train(
         FileNotFoundError: a missing resume state, list file or shape file.
         ValueError: an unavailable device, a resume state of another config or format, a
             checkpoint without a run's record (one not written by :func:`train`) or of a weight
-            average, data errors
-            (see :class:`PatchSampler`).
+            average, data errors (see :class:`PatchSampler`).
         FloatingPointError: a non-finite loss (the last checkpoint stays as it was).
     """
     if not isinstance(config, TrainConfig):
