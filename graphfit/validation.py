@@ -45,14 +45,31 @@ def check_int(owner: str, name: str, value: Any, minimum: int) -> None:
         raise ValueError(f"{owner}: expected {name} >= {minimum}, got {name}={value}")
 
 
-def check_float(owner: str, name: str, value: Any, *, positive: bool) -> None:
-    """Raises TypeError unless ``value`` is a real number, ValueError unless it is finite and
-    > 0 (``positive``) or >= 0."""
+def check_float(
+    owner: str,
+    name: str,
+    value: Any,
+    *,
+    positive: bool,
+    below: float | None = None,
+    at_most: float | None = None,
+) -> None:
+    """Raises TypeError unless ``value`` is a real number, ValueError unless it is finite, > 0
+    (``positive``) or >= 0, and, where given, < ``below`` or <= ``at_most``; the message gives
+    the whole range, e.g. ``"expected a finite decay in [0, 1), got decay=1.5"``."""
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise TypeError(f"{owner}: expected {name} to be a number, got {value!r}")
-    bound_ok = value > 0 if positive else value >= 0
-    if not (math.isfinite(value) and bound_ok):
+    in_range = math.isfinite(value) and (value > 0 if positive else value >= 0)
+    lower = "(0" if positive else "[0"
+    if below is not None:
+        in_range = in_range and value < below
+        relation = f"in {lower}, {below:g})"
+    elif at_most is not None:
+        in_range = in_range and value <= at_most
+        relation = f"in {lower}, {at_most:g}]"
+    else:
         relation = "> 0" if positive else ">= 0"
+    if not in_range:
         raise ValueError(f"{owner}: expected a finite {name} {relation}, got {name}={value}")
 
 

@@ -185,8 +185,16 @@ TINY_SAMPLING = PatchSampling(32, 32)
         ({"seed": -1}, ValueError, "expected seed >= 0, got seed=-1"),
         ({"validation_seed": True}, TypeError, "expected validation_seed to be an int"),
         ({"learning_rate": 0.0}, ValueError, "expected a finite learning_rate > 0, got .*=0.0"),
-        ({"lr_gamma": 2.0}, ValueError, "expected lr_gamma <= 1, got lr_gamma=2.0"),
-        ({"lr_gamma": math.nan}, ValueError, "expected a finite lr_gamma > 0"),
+        (
+            {"lr_gamma": 2.0},
+            ValueError,
+            r"expected a finite lr_gamma in \(0, 1\], got lr_gamma=2.0",
+        ),
+        (
+            {"lr_gamma": math.nan},
+            ValueError,
+            r"expected a finite lr_gamma in \(0, 1\], got lr_gamma=nan",
+        ),
         ({"lr_milestones": (0.8, 0.5)}, ValueError, "expected strictly increasing lr_milestones"),
         (
             {"lr_milestones": (0.5, 1.0)},

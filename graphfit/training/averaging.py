@@ -8,7 +8,6 @@ statistics alike (``use_buffers=True``), so that the averaged network runs with 
 about its own weights.
 """
 
-import math
 from typing import Any
 
 import torch
@@ -16,16 +15,14 @@ from torch import Tensor
 from torch.optim.swa_utils import AveragedModel
 
 from graphfit.nn.model import GraphFit
+from graphfit.validation import check_float
 
 __all__ = ["WeightAverage", "check_decay"]
 
 
 def check_decay(owner: str, name: str, value: Any) -> None:
     """Raises TypeError unless ``value`` is a real number, ValueError unless it is in [0, 1)."""
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise TypeError(f"{owner}: expected {name} to be a number, got {value!r}")
-    if not (math.isfinite(value) and 0 <= value < 1):
-        raise ValueError(f"{owner}: expected a finite {name} in [0, 1), got {name}={value}")
+    check_float(owner, name, value, positive=False, below=1)
 
 
 class WeightAverage:

@@ -345,9 +345,7 @@ class TrainConfig(SerializableConfig):
         for name in ("seed", "validation_seed"):
             check_int(_OWNER, name, getattr(self, name), 0)
         check_float(_OWNER, "learning_rate", self.learning_rate, positive=True)
-        check_float(_OWNER, "lr_gamma", self.lr_gamma, positive=True)
-        if self.lr_gamma > 1:
-            raise ValueError(f"{_OWNER}: expected lr_gamma <= 1, got lr_gamma={self.lr_gamma}")
+        check_float(_OWNER, "lr_gamma", self.lr_gamma, positive=True, at_most=1)
         set_field(self, "lr_milestones", self._checked_milestones())
         if self.lr_schedule not in LR_SCHEDULES:
             raise ValueError(
