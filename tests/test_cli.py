@@ -20,6 +20,7 @@ import graphfit.cli.estimate
 import graphfit.cli.evaluate
 import graphfit.io.npy
 from graphfit.cli import main
+from graphfit.data import SETTINGS
 from graphfit.evaluation import PCPNET_SUFFIXES, evaluate, setting_of_shape
 from graphfit.evaluation_report import EvaluationReport
 from graphfit.inference import DEFAULT_BATCH_SIZE, estimate_normals
@@ -246,6 +247,29 @@ def test_version_and_plain_help(capsys):
     assert "``" not in help_text and ":func:" not in help_text
     assert main(["--help"]) == 0
     assert "``" not in capsys.readouterr().out
+
+
+def test_prepare_data_writes_the_dataset_and_its_summary(tmp_path, capsys):
+    meshes = tmp_path / "meshes"
+    meshes.mkdir()
+    for name, mesh in {
+        "ball": trimesh.creation.icosphere(subdivisions=2),
+        "brick": trimesh.creation.box(),
+    }.items():
+        mesh.export(meshes / f"{name}.off")
+    common = ["prepare-data", str(meshes), "--validation", "brick", "--count", "400"]
+    assert main([*common, str(tmp_path / "loud"), "--eval-count", "50"]) == 0
+    assert capsys.readouterr().out == (
+        f"wrote 6 training and 6 validation shapes to {tmp_path / 'loud'}\n"
+    )
+    assert (tmp_path / "loud" / "validation.txt").read_text().split() == [
+        f"brick_{setting}" for setting in SETTINGS
+    ]
+    assert main([*common, str(tmp_path / "quiet"), "--eval-count", "50", "-q"]) == 0
+    assert capsys.readouterr().out == ""
+    assert (tmp_path / "quiet" / "train.txt").read_text().split() == [
+        f"ball_{setting}" for setting in SETTINGS
+    ]
 
 
 def test_many_inputs_and_folders(tmp_path, tiny_checkpoint, sphere_points, capsys):

@@ -362,6 +362,42 @@ def test_checkpoint_errors(tmp_path):
     checkpoint = save_checkpoint(tmp_path / "model.pt", model)
     with pytest.raises(ValueError, match=r"expected the keys \['config', 'format_version'"):
         GraphFit.from_checkpoint({"state_dict": checkpoint["state_dict"]})
+    lacking = dict(checkpoint, state_dict=dict(list(checkpoint["state_dict"].items())[1:]))
+    first_key = next(iter(checkpoint["state_dict"]))
+    with pytest.raises(
+        ValueError,
+        match=r"^GraphFit.from_checkpoint: weights that do not fit its config's model: "
+        rf"Error\(s\) in loading state_dict for GraphFit: Missing key\(s\) in state_dict: "
+        rf'"{re.escape(first_key)}"',
+    ):
+        GraphFit.from_checkpoint(lacking)
+
+
+def test_checkpoint_file_errors_name_the_file(tmp_path):
+    path = tmp_path / "model.pt"
+    with pytest.raises(FileNotFoundError, match="^GraphFit.from_checkpoint: no such checkpoint: "):
+        GraphFit.from_checkpoint(path)
+    checkpoint = save_checkpoint(path, GraphFit(TINY))
+    whole = path.read_bytes()
+    path.write_bytes(whole[: len(whole) // 2])
+    unreadable = (
+        rf"^GraphFit.from_checkpoint: not a graphfit checkpoint: {re.escape(str(path))} "
+        r"\(torch.load cannot read it: \w+; a truncated file, or not one that graphfit saved\)$"
+    )
+    with pytest.raises(ValueError, match=unreadable):
+        GraphFit.from_checkpoint(path)
+    torch.save(torch.zeros(3), path)
+    with pytest.raises(
+        ValueError, match=r"not a graphfit checkpoint: .*model\.pt \(it holds a Tensor"
+    ):
+        GraphFit.from_checkpoint(path)
+    torch.save(dict(checkpoint, format_version=7), path)
+    with pytest.raises(
+        ValueError,
+        match=rf"^GraphFit.from_checkpoint: not a usable graphfit checkpoint: {re.escape(str(path))} "
+        r"\(expected format_version in \(1, 2\), got 7\)$",
+    ):
+        GraphFit.from_checkpoint(path)
 
 
 # --- training -------------------------------------------------------------------------------

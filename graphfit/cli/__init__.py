@@ -57,10 +57,11 @@ def _prepare_data(args: argparse.Namespace) -> int:
         eval_count=args.eval_count,
         seed=args.seed,
     )
-    print(
-        f"wrote {len(summary['train_shapes'])} training and "
-        f"{len(summary['validation_shapes'])} validation shapes to {args.out}"
-    )
+    if not args.quiet:
+        print(
+            f"wrote {len(summary['train_shapes'])} training and "
+            f"{len(summary['validation_shapes'])} validation shapes to {args.out}"
+        )
     return 0
 
 

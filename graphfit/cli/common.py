@@ -2,9 +2,6 @@
 
 import argparse
 import os
-from pathlib import Path
-
-import torch
 
 from graphfit.inference import PATCH_NEIGHBOR_CHOICES, load_pretrained
 from graphfit.network_passes import ALL_SUPPORT_PASSES, DEFAULT_FRAME_FLIPS, FRAME_FLIP_COUNTS
@@ -27,36 +24,9 @@ FORMATTER = argparse.RawDescriptionHelpFormatter
 
 
 def load_model(checkpoint: str | os.PathLike[str] | None) -> GraphFit:
-    """The shipped model (None) or the GraphFit model of a checkpoint file.
-
-    Raises:
-        FileNotFoundError: no such file.
-        ValueError: a file that is not a graphfit checkpoint (truncated, random, another
-            program's), or one whose weights do not fit its model (naming the keys).
-    """
-    if checkpoint is None:
-        return load_pretrained()
-    path = Path(checkpoint)
-    if not path.is_file():
-        raise FileNotFoundError(f"no such checkpoint: {path}")
-    try:
-        contents = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as error:  # noqa: BLE001  (torch.load raises many kinds on a bad file)
-        # torch's own message advises weights_only=False, which would run the file's code.
-        raise ValueError(
-            f"not a graphfit checkpoint: {path} (torch.load cannot read it: "
-            f"{type(error).__name__}; a truncated file, or not one that graphfit saved)"
-        ) from None
-    if not isinstance(contents, dict):
-        raise ValueError(
-            f"not a graphfit checkpoint: {path} (it holds a {type(contents).__name__}, not the "
-            "dict that graphfit saves)"
-        )
-    try:
-        return GraphFit.from_checkpoint(contents)
-    except (RuntimeError, ValueError, KeyError, TypeError) as error:
-        detail = " ".join(str(error).split())  # load_state_dict lists the keys on later lines
-        raise ValueError(f"not a usable graphfit checkpoint: {path} ({detail})") from None
+    """The shipped model (None) or the GraphFit model of a checkpoint file, with the errors of
+    :meth:`GraphFit.from_checkpoint` (FileNotFoundError, ValueError: naming the file)."""
+    return load_pretrained() if checkpoint is None else GraphFit.from_checkpoint(checkpoint)
 
 
 def count_argument(text: str) -> int:

@@ -4,6 +4,7 @@ Representation for Point Cloud Normal Estimation", ECCV 2022) and its checkpoint
 import contextlib
 import copy
 import os
+from pathlib import Path
 from typing import Any, NamedTuple, Self
 
 import torch
@@ -318,17 +319,31 @@ class GraphFit(nn.Module):
             ``use_reference_ops``) gives the sampling of those fields and drops the switch.
 
         Raises:
-            ValueError: for a dict that is not a graphfit checkpoint or has another format
-                version; the config's own errors for an invalid config or sampling.
+            FileNotFoundError: ``checkpoint`` is a path to no file.
+            ValueError: for a file that is not a graphfit checkpoint (truncated, random, another
+                program's) and for a dict that is not one, has another format version, an
+                invalid config or sampling, or weights that do not fit its config's model
+                (naming the keys); the messages of a file name it.
         """
-        if not isinstance(checkpoint, dict):
-            checkpoint = torch.load(checkpoint, map_location=map_location, weights_only=True)
+        owner = "GraphFit.from_checkpoint"
+        if isinstance(checkpoint, dict):
+            return cls._from_contents(checkpoint, owner)
+        path = Path(checkpoint)
+        contents = _read_checkpoint(path, map_location, owner)
+        try:
+            return cls._from_contents(contents, owner)
+        except (KeyError, TypeError, ValueError) as error:
+            detail = " ".join(str(error).removeprefix(f"{owner}: ").split())
+            message = f"{owner}: not a usable graphfit checkpoint: {path} ({detail})"
+            raise ValueError(message) from None
+
+    @classmethod
+    def _from_contents(cls, checkpoint: dict[str, Any], owner: str) -> Self:
+        """The model of a loaded checkpoint dict (see :meth:`from_checkpoint`)."""
         if not _CHECKPOINT_KEYS <= set(checkpoint):
             raise ValueError(
-                f"GraphFit.from_checkpoint: expected the keys {sorted(_CHECKPOINT_KEYS)}, "
-                f"got {sorted(checkpoint)}"
+                f"{owner}: expected the keys {sorted(_CHECKPOINT_KEYS)}, got {sorted(checkpoint)}"
             )
-        owner = "GraphFit.from_checkpoint"
         version = checkpoint["format_version"]
         if version not in _READABLE_FORMAT_VERSIONS:
             raise ValueError(
@@ -339,8 +354,35 @@ class GraphFit(nn.Module):
         if isinstance(metadata, dict) and SAMPLING_KEY in metadata:
             sampling = PatchSampling.from_dict(metadata[SAMPLING_KEY], owner)
         model = cls(GraphFitConfig.from_dict(architecture), patch_sampling=sampling)
-        model.load_state_dict(checkpoint["state_dict"])
+        try:
+            model.load_state_dict(checkpoint["state_dict"])
+        except RuntimeError as error:  # load_state_dict lists the keys on later lines
+            detail = " ".join(str(error).split())
+            message = f"{owner}: weights that do not fit its config's model: {detail}"
+            raise ValueError(message) from None
         return model.eval()
+
+
+def _read_checkpoint(
+    path: Path, map_location: str | torch.device | None, owner: str
+) -> dict[str, Any]:
+    """The dict a checkpoint file holds, or an error that names the file and what it holds."""
+    if not path.is_file():
+        raise FileNotFoundError(f"{owner}: no such checkpoint: {path}")
+    try:
+        contents = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as error:  # noqa: BLE001  (torch.load raises many kinds on a bad file)
+        # torch's own message advises weights_only=False, which would run the file's code.
+        raise ValueError(
+            f"{owner}: not a graphfit checkpoint: {path} (torch.load cannot read it: "
+            f"{type(error).__name__}; a truncated file, or not one that graphfit saved)"
+        ) from None
+    if not isinstance(contents, dict):
+        raise ValueError(
+            f"{owner}: not a graphfit checkpoint: {path} (it holds a {type(contents).__name__}, "
+            "not the dict that graphfit saves)"
+        )
+    return contents
 
 
 def _without_autocast(device: torch.device) -> contextlib.AbstractContextManager:
