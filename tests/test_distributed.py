@@ -610,6 +610,23 @@ def test_file_errors(client, tmp_path):
         gd.estimate_cloud([tmp_path / "a.npy"], client=client, tile_points=2.5)
 
 
+@pytest.mark.parametrize("extension", [".csv", ".xyz", ".ply", ".npy"])
+def test_sources_read_every_format_of_the_single_call_with_whole_file_or_mapped_reads(
+    tmp_path, extension
+):
+    from graphfit.distributed.sources import iterate_chunks
+    from graphfit.io import PointCloud, write_point_cloud
+
+    path = tmp_path / f"cloud{extension}"
+    write_point_cloud(path, PointCloud(ARRAY))
+    source = open_source(path)
+    assert (source.kind, source.count) == ("npy" if extension == ".npy" else "whole", len(ARRAY))
+    np.testing.assert_allclose(source.lower, ARRAY.min(0), rtol=0, atol=1e-6)
+    np.testing.assert_allclose(source.upper, ARRAY.max(0), rtol=0, atol=1e-6)
+    read = np.concatenate([points for _, points in iterate_chunks(source)])
+    np.testing.assert_allclose(read, ARRAY, rtol=0, atol=1e-6)
+
+
 def test_source_errors(tmp_path):
     with pytest.raises(
         ValueError,

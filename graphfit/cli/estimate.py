@@ -26,8 +26,8 @@ from graphfit.cli.common import (
 from graphfit.data.patches import PatchSampling
 from graphfit.inference import DEFAULT_BATCH_SIZE, estimate_normals, patch_sampling
 from graphfit.io import (
+    COLUMN_NAMED_EXTENSIONS,
     SUPPORTED_EXTENSIONS,
-    TEXT_EXTENSIONS,
     WRITABLE_EXTENSIONS,
     PointCloud,
     check_output_path,
@@ -54,8 +54,6 @@ __all__ = [
 OUTPUT_SUFFIX = "_normals"
 # Inputs whose own format cannot be written (meshes, E57, PCD) are written as PLY.
 _FALLBACK_EXTENSION = ".ply"
-# Inputs whose columns --columns may name.
-_UNNAMED_COLUMNS = (*TEXT_EXTENSIONS, ".npy")
 # numpy dtype kinds of a column that holds numbers (signed, unsigned, float).
 _NUMERIC_KINDS = "iuf"
 
@@ -329,7 +327,7 @@ def _check_estimate_arguments(args: argparse.Namespace) -> None:
 
 def _check_columns(columns: list[str] | None, sources: Sequence[Path]) -> None:
     """--columns only for inputs whose columns may have no names (folders expanded first)."""
-    others = [source for source in sources if source.suffix.lower() not in _UNNAMED_COLUMNS]
+    others = [source for source in sources if source.suffix.lower() not in COLUMN_NAMED_EXTENSIONS]
     if columns is not None and others:
         raise ValueError(
             f"--columns names the columns of text and .npy files only, got {others[0]}"

@@ -22,6 +22,7 @@ from graphfit.distributed.runner import (
 )
 from graphfit.distributed.sources import open_source
 from graphfit.inference import DEFAULT_BATCH_SIZE
+from graphfit.io import LAS_EXTENSIONS
 
 __all__ = ["OUTPUT_FORMATS", "estimate_file_pairs", "estimate_files"]
 
@@ -154,9 +155,8 @@ def estimate_file_pairs(
 
 def _output_format(source: Path, target: Path, owner: str) -> str:
     """ "same" or "npy" for writing ``target`` from ``source``."""
-    las = (".las", ".laz")
     same = source.suffix.lower() == target.suffix.lower() or (
-        source.suffix.lower() in las and target.suffix.lower() in las
+        source.suffix.lower() in LAS_EXTENSIONS and target.suffix.lower() in LAS_EXTENSIONS
     )
     if same:
         return "same"

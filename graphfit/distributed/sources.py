@@ -1,7 +1,7 @@
 """Point sources that tiles read their own points from, chunk by chunk, without loading a file.
 
 A :class:`Source` is one file: LAS/LAZ read with laspy's chunked reader, NPY memory-mapped, PLY
-and text XYZ read whole through :func:`graphfit.io.read_point_cloud` (those formats have no
+and text (.xyz, .txt, .pts, .csv) read whole through :func:`graphfit.io.read_point_cloud` (those formats have no
 random access; a worker keeps the last one it read). Sources are small picklable descriptions
 (a path and a kind), so that what travels to a worker is the path, never the points.
 """
@@ -14,13 +14,15 @@ from pathlib import Path
 
 import numpy as np
 
+from graphfit.io import LAS_EXTENSIONS, TEXT_EXTENSIONS, read_point_cloud
+
 __all__ = ["CHUNK_POINTS", "Box", "Source", "open_source", "read_box"]
 
 #: Points per chunk of every chunked read (24 bytes each as float64 coordinates: 48 MB).
 CHUNK_POINTS = 2_000_000
 
-_LAS_SUFFIXES = (".las", ".laz")
-_WHOLE_FILE_SUFFIXES = (".ply", ".xyz", ".txt", ".pts")
+# Formats without random access, read whole.
+_WHOLE_FILE_SUFFIXES = (".ply", *TEXT_EXTENSIONS)
 # Sources are named in the messages of the package's public functions.
 _OWNER = "graphfit.distributed"
 
@@ -75,17 +77,17 @@ def open_source(path: str | os.PathLike[str]) -> Source:
     """
     path = Path(path).absolute()
     suffix = path.suffix.lower()
-    if suffix not in (*_LAS_SUFFIXES, ".npy", *_WHOLE_FILE_SUFFIXES):
+    if suffix not in (*LAS_EXTENSIONS, ".npy", *_WHOLE_FILE_SUFFIXES):
         raise ValueError(
             f"{_OWNER}: unsupported point cloud format {path.suffix!r} of {path}; expected one of "
-            f"{', '.join((*_LAS_SUFFIXES, '.npy', *_WHOLE_FILE_SUFFIXES))}"
+            f"{', '.join((*LAS_EXTENSIONS, '.npy', *_WHOLE_FILE_SUFFIXES))}"
         )
     if not path.is_file():
         raise FileNotFoundError(f"{_OWNER}: no such point cloud file: {path}")
     stat = path.stat()
     signature = (stat.st_size, stat.st_mtime_ns)
     try:
-        if suffix in _LAS_SUFFIXES:
+        if suffix in LAS_EXTENSIONS:
             import laspy
 
             with laspy.open(str(path)) as reader:
@@ -168,8 +170,6 @@ def _chunks(source: Source) -> Iterator[tuple[int, np.ndarray]]:
 def _whole_file(path: str, signature: tuple[int, int]) -> np.ndarray:
     """The points of a PLY or text file; the last one read stays cached, keyed by its
     signature, because every tile of such a file reads all of it."""
-    from graphfit.io import read_point_cloud
-
     return np.ascontiguousarray(read_point_cloud(path).points, dtype=np.float64)
 
 

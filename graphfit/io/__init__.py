@@ -31,15 +31,23 @@ import numpy as np
 
 from graphfit.io.atomic import atomic_path
 from graphfit.io.cloud import CURVATURE_NAMES, NORMAL_NAMES, PointCloud, check_estimates
-from graphfit.io.las import LAS_CURVATURE_NAMES, LAS_NORMAL_NAMES, read_las, write_las
+from graphfit.io.las import (
+    LAS_CURVATURE_NAMES,
+    LAS_EXTENSIONS,
+    LAS_NORMAL_NAMES,
+    read_las,
+    write_las,
+)
 from graphfit.io.mesh import MESH_EXTENSIONS, read_e57, read_mesh, read_pcd
 from graphfit.io.npy import read_npy, write_npy
 from graphfit.io.ply import read_ply, write_ply
 from graphfit.io.text import TEXT_EXTENSIONS, read_text, write_text
 
 __all__ = [
+    "COLUMN_NAMED_EXTENSIONS",
     "CURVATURE_NAMES",
     "LAS_CURVATURE_NAMES",
+    "LAS_EXTENSIONS",
     "LAS_NORMAL_NAMES",
     "NORMAL_NAMES",
     "PointCloud",
@@ -53,8 +61,7 @@ __all__ = [
 ]
 
 _READERS = {
-    ".las": read_las,
-    ".laz": read_las,
+    **dict.fromkeys(LAS_EXTENSIONS, read_las),
     ".ply": read_ply,
     **dict.fromkeys(TEXT_EXTENSIONS, read_text),
     ".npy": read_npy,
@@ -63,14 +70,13 @@ _READERS = {
     ".pcd": read_pcd,
 }
 _WRITERS = {
-    ".las": write_las,
-    ".laz": write_las,
+    **dict.fromkeys(LAS_EXTENSIONS, write_las),
     ".ply": write_ply,
     **dict.fromkeys(TEXT_EXTENSIONS, write_text),
     ".npy": write_npy,
 }
-# Readers that take column names (formats whose columns may carry no names).
-_NAMED_BY_COLUMNS = (*TEXT_EXTENSIONS, ".npy")
+#: Extensions whose readers take column names (formats whose columns may carry no names).
+COLUMN_NAMED_EXTENSIONS = (*TEXT_EXTENSIONS, ".npy")
 #: Extensions :func:`read_point_cloud` reads.
 SUPPORTED_EXTENSIONS = tuple(_READERS)
 #: Extensions :func:`write_point_cloud` writes.
@@ -114,7 +120,7 @@ def read_point_cloud(
         raise FileNotFoundError(f"no such point cloud file: {path}")
     if columns is None:
         return _READERS[extension](path)
-    if extension not in _NAMED_BY_COLUMNS:
+    if extension not in COLUMN_NAMED_EXTENSIONS:
         raise ValueError(
             f"columns name the columns of text and .npy files only, got columns={columns!r} "
             f"for {path}"

@@ -15,7 +15,17 @@ import numpy as np
 
 from graphfit.io.cloud import PointCloud, error_reason
 
-__all__ = ["LAS_CURVATURE_NAMES", "LAS_NORMAL_NAMES", "read_las", "scales_and_offsets", "write_las"]
+__all__ = [
+    "LAS_CURVATURE_NAMES",
+    "LAS_EXTENSIONS",
+    "LAS_NORMAL_NAMES",
+    "read_las",
+    "scales_and_offsets",
+    "write_las",
+]
+
+#: Extensions of LAS files (.laz compressed).
+LAS_EXTENSIONS = (".las", ".laz")
 
 #: Extra dimensions that hold the normals (PDAL filters.normal's names).
 LAS_NORMAL_NAMES = ("NormalX", "NormalY", "NormalZ")
