@@ -1,9 +1,10 @@
 """Point sources that tiles read their own points from, chunk by chunk, without loading a file.
 
 A :class:`Source` is one file: LAS/LAZ read with laspy's chunked reader, NPY memory-mapped, PLY
-and text (.xyz, .txt, .pts, .csv) read whole through :func:`graphfit.io.read_point_cloud` (those formats have no
-random access; a worker keeps the last one it read). Sources are small picklable descriptions
-(a path and a kind), so that what travels to a worker is the path, never the points.
+and text (.xyz, .txt, .pts, .csv) read whole through :func:`graphfit.io.read_point_cloud`
+(those formats have no random access; a worker keeps the last one it read). Sources are small
+picklable descriptions (a path and a kind), so that what travels to a worker is the path, never
+the points.
 """
 
 import functools
