@@ -26,7 +26,12 @@ from graphfit.network_passes import (
 from graphfit.nn import GraphFit, PatchSampling
 from graphfit.nn.precision import PRECISIONS, resolve_precision
 from graphfit.ops import KDTree
-from graphfit.orient import DEFAULT_ORIENTATION_NEIGHBORS, check_orientation, orient_normals
+from graphfit.orient import (
+    DEFAULT_ORIENTATION_NEIGHBORS,
+    check_orientation,
+    flip_curvatures,
+    orient_normals,
+)
 from graphfit.support import auto_patch_sampling
 from graphfit.validation import as_bool, as_int, check_at_least
 
@@ -369,7 +374,7 @@ def _oriented(
     )
     if curvatures.numel():
         flipped = (oriented * normals).sum(-1) < 0
-        curvatures[flipped] = -curvatures[flipped].flip(-1)
+        curvatures[:] = torch.from_numpy(flip_curvatures(curvatures.numpy(), flipped.numpy()))
     return oriented
 
 

@@ -52,7 +52,9 @@ __all__ = [
     "DEFAULT_ORIENTATION_NEIGHBORS",
     "ORIENTATIONS",
     "check_orientation",
+    "flip_curvatures",
     "orient_normals",
+    "sign_agreement",
 ]
 
 ORIENTATIONS = ("viewpoint", "direction", "mst")
@@ -71,6 +73,14 @@ _FACING_FLOOR = 0.05
 # Added to the (clamped, non-negative) edge weights so that edges between parallel normals stay
 # in the sparse graph: scipy reads a weight of 0 as "no edge".
 _WEIGHT_FLOOR = 1e-9
+
+
+def flip_curvatures(curvatures: np.ndarray, flipped: np.ndarray) -> np.ndarray:
+    """Curvatures (n, 2) for normals negated where ``flipped`` (n,): a flipped normal flips
+    their signs and their order (k1 >= k2 stays true)."""
+    curvatures = curvatures.copy()
+    curvatures[flipped] = -curvatures[flipped][:, ::-1]
+    return curvatures
 
 
 def _vector(value: Any, name: str, owner: str) -> np.ndarray:
@@ -246,17 +256,24 @@ def _propagated_signs(
 def _agreement(
     points: np.ndarray, normals: np.ndarray, first: np.ndarray, second: np.ndarray
 ) -> np.ndarray:
-    """How much the normals of the point pairs (``first``, ``second``) agree in sign, in
-    [-1, 1]: n_i . n_j - (n_i . u)(n_j . u), u the unit offset between the points. On a smooth
-    surface u is tangent and this is n_i . n_j; across a sharp edge, where the normals are
-    perpendicular and n_i . n_j says nothing, the second term tells whether both face the same
-    side of the edge (convex or concave)."""
+    """:func:`sign_agreement` of the normals of the point pairs (``first``, ``second``)."""
     offset = points[second] - points[first]
     length = np.linalg.norm(offset, axis=1, keepdims=True)
     unit = np.divide(offset, length, out=np.zeros_like(offset), where=length > 0)
-    along_first = np.einsum("ij,ij->i", normals[first], unit)
-    along_second = np.einsum("ij,ij->i", normals[second], unit)
-    return np.einsum("ij,ij->i", normals[first], normals[second]) - along_first * along_second
+    return sign_agreement(normals[first], normals[second], unit)
+
+
+def sign_agreement(
+    first_normals: np.ndarray, second_normals: np.ndarray, unit_offsets: np.ndarray
+) -> np.ndarray:
+    """How much pairs of unit normals (n, 3) agree in sign, (n,) in [-1, 1]:
+    n_i . n_j - (n_i . u)(n_j . u), u (n, 3) the unit offset between the pair's points (0 for
+    coincident points). On a smooth surface u is tangent and this is n_i . n_j; across a sharp
+    edge, where the normals are perpendicular and n_i . n_j says nothing, the second term tells
+    whether both face the same side of the edge (convex or concave)."""
+    along_first = np.einsum("ij,ij->i", first_normals, unit_offsets)
+    along_second = np.einsum("ij,ij->i", second_normals, unit_offsets)
+    return np.einsum("ij,ij->i", first_normals, second_normals) - along_first * along_second
 
 
 def _part_signs(

@@ -19,11 +19,10 @@ from graphfit.distributed.runner import (
     temporary_folder,
 )
 from graphfit.distributed.sources import CHUNK_POINTS, open_source
-from graphfit.distributed.tiles import flip_curvatures
 from graphfit.inference import DEFAULT_BATCH_SIZE
 from graphfit.io.atomic import atomic_path
 from graphfit.nn import GraphFit
-from graphfit.orient import check_orientation, orient_normals
+from graphfit.orient import check_orientation, flip_curvatures, orient_normals
 
 __all__ = ["checkpoint_path", "estimate_cloud", "estimate_normals", "input_paths"]
 

@@ -18,7 +18,7 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import breadth_first_order, connected_components, minimum_spanning_tree
 
-from graphfit.orient import orient_normals
+from graphfit.orient import orient_normals, sign_agreement
 
 __all__ = ["tile_signs"]
 
@@ -54,8 +54,10 @@ def tile_signs(results: Sequence[dict], cell_tiles: np.ndarray, direction=None) 
             positions = np.searchsorted(theirs["indices"], result["pair_other_indices"][chosen])
             rows.append(tile)
             columns.append(int(other))
-            votes.append(_agreement(own[chosen], theirs["normals"][positions],
-                                    result["pair_offsets"][chosen]))  # fmt: skip
+            agreement = sign_agreement(
+                own[chosen], theirs["normals"][positions], result["pair_offsets"][chosen]
+            )
+            votes.append(float(agreement.sum()))
     vote = coo_matrix((votes, (rows, columns)), shape=(count, count)).tocsr()
     vote = vote + vote.T  # both directions of a boundary count
     confidence = vote.copy()
@@ -73,13 +75,6 @@ def tile_signs(results: Sequence[dict], cell_tiles: np.ndarray, direction=None) 
         if _overall_vote(results, members, signs, direction) < 0:
             signs[members] *= -1
     return signs
-
-
-def _agreement(own: np.ndarray, theirs: np.ndarray, offsets: np.ndarray) -> float:
-    """The summed agreement of pairs of normals, that of :func:`graphfit.orient.orient_normals`:
-    n_p . n_q - (n_p . u)(n_q . u), u the unit offset (the test of sides across sharp edges)."""
-    along = np.einsum("ij,ij->i", own, offsets) * np.einsum("ij,ij->i", theirs, offsets)
-    return float(np.einsum("ij,ij->", own, theirs) - along.sum())
 
 
 def _overall_vote(results: list[dict], members: np.ndarray, signs: np.ndarray, direction):

@@ -27,14 +27,13 @@ from graphfit.distributed.tiles import (
     TileJob,
     TileStats,
     choose_sampling,
-    flip_curvatures,
     read_tile_result,
     tile_normals,
 )
 from graphfit.distributed.tiling import cell_counts, make_grid, plan_tiles, running_sum
 from graphfit.inference import ALL_SUPPORT_PASSES, DEFAULT_BATCH_SIZE
 from graphfit.nn.precision import resolve_precision
-from graphfit.orient import check_orientation
+from graphfit.orient import check_orientation, flip_curvatures
 
 __all__ = [
     "DEFAULT_TILE_POINTS",

@@ -24,7 +24,7 @@ from graphfit.io.atomic import atomic_path
 from graphfit.nn import GraphFit
 from graphfit.nn.precision import resolve_precision
 from graphfit.ops import KDTree
-from graphfit.orient import DEFAULT_ORIENTATION_NEIGHBORS, orient_normals
+from graphfit.orient import DEFAULT_ORIENTATION_NEIGHBORS, flip_curvatures, orient_normals
 
 __all__ = [
     "ANCHOR_REACH",
@@ -35,7 +35,6 @@ __all__ = [
     "TileJob",
     "TileStats",
     "choose_sampling",
-    "flip_curvatures",
     "read_tile_result",
     "tile_normals",
     "worker_model",
@@ -254,14 +253,6 @@ def _estimate(points: np.ndarray, rows: np.ndarray, job: TileJob):
         curvatures = flip_curvatures(curvatures, (oriented * normals).sum(1) < 0)
         normals = oriented
     return normals, curvatures
-
-
-def flip_curvatures(curvatures: np.ndarray, flipped: np.ndarray) -> np.ndarray:
-    """Curvatures (n, 2) for normals negated where ``flipped`` (n,): a flipped normal flips
-    their signs and their order (k1 >= k2 stays true)."""
-    curvatures = curvatures.copy()
-    curvatures[flipped] = -curvatures[flipped][:, ::-1]
-    return curvatures
 
 
 def _mst_within(region, indices, normals, curvatures, job: TileJob) -> dict:
