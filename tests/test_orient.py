@@ -4,7 +4,7 @@ viewpoints, one or one per point; directions; errors."""
 import numpy as np
 import pytest
 
-from graphfit.orient import orient_normals
+from graphfit.orient import flip_curvatures, orient_normals, sign_agreement
 
 
 def ellipsoid(rng, count=5000, axes=(1.0, 2.0, 0.5)):
@@ -259,3 +259,22 @@ def test_errors(kwargs, error, message, rng):
     arguments = {"points": rng.normal(size=(5, 3)), "normals": rng.normal(size=(5, 3)), **kwargs}
     with pytest.raises(error, match="orient_normals: " + message):
         orient_normals(**arguments)
+
+
+def test_sign_agreement_reads_the_sides_of_a_sharp_edge():
+    """A convex edge between the faces x = 1 and y = 1: their outward normals are perpendicular,
+    and the offset across the edge says that they face the same side (+1/2); one of them flipped
+    gives -1/2. Parallel normals with a tangent offset agree fully."""
+    outward_x, outward_y = np.array([[1.0, 0, 0]]), np.array([[0, 1.0, 0]])
+    across = np.array([[-1.0, 1.0, 0]]) / np.sqrt(2)  # from (1, 0.9, 0) to (0.9, 1, 0)
+    np.testing.assert_allclose(sign_agreement(outward_x, outward_y, across), [0.5])
+    np.testing.assert_allclose(sign_agreement(outward_x, -outward_y, across), [-0.5])
+    tangent = np.array([[0, 1.0, 0]])
+    np.testing.assert_allclose(sign_agreement(outward_x, outward_x, tangent), [1.0])
+
+
+def test_flip_curvatures_negates_and_reorders_only_the_flipped_rows():
+    curvatures = np.array([[2.0, 1.0], [3.0, -1.0]])
+    flipped = flip_curvatures(curvatures, np.array([True, False]))
+    np.testing.assert_array_equal(flipped, [[-1.0, -2.0], [3.0, -1.0]])
+    np.testing.assert_array_equal(curvatures, [[2.0, 1.0], [3.0, -1.0]])  # a copy
