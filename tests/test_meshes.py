@@ -400,8 +400,8 @@ def test_load_mesh_reads_off(tmp_path):
 @pytest.mark.parametrize(
     ("text", "message"),
     [
-        ("garbage\n", "cannot read mesh"),
-        ("OFF\n0 0 0\n", "has no vertices"),
+        ("garbage\n", "not a valid mesh file"),
+        ("OFF\n0 0 0\n", "no vertices in .*: expected at least one"),
         ("OFF\n3 0 0\n0 0 0\n1 0 0\n0 1 0\n", "has no triangle faces"),
     ],
 )

@@ -29,6 +29,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from graphfit.io.mesh import read_mesh
 from graphfit.validation import check_at_least, check_finite_rows, checked_points
 
 __all__ = [
@@ -100,7 +101,8 @@ class BenchmarkCloud(NamedTuple):
 
 
 def load_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """Read a triangle mesh with trimesh (no processing: vertices and faces as stored).
+    """Read a triangle mesh with trimesh (:func:`graphfit.io.mesh.read_mesh`: vertices and faces
+    as stored, an STL's repeated corners merged).
 
     Polygons with more than three corners are triangulated by trimesh.
 
@@ -118,21 +120,10 @@ def load_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"mesh file not found: {path}")
-    import trimesh  # here, not at module level: it takes half a second and only meshes need it
-
-    try:
-        mesh = trimesh.load(path, process=False, force="mesh")
-    except OSError:
-        raise
-    except Exception as err:  # trimesh's parsers raise many types; report them uniformly
-        raise ValueError(f"cannot read mesh {path}: {err}") from err
-    vertices = np.asarray(getattr(mesh, "vertices", np.empty((0, 3))), dtype=np.float64)
-    faces = np.asarray(getattr(mesh, "faces", np.empty((0, 3))), dtype=np.int64)
-    if len(vertices) == 0:
-        raise ValueError(f"mesh {path} has no vertices")
-    if faces.size == 0 or faces.ndim != 2 or faces.shape[1] != 3:
+    mesh = read_mesh(path)
+    if mesh.faces is None:
         raise ValueError(f"mesh {path} has no triangle faces")
-    return vertices, faces
+    return mesh.points, mesh.faces
 
 
 def _check_mesh(

@@ -21,6 +21,7 @@ from graphfit.data.pcpnet import (
     shape_name,
     write_shape_list,
 )
+from graphfit.io.mesh import TRIMESH_EXTENSIONS
 
 __all__ = [
     "MESH_EXTENSIONS",
@@ -36,8 +37,8 @@ __all__ = [
 #: to the classical estimators, so they are trained on too.
 TRAINING_SETTINGS = SETTINGS
 
-#: Mesh file types that :func:`prepare_dataset` picks up from a folder.
-MESH_EXTENSIONS = (".off", ".ply", ".obj", ".stl")
+#: Mesh file types that :func:`prepare_dataset` picks up from a folder (trimesh reads them all).
+MESH_EXTENSIONS = (".ply", *TRIMESH_EXTENSIONS)
 #: The shape lists that :func:`write_split_lists` writes, inside the dataset folder.
 TRAIN_LIST = "train.txt"
 VALIDATION_LIST = "validation.txt"

@@ -38,7 +38,7 @@ from graphfit.io.las import (
     read_las,
     write_las,
 )
-from graphfit.io.mesh import MESH_EXTENSIONS, read_e57, read_mesh, read_pcd
+from graphfit.io.mesh import TRIMESH_EXTENSIONS, read_e57, read_mesh, read_pcd
 from graphfit.io.npy import read_npy, write_npy
 from graphfit.io.ply import read_ply, write_ply
 from graphfit.io.text import TEXT_EXTENSIONS, read_text, write_text
@@ -65,7 +65,7 @@ _READERS = {
     ".ply": read_ply,
     **dict.fromkeys(TEXT_EXTENSIONS, read_text),
     ".npy": read_npy,
-    **dict.fromkeys(MESH_EXTENSIONS, read_mesh),
+    **dict.fromkeys(TRIMESH_EXTENSIONS, read_mesh),
     ".e57": read_e57,
     ".pcd": read_pcd,
 }

@@ -14,9 +14,10 @@ import numpy as np
 
 from graphfit.io.cloud import PointCloud, coordinate_indices, error_reason, normal_name_indices
 
-__all__ = ["MESH_EXTENSIONS", "OPTIONAL_EXTENSIONS", "read_e57", "read_mesh", "read_pcd"]
+__all__ = ["OPTIONAL_EXTENSIONS", "TRIMESH_EXTENSIONS", "read_e57", "read_mesh", "read_pcd"]
 
-MESH_EXTENSIONS = (".off", ".obj", ".stl")
+#: Formats read as meshes through trimesh (PLY goes to the point-cloud reader).
+TRIMESH_EXTENSIONS = (".off", ".obj", ".stl")
 #: Formats that need an optional extra: extension -> (module, extra).
 OPTIONAL_EXTENSIONS = {".e57": ("pye57", "e57"), ".pcd": ("pypcd4", "pcd")}
 _E57_COORDINATES = ("cartesianX", "cartesianY", "cartesianZ")
