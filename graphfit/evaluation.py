@@ -42,7 +42,7 @@ from graphfit.baselines import (
 )
 from graphfit.data.meshes import SETTINGS
 from graphfit.data.patches import interleaved_patches, to_world_frame
-from graphfit.data.pcpnet import PointCloudShape, read_shape, read_shape_list
+from graphfit.data.pcpnet import PointCloudShape, check_shape_names, read_shape, read_shape_list
 from graphfit.evaluation_report import (
     AVERAGE,
     MODEL_KEY,
@@ -64,7 +64,7 @@ from graphfit.network_passes import (
 )
 from graphfit.nn import GraphFit
 from graphfit.ops import KDTree, jet_fit
-from graphfit.validation import check_sweep
+from graphfit.validation import as_int, check_at_least, check_sweep
 
 __all__ = [
     "AVERAGE",
@@ -131,21 +131,10 @@ def setting_of_shape(name: str) -> str:
 # ----------------------------------------------------------------------- evaluation
 
 
-def _check_batch_size(batch_size: int) -> int:
-    if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
-        raise ValueError(f"expected batch_size to be an int >= 1, got {batch_size!r}")
-    return batch_size
-
-
 def _shape_names(shape_list: str | os.PathLike[str] | Sequence[str]) -> list[str]:
     if isinstance(shape_list, str | os.PathLike):
         return read_shape_list(shape_list)
-    names = list(shape_list)
-    if not names:
-        raise ValueError("expected at least one shape name, got an empty shape_list")
-    if len(set(names)) != len(names):
-        raise ValueError(f"shape_list names a shape twice: {names}")
-    return names
+    return check_shape_names("evaluate", "shape_list", shape_list)
 
 
 def _check_files(root: Path, names: Sequence[str]) -> None:
@@ -307,7 +296,8 @@ def evaluate(
         ks, methods = check_sweep(ks, methods, min_neighbors)
     else:
         ks, methods = (), ()
-    batch_size = _check_batch_size(batch_size)
+    batch_size = as_int(batch_size, "batch_size", "evaluate")
+    check_at_least("evaluate", "batch_size", batch_size, 1)
     if model is None and patch_neighbors != "auto":
         raise ValueError(
             f"patch_neighbors={patch_neighbors!r} has no effect without a model: pass a model "
@@ -326,14 +316,9 @@ def evaluate(
     support_passes = check_support_passes(support_passes, owner="evaluate")
     frame_flips = check_frame_flips(frame_flips, owner="evaluate")
     needed = None if model is None else required_points(model, patch_neighbors, owner="evaluate")
-    if max_eval_points is not None and (
-        isinstance(max_eval_points, bool)
-        or not isinstance(max_eval_points, int)
-        or max_eval_points < 1
-    ):
-        raise ValueError(
-            f"expected max_eval_points to be None or an int >= 1, got {max_eval_points!r}"
-        )
+    if max_eval_points is not None:
+        max_eval_points = as_int(max_eval_points, "max_eval_points", "evaluate")
+        check_at_least("evaluate", "max_eval_points", max_eval_points, 1)
     root = Path(data_root)
     names = _shape_names(shape_list)
     settings = {name: setting_of(name) for name in names}

@@ -556,7 +556,7 @@ ARRAY = ellipsoid(500)
         (ARRAY[:, :2], {}, ValueError, r"expected points of shape \(N, 3\), got \(500, 2\)"),
         (np.vstack([ARRAY, [[np.nan, 0, 0]]]), {}, ValueError, r"expected finite points, got \[nan, 0.0, 0.0\] at row 500"),
         (ARRAY, {"points_per_pass": 4}, ValueError, r"expected points_per_pass = 1 \(its greedy cover .*\), got 4"),
-        (ARRAY, {"tile_points": 0}, ValueError, "expected tile_points as an int >= 1, got 0"),
+        (ARRAY, {"tile_points": 0}, ValueError, "expected tile_points >= 1, got 0"),
         (ARRAY, {"batch_size": 0}, ValueError, "expected batch_size >= 1, got 0"),
         (ARRAY, {"orient": "up"}, ValueError, r"expected orient None or one of \('viewpoint', 'direction', 'mst'\), got 'up'"),
         (ARRAY, {"orient": "viewpoint"}, ValueError, r"orient='viewpoint' needs viewpoint=\(x, y, z\), got None"),
@@ -606,7 +606,7 @@ def test_file_errors(client, tmp_path):
         gd.estimate_file_pairs([], client=client)
     with pytest.raises(ValueError, match=r"graphfit.distributed.estimate_cloud: expected one viewpoint of shape \(3,\) \(per-point viewpoints: graphfit.distributed.estimate_normals\), got shape \(500, 3\)"):  # fmt: skip
         gd.estimate_cloud([tmp_path / "a.npy"], client=client, orient="viewpoint", viewpoint=ARRAY)
-    with pytest.raises(ValueError, match="graphfit.distributed.estimate_cloud: expected tile_points as an int >= 1, got 2.5"):  # fmt: skip
+    with pytest.raises(TypeError, match="graphfit.distributed.estimate_cloud: expected tile_points as an int, got 2.5"):  # fmt: skip
         gd.estimate_cloud([tmp_path / "a.npy"], client=client, tile_points=2.5)
 
 

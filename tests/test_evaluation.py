@@ -420,8 +420,22 @@ def test_setting_of_shape_rejects_other_names(name):
             r"1 listed shape\(s\) have no .xyz file \(points\).*nope_clean",
         ),
         ({"shape_list": "missing.txt"}, FileNotFoundError, "shape list not found"),
-        ({"shape_list": []}, ValueError, "empty shape_list"),
-        ({"shape_list": ["sphere_clean"] * 2}, ValueError, "names a shape twice"),
+        (
+            {"shape_list": []},
+            ValueError,
+            "evaluate: expected at least one shape name in shape_list, got none",
+        ),
+        (
+            {"shape_list": ["sphere_clean"] * 2},
+            ValueError,
+            "evaluate: expected each shape once in shape_list, got 'sphere_clean' twice",
+        ),
+        (
+            {"shape_list": ["sphere clean"]},
+            ValueError,
+            "evaluate: invalid shape name 'sphere clean': expected a non-empty name without white "
+            "space or path separators, in shape_list",
+        ),
         ({"shape_list": ["sphere"]}, ValueError, "cannot tell the setting of shape 'sphere'"),
         ({"ks": (8,)}, ValueError, r"method 'jet3' needs k >= 10, got k=8"),
         (
@@ -433,11 +447,13 @@ def test_setting_of_shape_rejects_other_names(name):
         ({"methods": ("pca", "nls")}, ValueError, "unknown method 'nls'"),
         ({"classical": False}, ValueError, "nothing to evaluate"),
         ({"model": "model.pt"}, TypeError, "expected model to be a graphfit GraphFit, got str"),
-        ({"batch_size": 0}, ValueError, "expected batch_size to be an int >= 1, got 0"),
+        ({"batch_size": 0}, ValueError, "evaluate: expected batch_size >= 1, got 0"),
+        ({"batch_size": 2.5}, TypeError, "evaluate: expected batch_size as an int, got 2.5"),
+        ({"max_eval_points": 0}, ValueError, "evaluate: expected max_eval_points >= 1, got 0"),
         (
-            {"max_eval_points": 0},
-            ValueError,
-            "expected max_eval_points to be None or an int >= 1, got 0",
+            {"max_eval_points": "all"},
+            TypeError,
+            "evaluate: expected max_eval_points as an int, got 'all'",
         ),
         ({"setting_of": lambda name: AVERAGE}, ValueError, "expected a str other than 'average'"),
         (

@@ -79,16 +79,21 @@ def test_shape_list_ignores_blank_lines_and_spaces(tmp_path):
 @pytest.mark.parametrize(
     ("text", "message"),
     [
-        ("", "no shape names"),
-        ("a\nb\na\n", "shape name 'a' is listed twice"),
-        ("a b\n", "invalid shape name 'a b'"),
+        ("", "expected at least one shape name in {path}, got none"),
+        ("a\nb\na\n", "expected each shape once in {path}, got 'a' twice"),
+        (
+            "a b\n",
+            "invalid shape name 'a b': expected a non-empty name without white space or "
+            "path separators, in {path}",
+        ),
         ("../escape\n", "invalid shape name '../escape'"),
     ],
 )
 def test_read_shape_list_errors(tmp_path, text, message):
     path = tmp_path / "list.txt"
     path.write_text(text)
-    with pytest.raises(ValueError, match=re.escape(f"{path}: {message}")):
+    expected = "read_shape_list: " + message.format(path=path)
+    with pytest.raises(ValueError, match=re.escape(expected)):
         read_shape_list(path)
 
 
@@ -97,10 +102,10 @@ def test_shape_list_errors(tmp_path):
         read_shape_list(tmp_path / "missing.txt")
     with pytest.raises(
         ValueError,
-        match=re.escape("write_shape_list: expected names to hold at least one shape name, got []"),
+        match=re.escape("write_shape_list: expected at least one shape name in names, got none"),
     ):
         write_shape_list(tmp_path / "empty.txt", iter([]))
-    with pytest.raises(ValueError, match="invalid shape name 'sub/dir'"):
+    with pytest.raises(ValueError, match="write_shape_list: invalid shape name 'sub/dir'"):
         write_shape_list(tmp_path / "bad.txt", ["ok", "sub/dir"])
     assert not (tmp_path / "empty.txt").exists() and not (tmp_path / "bad.txt").exists()
 

@@ -38,6 +38,7 @@ __all__ = [
     "DEFAULT_EVAL_POINTS",
     "DEFAULT_SHAPE_POINTS",
     "PointCloudShape",
+    "check_shape_names",
     "generate_dataset",
     "read_shape",
     "read_shape_list",
@@ -258,20 +259,24 @@ def read_shape_list(path: str | Path) -> list[str]:
     if not path.is_file():
         raise FileNotFoundError(f"shape list not found: {path}")
     names = [line.strip() for line in path.read_text().splitlines() if line.strip()]
-    try:
-        return _check_names(names)
-    except ValueError as err:
-        raise ValueError(f"{path}: {err}") from err
+    return check_shape_names("read_shape_list", str(path), names)
 
 
-def _check_names(names: Sequence[str]) -> list[str]:
-    names = [_check_name(name) for name in names]
+def check_shape_names(owner: str, where: str, names: Iterable[str]) -> list[str]:
+    """``names`` as a list, or a ValueError starting with ``owner`` and naming ``where`` (the
+    argument or file they came from) for no names, an invalid name (empty, white space inside,
+    path separators, "." or "..") or a name given twice."""
+    names = list(names)
     if not names:
-        raise ValueError("no shape names")
+        raise ValueError(f"{owner}: expected at least one shape name in {where}, got none")
     seen: set[str] = set()
     for name in names:
+        try:
+            _check_name(name)
+        except ValueError as err:
+            raise ValueError(f"{owner}: {err}, in {where}") from None
         if name in seen:
-            raise ValueError(f"shape name {name!r} is listed twice")
+            raise ValueError(f"{owner}: expected each shape once in {where}, got {name!r} twice")
         seen.add(name)
     return names
 
@@ -286,12 +291,7 @@ def write_shape_list(path: str | Path, names: Iterable[str]) -> None:
     Raises:
         ValueError: ``names`` is empty, holds an invalid name or a name twice.
     """
-    names = list(names)
-    if not names:
-        raise ValueError(
-            f"write_shape_list: expected names to hold at least one shape name, got {names}"
-        )
-    names = _check_names(names)
+    names = check_shape_names("write_shape_list", "names", names)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("".join(f"{name}\n" for name in names))

@@ -34,6 +34,7 @@ from graphfit.distributed.tiling import cell_counts, make_grid, plan_tiles, runn
 from graphfit.inference import ALL_SUPPORT_PASSES, DEFAULT_BATCH_SIZE
 from graphfit.nn.precision import resolve_precision
 from graphfit.orient import check_orientation, flip_curvatures
+from graphfit.validation import as_int, check_at_least
 
 __all__ = [
     "DEFAULT_TILE_POINTS",
@@ -214,10 +215,8 @@ def check_options(
     Raises:
         TypeError, ValueError: naming the argument and the value received.
     """
-    if isinstance(tile_points, bool) or not isinstance(tile_points, int) or tile_points < 1:
-        raise ValueError(f"{owner}: expected tile_points as an int >= 1, got {tile_points!r}")
-    if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
-        raise ValueError(f"{owner}: expected batch_size >= 1, got {batch_size!r}")
+    for name, value in (("tile_points", tile_points), ("batch_size", batch_size)):
+        check_at_least(owner, name, as_int(value, name, owner), 1)
     if orient == "viewpoint" and viewpoint is None:
         raise ValueError(f"{owner}: orient='viewpoint' needs viewpoint=(x, y, z), got None")
     if viewpoint is not None and np.shape(viewpoint) != (3,):
