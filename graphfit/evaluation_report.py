@@ -272,7 +272,10 @@ class EvaluationReport:
         same ratio of the two headline (mean over settings) RMSEs. 0.3 means 30% lower RMSE;
         None where the best classical RMSE is exactly 0 (no relative improvement exists)."""
         if not self.has_model or not self.methods:
-            raise ValueError("model_improvement needs both a model and classical methods")
+            raise ValueError(
+                "model_improvement needs both a model and classical methods, got "
+                f"has_model={self.has_model} and methods={self.methods}"
+            )
         model = self.setting_scores(MODEL_KEY)
         best = self.best_classical()
         ratios = {s: _improvement(model[s].rmse, best[s].scores.rmse) for s in self.settings}

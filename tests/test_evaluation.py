@@ -101,7 +101,10 @@ def test_classical_report_follows_the_protocol(classical_report):
     assert best["noise_med"].scores.rmse > 10 * best["clean"].scores.rmse
     assert best["noise_med"].k > best["clean"].k  # noise needs larger neighbourhoods
     assert set(report.shapes[0].seconds) == {"classical"}
-    with pytest.raises(ValueError, match="needs both a model and classical methods"):
+    with pytest.raises(
+        ValueError,
+        match=r"needs both a model and classical methods, got has_model=False and methods=\(.*\)",
+    ):
         report.model_improvement()
 
 

@@ -237,14 +237,26 @@ def test_generate_dataset_errors(tmp_path, mesh_dir):
     box = mesh_dir / "box.off"
     other = tmp_path / "box.off"
     write_box_off(other, (1.0, 1.0, 1.0))
-    with pytest.raises(ValueError, match="mesh_paths is empty"):
+    with pytest.raises(
+        ValueError, match="generate_dataset: expected at least one mesh in mesh_paths, got none"
+    ):
         generate_dataset([], out)
     with pytest.raises(ValueError, match=f"meshes {re.escape(str(box))} and .* the same stem"):
         generate_dataset([box, other], out, TINY_COUNT, TINY_EVAL)
-    with pytest.raises(ValueError, match="expected 1 <= eval_count <= count, got 600 and 500"):
+    with pytest.raises(
+        ValueError,
+        match="generate_dataset: expected 1 <= eval_count <= count, got eval_count=600 and count=500",
+    ):
         generate_dataset([box], out, TINY_COUNT, 600)
     with pytest.raises(FileNotFoundError, match="mesh file not found"):
         generate_dataset([mesh_dir / "nothing.off"], out, TINY_COUNT, TINY_EVAL)
+    spaced = tmp_path / "a b.off"
+    write_box_off(spaced, (1.0, 1.0, 1.0))
+    with pytest.raises(
+        ValueError,
+        match=rf"generate_dataset: invalid shape name 'a b': .*, the stem of {re.escape(str(spaced))}",
+    ):
+        generate_dataset([spaced], out, TINY_COUNT, TINY_EVAL)
     assert not out.exists()
     with pytest.raises(ValueError, match="shape box_gradient has .* fewer than eval_count=450"):
         generate_dataset([box], out, TINY_COUNT, 450)

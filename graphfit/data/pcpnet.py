@@ -323,12 +323,18 @@ def _eval_indices(
 def _check_mesh_stems(mesh_paths: Sequence[Path]) -> None:
     """Raise ValueError unless the meshes are at least one and their stems valid and distinct."""
     if not mesh_paths:
-        raise ValueError("mesh_paths is empty")
+        raise ValueError("generate_dataset: expected at least one mesh in mesh_paths, got none")
     stems: dict[str, Path] = {}
     for path in mesh_paths:
         if path.stem in stems:
-            raise ValueError(f"meshes {stems[path.stem]} and {path} have the same stem")
-        stems[_check_name(path.stem)] = path
+            raise ValueError(
+                f"generate_dataset: meshes {stems[path.stem]} and {path} of mesh_paths have the "
+                "same stem (it names their shapes)"
+            )
+        try:
+            stems[_check_name(path.stem)] = path
+        except ValueError as err:
+            raise ValueError(f"generate_dataset: {err}, the stem of {path}") from None
 
 
 def _write_mesh_settings(
@@ -389,7 +395,10 @@ def generate_dataset(
     mesh_paths = [Path(path) for path in mesh_paths]
     _check_mesh_stems(mesh_paths)
     if not 1 <= eval_count <= count:
-        raise ValueError(f"expected 1 <= eval_count <= count, got {eval_count} and {count}")
+        raise ValueError(
+            f"generate_dataset: expected 1 <= eval_count <= count, got eval_count={eval_count} "
+            f"and count={count}"
+        )
     out_root = Path(out_root)
     per_mesh = [
         _write_mesh_settings(path, out_root, count, eval_count, seed) for path in mesh_paths
