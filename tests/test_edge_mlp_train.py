@@ -259,3 +259,20 @@ def test_scalar_error_messages(eps, slope, message, generator):
     args = make_inputs(generator)
     with pytest.raises(RuntimeError, match=re.escape(f"graphfit::edge_mlp_max_train: {message}")):
         edge_mlp_max_train(*args, eps, slope)
+
+
+def test_flop_counter_counts_the_per_edge_products_forward_and_backward(generator):
+    """Two FLOPs per multiply-add of each layer's product on every edge forward, twice that
+    backward (the weight and the input gradients), as torch.mm would be counted."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    args = make_inputs(generator, torch.float32, batch=3, points=40, widths=(12, 16, 8), k=7)
+    inputs = leaves(args)
+    edges = 3 * 40 * 7
+    multiply_adds = edges * (16 * 12 + 8 * 16)
+    with FlopCounterMode(display=False) as forward:
+        result = edge_mlp_max_train(*args, EPS, SLOPE)
+    assert forward.get_total_flops() == 2 * multiply_adds
+    with FlopCounterMode(display=False) as backward:
+        torch.autograd.grad(result.out.sum(), inputs)
+    assert backward.get_total_flops() == 4 * multiply_adds

@@ -9,7 +9,10 @@ from torch.utils.flop_counter import register_flop_formula
 from graphfit.ops import reference
 from graphfit.ops._device import on_cpu
 
-__all__ = ["edge_mlp_max"]
+__all__ = ["edge_mlp_max", "edge_product_flops"]
+
+# FLOPs per multiply-add, as torch.utils.flop_counter counts matrix products.
+_FLOPS_PER_MULTIPLY_ADD = 2
 
 
 def edge_mlp_max(
@@ -95,9 +98,18 @@ torch.library.register_autograd(
 )
 
 
+def edge_product_flops(
+    idx_shape: Sequence[int], weight_shapes: Sequence[Sequence[int]], products: int = 1
+) -> int:
+    """FLOPs of ``products`` matrix products per layer on every edge of a (B, P, k) graph, two
+    per multiply-add as ``torch.mm`` counts them, so that ``FlopCounterMode`` counts the fused
+    layers like their unfused form."""
+    batch, points, k = idx_shape
+    per_edge = sum(rows * cols for rows, cols in weight_shapes)
+    return _FLOPS_PER_MULTIPLY_ADD * products * batch * points * k * per_edge
+
+
 @register_flop_formula(torch.ops.graphfit.edge_mlp_max)
 def _flops(per_neighbor_shape, per_center_shape, idx_shape, weight_shapes, *args, **kwargs) -> int:
-    """Two FLOPs per multiply-add of the per-edge matrix products, as for ``torch.mm``, so that
-    ``FlopCounterMode`` counts the fused layers like their unfused form."""
-    batch, points, k = idx_shape
-    return 2 * batch * points * k * sum(rows * cols for rows, cols in weight_shapes)
+    """The per-edge products of the forward."""
+    return edge_product_flops(idx_shape, weight_shapes)

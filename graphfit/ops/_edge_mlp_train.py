@@ -8,6 +8,7 @@ from torch.utils.flop_counter import register_flop_formula
 
 from graphfit.ops import reference
 from graphfit.ops._device import on_cpu
+from graphfit.ops._edge_mlp import edge_product_flops
 from graphfit.ops._results import EdgeMlpStatistics
 
 __all__ = ["edge_mlp_max_train"]
@@ -162,14 +163,12 @@ torch.library.register_autograd(
 
 @register_flop_formula(torch.ops.graphfit.edge_mlp_max_train)
 def _flops(per_neighbor_shape, per_center_shape, idx_shape, weight_shapes, *args, **kwargs) -> int:
-    """Two FLOPs per multiply-add of the per-edge products, as ``torch.mm`` counts them."""
-    batch, points, k = idx_shape
-    return 2 * batch * points * k * sum(rows * cols for rows, cols in weight_shapes)
+    """The per-edge products of the forward."""
+    return edge_product_flops(idx_shape, weight_shapes)
 
 
 @register_flop_formula(torch.ops.graphfit._edge_mlp_max_train_backward)
 def _backward_flops(grad_shape, per_neighbor_shape, per_center_shape, idx_shape, weight_shapes,
                     *args, **kwargs) -> int:  # fmt: skip
     """The backward's two products per layer (weight and input gradients)."""
-    batch, points, k = idx_shape
-    return 4 * batch * points * k * sum(rows * cols for rows, cols in weight_shapes)
+    return edge_product_flops(idx_shape, weight_shapes, products=2)
