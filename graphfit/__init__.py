@@ -2,13 +2,14 @@
 
     >>> import graphfit
     >>> normals = graphfit.estimate_normals(points)          # the shipped pretrained model
+    >>> graphfit.estimate_file("scan.laz", "scan_normals.laz")  # a file, with all it holds
 
 Importing the package sets ``__version__`` and nothing else: no torch, no file I/O, thread
 setup or device probing, so that the ``graphfit`` command can catch Ctrl-C before its first
-heavy import. Every public name (``estimate_normals``, ``GraphFit``, ``train``, the submodules
-``losses``, ``nn`` and ``ops``...) is imported on first access (PEP 562). The C++ operator
-library (``graphfit._C``, after torch) is loaded by :mod:`graphfit.ops`, which every module that
-runs an operator imports.
+heavy import. Every public name (``estimate_normals``, ``estimate_file``, ``GraphFit``,
+``train``, the submodules ``losses``, ``nn`` and ``ops``...) is imported on first access (PEP
+562). The C++ operator library (``graphfit._C``, after torch) is loaded by :mod:`graphfit.ops`,
+which every module that runs an operator imports.
 """
 
 import importlib
@@ -20,6 +21,7 @@ _LAZY_NAMES = {
     "GraphFit": "graphfit.nn",
     "GraphFitConfig": "graphfit.nn",
     "TrainConfig": "graphfit.training",
+    "estimate_file": "graphfit.files",
     "estimate_normals": "graphfit.inference",
     "evaluate": "graphfit.evaluation",
     "load_pretrained": "graphfit.inference",
@@ -36,6 +38,7 @@ __all__ = [
     "GraphFitConfig",
     "TrainConfig",
     "__version__",
+    "estimate_file",
     "estimate_normals",
     "evaluate",
     "load_pretrained",

@@ -18,6 +18,7 @@ import trimesh
 
 import graphfit.cli.estimate
 import graphfit.cli.evaluate
+import graphfit.files
 import graphfit.io.npy
 from graphfit.cli import main
 from graphfit.data import SETTINGS
@@ -75,7 +76,8 @@ def no_work(monkeypatch):
         raise AssertionError("work started before the arguments were checked")
 
     monkeypatch.setattr(graphfit.cli.estimate, "read_point_cloud", forbidden)
-    monkeypatch.setattr(graphfit.cli.estimate, "estimate_normals", forbidden)
+    monkeypatch.setattr(graphfit.files, "read_point_cloud", forbidden)
+    monkeypatch.setattr(graphfit.files, "estimate_normals", forbidden)
     monkeypatch.setattr(graphfit.cli.evaluate, "evaluate", forbidden)
 
 
@@ -93,7 +95,7 @@ ESTIMATE_ERRORS = [
     (["{sphere}", "-o", "{tmp}/missing/"], "output folder does not exist: {tmp}/missing"),
     (
         ["{sphere}", "{tmp}/b.xyz", "-o", "{tmp}/out.ply"],
-        "expected -o to be a folder for 2 inputs, got the file name {tmp}/out.ply",
+        "expected output to be a folder for 2 inputs, got the file name {tmp}/out.ply",
     ),
     (
         ["{sphere}", "{tmp}/scans/sphere.xyz", "-o", "{tmp}/"],
@@ -349,7 +351,7 @@ def test_ctrl_c_exits_130_and_keeps_the_old_output(
 def test_module_entry_point_interrupt(tmp_path, sphere_file):
     """A real SIGINT to a running ``python -m graphfit``: one line, exit code 130."""
     script = (
-        "import os, signal, time, graphfit.cli.estimate as e\n"
+        "import os, signal, time, graphfit.files as e\n"
         # as in a terminal, whatever this test's parent did (a background job ignores SIGINT)
         "signal.signal(signal.SIGINT, signal.default_int_handler)\n"
         # the signal arrives at some later bytecode: wait for it where the work would be
@@ -370,7 +372,7 @@ def test_module_entry_point_interrupt(tmp_path, sphere_file):
     ("patched", "message"),
     [
         ("graphfit.cli.main", "graphfit: interrupted\n"),  # while the command line imports
-        ("graphfit.cli.estimate.estimate_normals", "graphfit estimate: interrupted\n"),
+        ("graphfit.files.estimate_normals", "graphfit estimate: interrupted\n"),
     ],
 )
 def test_module_entry_point_interrupt_inside_eval(tmp_path, sphere_file, patched, message):
@@ -583,17 +585,17 @@ def test_estimate_with_viewpoint_columns(tmp_path, tiny_checkpoint, sphere_point
     [
         (
             "x y z sx sy\n",
-            "{source}: --viewpoint-columns sx,sy,sz: no column 'sz' (its columns besides x, y, z "
+            "{source}: viewpoint_columns=['sx', 'sy', 'sz']: no column 'sz' (its columns besides x, y, z "
             "and normals: sx, sy)",
         ),
         (
             "x y z sx sy sz\n",
-            "{source}: --viewpoint-columns sx,sy,sz: expected finite viewpoints, got "
+            "{source}: viewpoint_columns=['sx', 'sy', 'sz']: expected finite viewpoints, got "
             "[0.0, nan, 1.0] at row 2",
         ),
         (
             "structured",
-            "{source}: --viewpoint-columns sx,sy,sz: expected one number per point in column "
+            "{source}: viewpoint_columns=['sx', 'sy', 'sz']: expected one number per point in column "
             "'sz', got dtype <U4 of shape (400,)",
         ),
     ],
@@ -607,8 +609,8 @@ def test_viewpoint_columns_errors_come_before_the_estimate(
     def forbidden(*_, **__):
         raise AssertionError("the normals were computed before the viewpoints were checked")
 
-    monkeypatch.setattr(graphfit.cli.estimate, "estimate_normals", forbidden)
-    monkeypatch.setattr(graphfit.cli.estimate, "patch_sampling", forbidden)
+    monkeypatch.setattr(graphfit.files, "estimate_normals", forbidden)
+    monkeypatch.setattr(graphfit.files, "patch_sampling", forbidden)
     sensors = np.zeros((POINTS, 3)) + [0.0, 0.0, 1.0]
     sensors[2, 1] = np.nan
     if table == "structured":
@@ -648,8 +650,8 @@ def test_viewpoint_columns_of_every_input_are_checked_before_the_first_estimate(
     def forbidden(*_, **__):
         raise AssertionError("an estimate began before every input's viewpoints were checked")
 
-    monkeypatch.setattr(graphfit.cli.estimate, "estimate_normals", forbidden)
-    monkeypatch.setattr(graphfit.cli.estimate, "patch_sampling", forbidden)
+    monkeypatch.setattr(graphfit.files, "estimate_normals", forbidden)
+    monkeypatch.setattr(graphfit.files, "patch_sampling", forbidden)
     scans = tmp_path / "scans"
     scans.mkdir()
     sensors = _sensor_positions(sphere_points)
@@ -665,7 +667,8 @@ def test_viewpoint_columns_of_every_input_are_checked_before_the_first_estimate(
     assert code == 1
     bad = sensors[POINTS - 1].tolist()
     assert capsys.readouterr().err == (
-        f"graphfit estimate: error: {scans / 'b.xyz'}: --viewpoint-columns sx,sy,sz: expected "
+        f"graphfit estimate: error: {scans / 'b.xyz'}: viewpoint_columns=['sx', 'sy', 'sz']: "
+        "expected "
         f"finite viewpoints, got {bad} at row {POINTS - 1}\n"
     )
     assert list(out.iterdir()) == []

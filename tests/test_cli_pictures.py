@@ -6,8 +6,10 @@ import pytest
 import torch
 from matplotlib.image import imread
 
+import graphfit.cli.estimate
 import graphfit.cli.evaluate
 import graphfit.cli.render
+import graphfit.files
 from graphfit.cli import main
 from graphfit.io import read_point_cloud, write_point_cloud
 from graphfit.synthetic import sphere_cloud
@@ -148,6 +150,7 @@ def test_estimate_direction_errors(tmp_path, terrain_file, options, message, cap
         raise AssertionError("work started before the arguments were checked")
 
     monkeypatch.setattr(graphfit.cli.estimate, "read_point_cloud", forbidden)
+    monkeypatch.setattr(graphfit.files, "read_point_cloud", forbidden)
     arguments = ["estimate", str(terrain_file), "-o", str(tmp_path / "o.ply"), *options]
     assert main(arguments) == 1
     error = capsys.readouterr().err

@@ -1,16 +1,13 @@
 """``graphfit estimate``: point cloud files in, the same files with normals out.
 
-:func:`estimate_file` does one input and one output; a run checks every argument and output
-(:func:`output_paths`) before it reads anything, then calls it once per input.
+A run checks every argument and output (:func:`graphfit.files.output_paths`) before it reads
+anything, then calls :func:`graphfit.files.estimate_file` once per input, or hands the files to
+:func:`graphfit.distributed.estimate_file_pairs` for tiles on Dask.
 """
 
 import argparse
-import os
-import sys
-import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -23,254 +20,14 @@ from graphfit.cli.common import (
     count_argument,
     load_model,
 )
-from graphfit.data.patches import PatchSampling
-from graphfit.inference import DEFAULT_BATCH_SIZE, estimate_normals, patch_sampling
-from graphfit.io import (
-    COLUMN_NAMED_EXTENSIONS,
-    SUPPORTED_EXTENSIONS,
-    WRITABLE_EXTENSIONS,
-    PointCloud,
-    check_output_path,
-    read_point_cloud,
-    write_point_cloud,
-)
-from graphfit.network_passes import ALL_SUPPORT_PASSES, DEFAULT_FRAME_FLIPS, passes_per_centre
-from graphfit.nn import GraphFit
+from graphfit.files import OUTPUT_SUFFIX, estimate_file, output_paths, viewpoints_from_columns
+from graphfit.inference import DEFAULT_BATCH_SIZE
+from graphfit.io import COLUMN_NAMED_EXTENSIONS, read_point_cloud
+from graphfit.network_passes import ALL_SUPPORT_PASSES, DEFAULT_FRAME_FLIPS
 from graphfit.nn.precision import PRECISIONS
 from graphfit.orient import ORIENTATIONS
 
-__all__ = [
-    "ESTIMATE_HELP",
-    "OUTPUT_SUFFIX",
-    "FileSummary",
-    "add_estimate_command",
-    "estimate_file",
-    "output_paths",
-    "run_estimate",
-    "viewpoints_from_columns",
-]
-
-#: Added to an input's stem to name its output in an output folder.
-OUTPUT_SUFFIX = "_normals"
-# Inputs whose own format cannot be written (meshes, E57, PCD) are written as PLY.
-_FALLBACK_EXTENSION = ".ply"
-# numpy dtype kinds of a column that holds numbers (signed, unsigned, float).
-_NUMERIC_KINDS = "iuf"
-
-
-class FileSummary(NamedTuple):
-    """What :func:`estimate_file` did with one file (times in seconds)."""
-
-    source: Path
-    target: Path
-    points: int
-    sampling: PatchSampling
-    automatic: bool
-    passes: int
-    flips: int
-    read_seconds: float
-    estimate_seconds: float
-    write_seconds: float
-
-    def line(self) -> str:
-        """One line for the terminal."""
-        rate = self.points / max(self.estimate_seconds, sys.float_info.min)
-        chosen = " (auto)" if self.automatic else ""
-        repeats = [f"{self.passes} interleaved passes"] if self.passes > 1 else []
-        repeats += [f"{self.flips} frame flips"] if self.flips > 1 else []
-        passes = f" in {' x '.join(repeats)}" if repeats else ""
-        return (
-            f"{self.source} -> {self.target}: {self.points:,} points, patches of "
-            f"{self.sampling.points_per_patch} points from {self.sampling.patch_neighbors} "
-            f"neighbours{chosen}{passes}, {self.estimate_seconds:.1f} s ({rate:,.0f} normals/s; "
-            f"read {self.read_seconds:.1f} s, write {self.write_seconds:.1f} s)"
-        )
-
-
-def estimate_file(
-    source: str | os.PathLike[str],
-    target: str | os.PathLike[str],
-    model: GraphFit,
-    options: dict[str, Any],
-    *,
-    columns: Sequence[str] | None = None,
-    viewpoint_columns: Sequence[str] | None = None,
-    curvatures: bool = False,
-    overwrite: bool = False,
-) -> FileSummary:
-    """Reads one point cloud file, estimates its normals and writes them with everything the
-    file held (atomically: an interrupted run leaves ``target`` as it was).
-
-    Args:
-        source: the input file (see :func:`graphfit.io.read_point_cloud`).
-        target: the output file; its format follows its extension.
-        model: the GraphFit model.
-        options: keyword arguments of :func:`graphfit.inference.estimate_normals`
-            (``patch_neighbors`` included; not ``model`` or ``return_curvatures``).
-        columns: names of the input's columns (text and .npy), or None.
-        viewpoint_columns: three names of the input's columns that hold each point's sensor
-            position, the (N, 3) per-point viewpoints of ``orient="viewpoint"``
-            (:func:`viewpoints_from_columns`), or None.
-        curvatures: also write the principal curvatures.
-        overwrite: allow ``target`` to be ``source``.
-
-    Returns:
-        :class:`FileSummary`.
-
-    Raises:
-        the errors of :func:`graphfit.io.read_point_cloud` and
-        :func:`graphfit.io.write_point_cloud`, those of :func:`viewpoints_from_columns`, and
-        those of :func:`graphfit.inference.estimate_normals` with ``source`` in front (a cloud
-        with non-finite coordinates, or too few points).
-    """
-    source, target = Path(source), Path(target)
-    start = time.perf_counter()
-    cloud = read_point_cloud(source, columns=columns)
-    if viewpoint_columns is not None:
-        options = {**options, "viewpoint": viewpoints_from_columns(cloud, viewpoint_columns)}
-    read_done = time.perf_counter()
-    requested = options.get("patch_neighbors", "auto")
-    try:
-        sampling = patch_sampling(
-            cloud.points, model=model, patch_neighbors=requested, return_curvatures=curvatures
-        )
-        result = estimate_normals(
-            cloud.points,
-            model=model,
-            return_curvatures=curvatures,
-            **{**options, "patch_neighbors": sampling},
-        )
-    except (TypeError, ValueError) as error:  # say which file of a run could not be done
-        raise type(error)(f"{source}: {error}") from None
-    normals, curvature_values = result if curvatures else (result, None)
-    estimated = time.perf_counter()
-    write_point_cloud(target, cloud, normals, curvatures=curvature_values, overwrite=overwrite)
-    return FileSummary(
-        source,
-        target,
-        len(cloud),
-        sampling,
-        requested == "auto",
-        passes_per_centre(sampling, options.get("support_passes", ALL_SUPPORT_PASSES)),
-        options.get("frame_flips", DEFAULT_FRAME_FLIPS),
-        read_done - start,
-        estimated - read_done,
-        time.perf_counter() - estimated,
-    )
-
-
-def viewpoints_from_columns(cloud: PointCloud, names: Sequence[str]) -> np.ndarray:
-    """The per-point viewpoints (sensor positions) that three columns of a cloud hold.
-
-    Args:
-        cloud: a cloud read from a file; its ``attributes`` hold the columns.
-        names: the three column names (``--viewpoint-columns``), x then y then z.
-
-    Returns:
-        (N, 3) float64 viewpoints, row i that of point i.
-
-    Raises:
-        ValueError: a name that is not a column of the cloud (naming its columns), a column
-            that does not hold one number per point, or a non-finite viewpoint (naming its
-            row), each message naming the file and ``--viewpoint-columns``.
-    """
-    flag = f"{cloud.path}: --viewpoint-columns {','.join(names)}"
-    missing = [name for name in names if name not in cloud.attributes]
-    if missing:
-        found = ", ".join(cloud.attributes) or "none"
-        raise ValueError(
-            f"{flag}: no column {missing[0]!r} (its columns besides x, y, z and normals: {found})"
-        )
-    for name in names:
-        values = cloud.attributes[name]
-        if values.ndim != 1 or values.dtype.kind not in _NUMERIC_KINDS:
-            raise ValueError(
-                f"{flag}: expected one number per point in column {name!r}, got dtype "
-                f"{values.dtype} of shape {values.shape}"
-            )
-    viewpoints = np.stack([cloud.attributes[name] for name in names], 1).astype(np.float64)
-    finite = np.isfinite(viewpoints).all(1)  # (N,)
-    if not finite.all():
-        row = int(np.argmin(finite))
-        raise ValueError(
-            f"{flag}: expected finite viewpoints, got {viewpoints[row].tolist()} at row {row}"
-        )
-    return viewpoints
-
-
-def _expand_inputs(inputs: Sequence[str]) -> list[Path]:
-    """The input files: files as given, folders as the point cloud files they hold (sorted)."""
-    files = []
-    for name in inputs:
-        path = Path(name)
-        if path.is_dir():
-            found = sorted(
-                p
-                for p in path.iterdir()
-                if p.is_file() and p.suffix.lower() in SUPPORTED_EXTENSIONS
-            )
-            if not found:
-                raise FileNotFoundError(
-                    f"no point cloud files ({', '.join(SUPPORTED_EXTENSIONS)}) in the folder {path}"
-                )
-            files += found
-        elif not path.is_file():
-            raise FileNotFoundError(f"no such point cloud file: {path}")
-        elif path.suffix.lower() not in SUPPORTED_EXTENSIONS:
-            raise ValueError(
-                f"cannot read point cloud format {path.suffix or '(no extension)'!r} of {path}; "
-                f"expected one of {', '.join(SUPPORTED_EXTENSIONS)}"
-            )
-        else:
-            files.append(path)
-    return files
-
-
-def _output_name(source: Path) -> str:
-    extension = source.suffix.lower()
-    extension = extension if extension in WRITABLE_EXTENSIONS else _FALLBACK_EXTENSION
-    return f"{source.stem}{OUTPUT_SUFFIX}{extension}"
-
-
-def output_paths(
-    inputs: Sequence[str], output: str, *, overwrite: bool = False
-) -> list[tuple[Path, Path]]:
-    """The (input, output) pairs of one ``graphfit estimate`` run, every output checked
-    (:func:`graphfit.io.check_output_path`) before anything is read.
-
-    Args:
-        inputs: files and folders (a folder stands for its point cloud files).
-        output: an output file for a single input, or a folder (existing, or ending in a path
-            separator) that receives ``<stem>_normals<extension>`` per input (PLY for inputs
-            whose format cannot be written).
-        overwrite: allow an output to be an input.
-
-    Raises:
-        FileNotFoundError: a missing input or output folder.
-        ValueError: an unknown extension, an output file for several inputs, two inputs with
-            the same output, or an output that is an input (without ``overwrite``).
-        PermissionError: an output folder that is not writable.
-    """
-    sources = _expand_inputs(inputs)
-    folder = Path(output)
-    if output.endswith((os.sep, "/")) or folder.is_dir():
-        if not folder.is_dir():
-            raise FileNotFoundError(f"output folder does not exist: {folder}")
-        pairs = [(source, folder / _output_name(source)) for source in sources]
-    elif len(sources) == 1:
-        pairs = [(sources[0], folder)]
-    else:
-        raise ValueError(
-            f"expected -o to be a folder for {len(sources)} inputs, got the file name {output}"
-        )
-    seen: dict[Path, Path] = {}
-    for source, target in pairs:
-        check_output_path(target, sources, overwrite=overwrite)
-        key = target.resolve()
-        if key in seen:
-            raise ValueError(f"inputs {seen[key]} and {source} would both be written to {target}")
-        seen[key] = source
-    return pairs
+__all__ = ["ESTIMATE_HELP", "add_estimate_command", "run_estimate"]
 
 
 def _parse_columns(text: str) -> list[str]:
@@ -421,7 +178,7 @@ def run_estimate(args: argparse.Namespace) -> int:
             source,
             target,
             model,
-            options,
+            **options,
             columns=args.columns,
             viewpoint_columns=args.viewpoint_columns,
             curvatures=args.curvatures,
