@@ -278,9 +278,11 @@ def evaluate(
     Raises:
         FileNotFoundError: the list file, or a listed shape's ``.xyz`` or ``.normals``, is
             missing (checked for every shape before any work).
-        TypeError: ``model`` is not a GraphFit; bad ks / methods types.
+        TypeError: ``model`` is not a GraphFit; bad ks / methods types; a ``batch_size`` or
+            ``max_eval_points`` that is not an int.
         ValueError: nothing to evaluate (no model and ``classical=False``), bad ks or methods
-            (see :func:`graphfit.baselines.classical_normals`), a bad batch size, a shape name
+            (see :func:`graphfit.baselines.classical_normals`), a batch size or
+            ``max_eval_points`` below 1, an empty or repeating shape list, a shape name
             without a known setting, a shape with fewer points than the largest k (or the
             model's patches: see :func:`graphfit.inference.required_points`), a bad
             ``patch_neighbors``, ``support_passes`` or ``frame_flips``, any of them given

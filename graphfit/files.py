@@ -18,7 +18,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from graphfit.data.patches import PatchSampling
-from graphfit.inference import estimate_normals, load_pretrained, patch_sampling
+from graphfit.inference import estimate_normals, patch_sampling
 from graphfit.io import (
     SUPPORTED_EXTENSIONS,
     WRITABLE_EXTENSIONS,
@@ -44,6 +44,12 @@ OUTPUT_SUFFIX = "_normals"
 _FALLBACK_EXTENSION = ".ply"
 # numpy dtype kinds of a column that holds numbers (signed, unsigned, float).
 _NUMERIC_KINDS = "iuf"
+# Arguments of estimate_normals that estimate_file sets itself, and why.
+_SET_HERE = {
+    "points": "the file's points are the cloud",
+    "indices": "every point's normal is written",
+    "return_curvatures": "pass curvatures=True",
+}
 
 
 class FileSummary(NamedTuple):
@@ -103,19 +109,38 @@ def estimate_file(
         curvatures: also write the principal curvatures.
         overwrite: allow ``target`` to be ``source``.
         options: keyword arguments of :func:`graphfit.estimate_normals` (``patch_neighbors``,
-            ``orient``, ``batch_size``...; not ``model`` or ``return_curvatures``).
+            ``orient``, ``viewpoint``, ``batch_size``...), not ``points``, ``indices`` or
+            ``return_curvatures``, which it sets itself.
 
     Returns:
         :class:`FileSummary`.
 
     Raises:
-        the errors of :func:`graphfit.io.read_point_cloud` and
-        :func:`graphfit.io.write_point_cloud`, those of :func:`viewpoints_from_columns`, and
-        those of :func:`graphfit.estimate_normals` with ``source`` in front (a cloud with
-        non-finite coordinates, or too few points, or a bad option).
+        TypeError: a ``model`` that is not a GraphFit, or an option it sets itself.
+        ValueError: ``viewpoint`` with ``viewpoint_columns``.
+        the errors of :func:`graphfit.io.check_output_path` (before the file is read),
+        :func:`graphfit.io.read_point_cloud` and :func:`graphfit.io.write_point_cloud`, those of
+        :func:`viewpoints_from_columns`, and those of :func:`graphfit.estimate_normals` with
+        ``source`` in front (a cloud with non-finite coordinates, or too few points, or a bad
+        option).
     """
-    model = load_pretrained() if model is None else model
+    if model is not None and not isinstance(model, GraphFit):
+        raise TypeError(
+            f"estimate_file: expected model as a graphfit.nn.GraphFit or None (the shipped "
+            f"one), got {type(model).__name__}"
+        )
+    for name, reason in _SET_HERE.items():
+        if name in options:
+            raise TypeError(
+                f"estimate_file: expected no {name} option ({reason}), got {name}={options[name]!r}"
+            )
+    if viewpoint_columns is not None and options.get("viewpoint") is not None:
+        raise ValueError(
+            "estimate_file: expected a viewpoint or viewpoint_columns, got both "
+            f"(viewpoint_columns={list(viewpoint_columns)})"
+        )
     source, target = Path(source), Path(target)
+    check_output_path(target, [source], overwrite=overwrite)
     start = time.perf_counter()
     cloud = read_point_cloud(source, columns=columns)
     if viewpoint_columns is not None:
@@ -164,9 +189,9 @@ def viewpoints_from_columns(cloud: PointCloud, names: Sequence[str]) -> np.ndarr
     Raises:
         ValueError: a name that is not a column of the cloud (naming its columns), a column
             that does not hold one number per point, or a non-finite viewpoint (naming its
-            row), each message naming the file and the names (``viewpoint_columns``).
+            row), each message naming the file and the columns.
     """
-    flag = f"{cloud.path}: viewpoint_columns={list(names)}"
+    flag = f"{cloud.path}: viewpoint columns {','.join(names)}"
     missing = [name for name in names if name not in cloud.attributes]
     if missing:
         found = ", ".join(cloud.attributes) or "none"
@@ -253,7 +278,7 @@ def output_paths(
         pairs = [(sources[0], folder)]
     else:
         raise ValueError(
-            f"expected output to be a folder for {len(sources)} inputs, got the file name {output}"
+            f"expected an output folder for {len(sources)} inputs, got the file name {output}"
         )
     seen: dict[Path, Path] = {}
     for source, target in pairs:

@@ -55,8 +55,11 @@ def check_float(
     at_most: float | None = None,
 ) -> None:
     """Raises TypeError unless ``value`` is a real number, ValueError unless it is finite, > 0
-    (``positive``) or >= 0, and, where given, < ``below`` or <= ``at_most``; the message gives
-    the whole range, e.g. ``"expected a finite decay in [0, 1), got decay=1.5"``."""
+    (``positive``) or >= 0, and, where given, < ``below`` or <= ``at_most`` (one of them at
+    most); the message gives the whole range, e.g.
+    ``"expected a finite decay in [0, 1), got decay=1.5"``."""
+    if below is not None and at_most is not None:
+        raise TypeError(f"check_float: expected below or at_most, got both ({below}, {at_most})")
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise TypeError(f"{owner}: expected {name} to be a number, got {value!r}")
     in_range = math.isfinite(value) and (value > 0 if positive else value >= 0)

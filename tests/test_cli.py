@@ -95,7 +95,7 @@ ESTIMATE_ERRORS = [
     (["{sphere}", "-o", "{tmp}/missing/"], "output folder does not exist: {tmp}/missing"),
     (
         ["{sphere}", "{tmp}/b.xyz", "-o", "{tmp}/out.ply"],
-        "expected output to be a folder for 2 inputs, got the file name {tmp}/out.ply",
+        "expected an output folder for 2 inputs, got the file name {tmp}/out.ply",
     ),
     (
         ["{sphere}", "{tmp}/scans/sphere.xyz", "-o", "{tmp}/"],
@@ -585,17 +585,17 @@ def test_estimate_with_viewpoint_columns(tmp_path, tiny_checkpoint, sphere_point
     [
         (
             "x y z sx sy\n",
-            "{source}: viewpoint_columns=['sx', 'sy', 'sz']: no column 'sz' (its columns besides x, y, z "
+            "{source}: viewpoint columns sx,sy,sz: no column 'sz' (its columns besides x, y, z "
             "and normals: sx, sy)",
         ),
         (
             "x y z sx sy sz\n",
-            "{source}: viewpoint_columns=['sx', 'sy', 'sz']: expected finite viewpoints, got "
+            "{source}: viewpoint columns sx,sy,sz: expected finite viewpoints, got "
             "[0.0, nan, 1.0] at row 2",
         ),
         (
             "structured",
-            "{source}: viewpoint_columns=['sx', 'sy', 'sz']: expected one number per point in column "
+            "{source}: viewpoint columns sx,sy,sz: expected one number per point in column "
             "'sz', got dtype <U4 of shape (400,)",
         ),
     ],
@@ -667,8 +667,7 @@ def test_viewpoint_columns_of_every_input_are_checked_before_the_first_estimate(
     assert code == 1
     bad = sensors[POINTS - 1].tolist()
     assert capsys.readouterr().err == (
-        f"graphfit estimate: error: {scans / 'b.xyz'}: viewpoint_columns=['sx', 'sy', 'sz']: "
-        "expected "
+        f"graphfit estimate: error: {scans / 'b.xyz'}: viewpoint columns sx,sy,sz: expected "
         f"finite viewpoints, got {bad} at row {POINTS - 1}\n"
     )
     assert list(out.iterdir()) == []

@@ -6,6 +6,7 @@ import torch
 import trimesh
 
 import graphfit
+import graphfit.files
 from graphfit.files import OUTPUT_SUFFIX, estimate_file, output_paths
 from graphfit.inference import estimate_normals, load_pretrained
 from graphfit.io import PointCloud, read_point_cloud, write_point_cloud
@@ -63,9 +64,58 @@ def test_estimate_file_errors_name_the_file(tmp_path, sphere_with_intensity):
         ValueError, match=rf"^{source}: graphfit.estimate_normals: expected batch_size >= 1"
     ):
         estimate_file(source, tmp_path / "out.ply", batch_size=0)
-    with pytest.raises(ValueError, match="output .*sphere.ply is the input"):
-        estimate_file(source, source)
     assert not (tmp_path / "out.ply").exists()
+
+
+@pytest.mark.parametrize(
+    ("call", "error", "message"),
+    [
+        (
+            {"target": "same"},
+            ValueError,
+            "output .*sphere.ply is the input .*sphere.ply: choose another output, or pass "
+            "overwrite",
+        ),
+        ({"target": "out.doc"}, ValueError, "cannot write point cloud format '.doc'"),
+        ({"target": "none/out.ply"}, FileNotFoundError, "output folder does not exist"),
+        (
+            {"model": "model.pt"},
+            TypeError,
+            r"estimate_file: expected model as a graphfit.nn.GraphFit or None \(the shipped one\)"
+            ", got str",
+        ),
+        (
+            {"return_curvatures": True},
+            TypeError,
+            r"estimate_file: expected no return_curvatures option \(pass curvatures=True\), got "
+            "return_curvatures=True",
+        ),
+        (
+            {"indices": [0, 1]},
+            TypeError,
+            r"estimate_file: expected no indices option \(every point's normal is written\)",
+        ),
+        (
+            {"orient": "viewpoint", "viewpoint": (0, 0, 5), "viewpoint_columns": ("a", "b", "c")},
+            ValueError,
+            r"estimate_file: expected a viewpoint or viewpoint_columns, got both "
+            r"\(viewpoint_columns=\['a', 'b', 'c'\]\)",
+        ),
+    ],
+)
+def test_estimate_file_refuses_bad_arguments_before_reading(
+    tmp_path, sphere_with_intensity, monkeypatch, call, error, message
+):
+    def forbidden(*_, **__):
+        raise AssertionError("the file was read before the arguments were checked")
+
+    monkeypatch.setattr(graphfit.files, "read_point_cloud", forbidden)
+    source, _, _ = sphere_with_intensity
+    call = dict(call)
+    target = call.pop("target", "out.ply")
+    target = source if target == "same" else tmp_path / target
+    with pytest.raises(error, match=message):
+        estimate_file(source, target, **call)
 
 
 def test_output_paths_name_the_outputs_of_a_folder(tmp_path):
@@ -79,7 +129,7 @@ def test_output_paths_name_the_outputs_of_a_folder(tmp_path):
         (scans / "a.xyz", out / f"a{OUTPUT_SUFFIX}.xyz"),
         (scans / "b.off", out / f"b{OUTPUT_SUFFIX}.ply"),  # a mesh format is written as PLY
     ]
-    with pytest.raises(ValueError, match="expected output to be a folder for 2 inputs, got the"):
+    with pytest.raises(ValueError, match="expected an output folder for 2 inputs, got the file"):
         output_paths([str(scans)], str(tmp_path / "one.ply"))
     with pytest.raises(FileNotFoundError, match=f"output folder does not exist: {tmp_path}/none"):
         output_paths([str(scans / "a.xyz")], f"{tmp_path}/none/")

@@ -188,7 +188,7 @@ def estimate_normals(
             orient, viewpoint, direction, requested, name="orient", owner=owner
         )
     tiled_orient, tiled_viewpoint = (None, None) if per_point else (orient, viewpoint)
-    check_options(
+    tile_points, batch_size = check_options(
         owner, tile_points=tile_points, batch_size=batch_size, orient=tiled_orient,
         viewpoint=tiled_viewpoint, direction=direction, precision=precision,
     )  # fmt: skip
@@ -305,7 +305,7 @@ def estimate_cloud(
     chunk; only the result (N or M normals) is held in this process.
 
     Args:
-        inputs: paths of LAS/LAZ, NPY, PLY or XYZ/TXT/PTS files.
+        inputs: paths of LAS/LAZ, NPY, PLY or XYZ/TXT/PTS/CSV files.
         client, tile_points, indices, model, batch_size, num_threads, orient, viewpoint,
             direction, progress, return_curvatures, precision, patch_neighbors, work_dir: as in
             :func:`estimate_normals`.
@@ -316,11 +316,11 @@ def estimate_cloud(
 
     Raises:
         FileNotFoundError, ValueError: naming the file, for a missing or unreadable input; the
-            errors of :func:`estimate_normals`.
+            errors of :func:`estimate_normals` (TypeError and ValueError).
     """
     owner = "graphfit.distributed.estimate_cloud"
     progress = sys.stderr.isatty() if progress is None else bool(progress)
-    check_options(
+    tile_points, batch_size = check_options(
         owner, tile_points=tile_points, batch_size=batch_size, orient=orient,
         viewpoint=viewpoint, direction=direction, precision=precision,
     )  # fmt: skip

@@ -63,7 +63,7 @@ def estimate_files(
     read does not stop the others: all the others are written, then the error names it.
 
     Args:
-        inputs: paths of LAS/LAZ, NPY, PLY or XYZ/TXT/PTS files (or one path).
+        inputs: paths of LAS/LAZ, NPY, PLY or XYZ/TXT/PTS/CSV files (or one path).
         output_dir: the folder of the outputs (created if missing); no output may be an input.
         output_format: "same" or "npy" (float64 points and normals, then any curvatures).
         one_cloud: take the files as one cloud (the tiles of one survey: neighbourhoods cross
@@ -80,13 +80,15 @@ def estimate_files(
         :class:`graphfit.distributed.RunSummary` over all files, ``outputs`` the files written.
 
     Raises:
+        TypeError: naming the argument and the value, for an option of the wrong type (a
+            ``tile_points`` or ``batch_size`` that is not an int).
         ValueError: naming the argument and the value, for bad options, an output that would
             overwrite an input or two inputs with the same output name; after the other files
             are written, naming each input that could not be read or computed.
     """
     owner = "graphfit.distributed.estimate_files"
     progress = sys.stderr.isatty() if progress is None else bool(progress)
-    check_options(
+    tile_points, batch_size = check_options(
         owner, tile_points=tile_points, batch_size=batch_size, orient=orient,
         viewpoint=viewpoint, direction=direction, precision=precision,
     )  # fmt: skip
@@ -138,7 +140,7 @@ def estimate_file_pairs(
     """
     owner = "graphfit.distributed.estimate_file_pairs"
     progress = sys.stderr.isatty() if progress is None else bool(progress)
-    check_options(
+    tile_points, batch_size = check_options(
         owner, tile_points=tile_points, batch_size=batch_size, orient=orient,
         viewpoint=viewpoint, direction=direction, precision=precision,
     )  # fmt: skip

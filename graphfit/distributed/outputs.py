@@ -10,8 +10,8 @@ LAS/LAZ         every dimension, VLR and scale of the input kept; NormalX/Y/Z (f
                 (replaced if present), with curvatures Curvature = (k1 + k2) / 2, K1, K2;
                 compressed if the output is .laz
 NPY             every column of the input kept, then nx ny nz (then k1 k2), in its dtype
-PLY, XYZ/TXT    read whole and written back with everything they held, normals added, by
-                :func:`graphfit.io.write_point_cloud`
+PLY, text       read whole and written back with everything they held, normals added, by
+                :func:`graphfit.io.write_point_cloud` (text: .xyz .txt .pts .csv)
 ==============  ===============================================================================
 
 An ``.npy`` output of another format holds x y z nx ny nz (then k1 k2), float64.

@@ -208,15 +208,21 @@ def _file_digest(path: str) -> str:
 
 def check_options(
     owner: str, *, tile_points, batch_size, orient, viewpoint, direction, precision
-) -> None:
+) -> tuple[int, int]:
     """The errors of the options that only the tiles would otherwise meet, with the messages
     of :func:`graphfit.estimate_normals` (:func:`graphfit.orient.check_orientation`).
+
+    Returns:
+        ``tile_points`` and ``batch_size`` as Python ints (numpy integers and 0-d tensors
+        converted, so that a run's tile keys do not depend on the type a caller passed).
 
     Raises:
         TypeError, ValueError: naming the argument and the value received.
     """
-    for name, value in (("tile_points", tile_points), ("batch_size", batch_size)):
-        check_at_least(owner, name, as_int(value, name, owner), 1)
+    tile_points = as_int(tile_points, "tile_points", owner)
+    batch_size = as_int(batch_size, "batch_size", owner)
+    check_at_least(owner, "tile_points", tile_points, 1)
+    check_at_least(owner, "batch_size", batch_size, 1)
     if orient == "viewpoint" and viewpoint is None:
         raise ValueError(f"{owner}: orient='viewpoint' needs viewpoint=(x, y, z), got None")
     if viewpoint is not None and np.shape(viewpoint) != (3,):
@@ -226,6 +232,7 @@ def check_options(
         )
     check_orientation(orient, viewpoint, direction, 1, name="orient", owner=owner)
     resolve_precision(owner, precision)
+    return tile_points, batch_size
 
 
 def default_options(

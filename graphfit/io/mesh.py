@@ -44,6 +44,8 @@ def read_mesh(path: Path) -> PointCloud:
 
     try:
         mesh = trimesh.load(str(path), force="mesh", process=False)
+    except OSError:  # a file that cannot be opened is not a bad mesh
+        raise
     except Exception as error:  # noqa: BLE001  (trimesh raises many kinds on a bad file)
         raise ValueError(f"not a valid mesh file: {path} ({error_reason(error)})") from None
     if path.suffix.lower() == ".stl":
